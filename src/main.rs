@@ -1,0 +1,80 @@
+//! `xnavdp`: the command line. Thin on purpose: it parses arguments and calls the crates.
+
+mod scenes_cmd;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(
+    name = "xnavdp",
+    version,
+    about = "RL post-training of a navigation diffusion policy across robot embodiments"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Procedural scenes: generate the split, draw, export/import ROS maps, plan A* paths.
+    #[command(subcommand)]
+    Scenes(scenes_cmd::ScenesCommand),
+    /// Step the navigation environment (the A* oracle and friends).
+    Env(Pending),
+    /// Imitation pretraining of the diffusion policy from the A* oracle.
+    Pretrain(Pending),
+    /// The RL post-training run: a learner and a fleet of actor processes.
+    Train(Pending),
+    /// One actor process (normally started by `train`).
+    Actor(Pending),
+    /// The learner process (normally started by `train`).
+    Learner(Pending),
+    /// Closed-loop SR/SPL on held-out scenes for all three robots.
+    Eval(Pending),
+    /// Inspect MCAP replay dumps.
+    Replay(Pending),
+    /// A NavDP-compatible HTTP inference server.
+    Serve(Pending),
+    /// Performance figures as JSON and a table.
+    Bench(scenes_cmd::BenchArgs),
+}
+
+/// Accepts any arguments: the command is planned but not built yet.
+#[derive(clap::Args)]
+struct Pending {
+    #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
+    args: Vec<String>,
+}
+
+/// Exit status of a command that exists in the interface but is not built yet.
+const NOT_IMPLEMENTED: u8 = 2;
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let pending = |name: &str| {
+        eprintln!("xnavdp {name}: not implemented yet");
+        ExitCode::from(NOT_IMPLEMENTED)
+    };
+    let result = match cli.command {
+        Command::Scenes(cmd) => scenes_cmd::run(cmd),
+        Command::Bench(args) => scenes_cmd::bench(args),
+        Command::Env(_) => return pending("env"),
+        Command::Pretrain(_) => return pending("pretrain"),
+        Command::Train(_) => return pending("train"),
+        Command::Actor(_) => return pending("actor"),
+        Command::Learner(_) => return pending("learner"),
+        Command::Eval(_) => return pending("eval"),
+        Command::Replay(_) => return pending("replay"),
+        Command::Serve(_) => return pending("serve"),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,309 @@
+//! The `xnavdp` binary, run as a user runs it.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn xnavdp(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_xnavdp"))
+        .args(args)
+        .output()
+        .expect("xnavdp runs")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+#[test]
+fn scenes_generate_writes_every_scene_and_an_index() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("scenes");
+    let o = xnavdp(&[
+        "scenes",
+        "generate",
+        "--out",
+        out.to_str().unwrap(),
+        "--split",
+        "test",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let index: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("index.json")).unwrap()).unwrap();
+    let scenes = index["scenes"].as_array().unwrap();
+    assert_eq!(scenes.len(), 40);
+    for s in scenes {
+        let file = out.join(s["file"].as_str().unwrap());
+        let text = std::fs::read_to_string(&file).unwrap();
+        let spec: serde_json::Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(spec["id"], s["id"]);
+        assert_eq!(
+            file.file_name().unwrap().to_str().unwrap(),
+            format!("{}.json", s["id"].as_str().unwrap())
+        );
+    }
+    // The files are the scenes the ids name.
+    let again = xnavdp(&[
+        "scenes",
+        "path",
+        out.join("test-home-000.json").to_str().unwrap(),
+        "--robot",
+        "go2",
+        "--from",
+        "1,1",
+        "--to",
+        "1,1",
+        "--json",
+    ]);
+    let by_id = xnavdp(&[
+        "scenes",
+        "path",
+        "test-home-000",
+        "--robot",
+        "go2",
+        "--from",
+        "1,1",
+        "--to",
+        "1,1",
+        "--json",
+    ]);
+    assert_eq!(again.stdout, by_id.stdout);
+    assert_eq!(again.stderr, by_id.stderr);
+
+    let bad = xnavdp(&[
+        "scenes",
+        "generate",
+        "--out",
+        out.to_str().unwrap(),
+        "--split",
+        "val",
+    ]);
+    assert_eq!(bad.status.code(), Some(1));
+    assert!(stderr(&bad).contains("unknown split"));
+}
+
+/// A free start and goal of the robot in the scene, read back from `scenes episodes`.
+fn episode(scene: &str, robot: &str) -> ([f64; 2], [f64; 2]) {
+    let o = xnavdp(&[
+        "scenes", "episodes", scene, "--robot", robot, "--count", "1",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let p = |k: &str| [v[0][k][0].as_f64().unwrap(), v[0][k][1].as_f64().unwrap()];
+    (p("start"), p("goal"))
+}
+
+#[test]
+fn scenes_path_prints_json_or_fails_clearly() {
+    let (s, g) = episode("test-commercial-001", "dingo");
+    let from = format!("{},{}", s[0], s[1]);
+    let to = format!("{},{}", g[0], g[1]);
+    let o = xnavdp(&[
+        "scenes",
+        "path",
+        "test-commercial-001",
+        "--robot",
+        "wheeled",
+        "--from",
+        &from,
+        "--to",
+        &to,
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let path = v["path"].as_array().unwrap();
+    assert!(
+        v["cost"].as_f64().unwrap() >= v["length_m"].as_f64().unwrap() * 10.0 - 1e-6,
+        "cost is per cell, ≥ 1 each"
+    );
+    let first = [path[0][0].as_f64().unwrap(), path[0][1].as_f64().unwrap()];
+    assert!((first[0] - s[0]).abs() < 0.051 && (first[1] - s[1]).abs() < 0.051);
+
+    let off = xnavdp(&[
+        "scenes",
+        "path",
+        "test-commercial-001",
+        "--robot",
+        "dingo",
+        "--from",
+        "-3,1",
+        "--to",
+        &to,
+        "--json",
+    ]);
+    assert_eq!(off.status.code(), Some(1));
+    assert!(stderr(&off).contains("outside the map"), "{}", stderr(&off));
+    let wall = xnavdp(&[
+        "scenes",
+        "path",
+        "test-commercial-001",
+        "--robot",
+        "dingo",
+        "--from",
+        "0.05,0.05",
+        "--to",
+        &to,
+        "--json",
+    ]);
+    assert_eq!(wall.status.code(), Some(1));
+    assert!(stderr(&wall).contains("free space"), "{}", stderr(&wall));
+    let robot = xnavdp(&[
+        "scenes",
+        "path",
+        "test-commercial-001",
+        "--robot",
+        "drone",
+        "--from",
+        &from,
+        "--to",
+        &to,
+    ]);
+    assert_eq!(robot.status.code(), Some(1));
+    assert!(stderr(&robot).contains("unknown robot"));
+    let scene = xnavdp(&[
+        "scenes",
+        "path",
+        "test-garage-001",
+        "--robot",
+        "g1",
+        "--from",
+        &from,
+        "--to",
+        &to,
+    ]);
+    assert_eq!(scene.status.code(), Some(1));
+    assert!(stderr(&scene).contains("unknown scene"));
+    let point = xnavdp(&[
+        "scenes",
+        "path",
+        "test-home-001",
+        "--robot",
+        "g1",
+        "--from",
+        "1;2",
+        "--to",
+        &to,
+    ]);
+    assert!(!point.status.success());
+    assert!(stderr(&point).contains("X,Y"));
+}
+
+#[test]
+fn unreachable_goal_is_exit_1() {
+    let dir = tempfile::tempdir().unwrap();
+    // Two rooms with no door between them.
+    let scene = r#"{"format_version":1,"id":"closed","kind":"imported","seed":0,
+      "floor":{"min":[0,0],"max":[6,3]},
+      "primitives":[{"class":"wall","type":"cuboid","center":[3,1.5,1],"half_extents":[0.1,1.5,1],"yaw":0,"color":[0,0,0]}]}"#;
+    let file = dir.path().join("closed.json");
+    std::fs::write(&file, scene).unwrap();
+    let o = xnavdp(&[
+        "scenes",
+        "path",
+        file.to_str().unwrap(),
+        "--robot",
+        "g1",
+        "--from",
+        "1,1.5",
+        "--to",
+        "5,1.5",
+        "--json",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("no path"), "{}", stderr(&o));
+}
+
+#[test]
+fn show_export_and_import_round_trip_through_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    let (s, g) = episode("train-home-004", "g1");
+    let path = format!("{},{}:{},{}", s[0], s[1], g[0], g[1]);
+    let o = xnavdp(&[
+        "scenes",
+        "show",
+        "train-home-004",
+        "--png",
+        &d("home.png"),
+        "--robot",
+        "humanoid",
+        "--path",
+        &path,
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let png = std::fs::read(d("home.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+
+    let o = xnavdp(&[
+        "scenes",
+        "export-map",
+        "train-home-004",
+        "--robot",
+        "g1",
+        "--out",
+        &d("map"),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(Path::new(&d("map.pgm")).exists());
+    let o = xnavdp(&[
+        "scenes",
+        "import-map",
+        "--yaml",
+        &d("map.yaml"),
+        "--out",
+        &d("imported.json"),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = xnavdp(&[
+        "scenes",
+        "export-map",
+        &d("imported.json"),
+        "--robot",
+        "g1",
+        "--out",
+        &d("again"),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let pixels = |f: &str| {
+        let b = std::fs::read(d(f)).unwrap();
+        // Skip the four header lines of our own PGM writer.
+        let mut newlines = 0;
+        let start = b.iter().position(|&c| {
+            newlines += usize::from(c == b'\n');
+            newlines == 4
+        });
+        b[start.unwrap() + 1..].to_vec()
+    };
+    assert_eq!(
+        pixels("map.pgm"),
+        pixels("again.pgm"),
+        "export → import → export changed the map"
+    );
+
+    let broken = dir.path().join("broken.json");
+    std::fs::write(&broken, "{\"format_version\": 1, \"id\": \"x\", ").unwrap();
+    let o = xnavdp(&[
+        "scenes",
+        "show",
+        broken.to_str().unwrap(),
+        "--png",
+        &d("x.png"),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("broken.json"), "{}", stderr(&o));
+}
+
+#[test]
+fn commands_of_later_issues_say_not_implemented_with_exit_2() {
+    for cmd in [
+        "env", "pretrain", "train", "actor", "learner", "eval", "replay", "serve",
+    ] {
+        let o = xnavdp(&[cmd, "--preset", "quick"]);
+        assert_eq!(o.status.code(), Some(2), "{cmd}");
+        assert!(
+            stderr(&o).contains("not implemented yet"),
+            "{cmd}: {}",
+            stderr(&o)
+        );
+    }
+}
