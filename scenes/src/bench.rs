@@ -81,10 +81,10 @@ fn generation(seconds: f64) -> Vec<Figure> {
         };
         out.push(Figure::new(
             &format!("generate {kind} scene ({})", e.id),
-            1e3 / gen_rate,
-            "ms/scene",
-            "build one robot map (occupancy + EDT) of it",
-            1e3 / map_rate,
+            1e6 / gen_rate,
+            "µs/scene",
+            "build one robot map (occupancy + EDT) of it, µs",
+            1e6 / map_rate,
         ));
     }
     out

@@ -152,25 +152,26 @@ impl DepthCamera {
     }
 
     /// Renders one planar depth image, row-major, top row first, into `out`
-    /// (`width · height` values), with the fast caster.
+    /// (`width · height` values), with the fast caster, on the calling thread.
     pub fn render(
         &self,
         caster: &SceneRaycaster,
         pose: &CameraPose,
         out: &mut [f32],
     ) -> Result<(), SceneError> {
-        self.render_batch(caster, std::slice::from_ref(pose), out)
+        self.render_with(std::slice::from_ref(pose), out, false, |o, d, max_t| {
+            caster.cast(o, d, max_t)
+        })
     }
 
-    /// Renders one image per pose, one after the other in `out`, in parallel over cameras and
-    /// rows.
+    /// Renders one image per pose, one after the other in `out`, in parallel over cameras.
     pub fn render_batch(
         &self,
         caster: &SceneRaycaster,
         poses: &[CameraPose],
         out: &mut [f32],
     ) -> Result<(), SceneError> {
-        self.render_with(poses, out, |o, d, max_t| caster.cast(o, d, max_t))
+        self.render_with(poses, out, true, |o, d, max_t| caster.cast(o, d, max_t))
     }
 
     /// Like [`DepthCamera::render`], through rapier's query pipeline: the benchmark baseline.
@@ -180,7 +181,7 @@ impl DepthCamera {
         pose: &CameraPose,
         out: &mut [f32],
     ) -> Result<(), SceneError> {
-        self.render_with(std::slice::from_ref(pose), out, |o, d, max_t| {
+        self.render_with(std::slice::from_ref(pose), out, false, |o, d, max_t| {
             world.cast_ray(o, d, max_t)
         })
     }
@@ -189,6 +190,7 @@ impl DepthCamera {
         &self,
         poses: &[CameraPose],
         out: &mut [f32],
+        parallel: bool,
         cast: impl Fn([f32; 3], [f32; 3], f32) -> Option<f32> + Sync,
     ) -> Result<(), SceneError> {
         self.validate()?;
@@ -205,9 +207,15 @@ impl DepthCamera {
         }
         poses.iter().try_for_each(CameraPose::validate)?;
         // `pixels > 0` after validation, as chunking requires.
-        out.par_chunks_mut(pixels)
-            .zip(poses.par_iter())
-            .for_each(|(image, pose)| self.fill(pose, image, &cast));
+        if parallel {
+            out.par_chunks_mut(pixels)
+                .zip(poses.par_iter())
+                .for_each(|(image, pose)| self.fill(pose, image, &cast));
+        } else {
+            for (image, pose) in out.chunks_mut(pixels).zip(poses) {
+                self.fill(pose, image, &cast);
+            }
+        }
         Ok(())
     }
 
@@ -233,7 +241,7 @@ impl DepthCamera {
         let [forward, right, down] = optical_axes(pose);
         let origin = pose.position.map(|v| v as f32);
         image
-            .par_chunks_mut(k.width as usize)
+            .chunks_mut(k.width as usize)
             .enumerate()
             .for_each(|(v, row)| {
                 let b = (v as f64 + 0.5 - k.cy) / k.fy;
