@@ -1,5 +1,7 @@
 //! `xnavdp`: the command line. Thin on purpose: it parses arguments and calls the crates.
 
+mod bench_cmd;
+mod env_cmd;
 mod scenes_cmd;
 
 use std::process::ExitCode;
@@ -22,8 +24,11 @@ enum Command {
     /// Procedural scenes: generate the split, draw, export/import ROS maps, plan A* paths.
     #[command(subcommand)]
     Scenes(scenes_cmd::ScenesCommand),
-    /// Step the navigation environment (the A* oracle and friends).
-    Env(Pending),
+    /// The navigation environment: run the A* oracle through the full control stack.
+    #[command(subcommand)]
+    Env(env_cmd::EnvCommand),
+    /// Solve the tracking MPC for one chunk.
+    Mpc(env_cmd::MpcArgs),
     /// Imitation pretraining of the diffusion policy from the A* oracle.
     Pretrain(Pending),
     /// The RL post-training run: a learner and a fleet of actor processes.
@@ -39,7 +44,7 @@ enum Command {
     /// A NavDP-compatible HTTP inference server.
     Serve(Pending),
     /// Performance figures as JSON and a table.
-    Bench(scenes_cmd::BenchArgs),
+    Bench(bench_cmd::BenchArgs),
 }
 
 /// Accepts any arguments: the command is planned but not built yet.
@@ -60,8 +65,9 @@ fn main() -> ExitCode {
     };
     let result = match cli.command {
         Command::Scenes(cmd) => scenes_cmd::run(cmd),
-        Command::Bench(args) => scenes_cmd::bench(args),
-        Command::Env(_) => return pending("env"),
+        Command::Bench(args) => bench_cmd::bench(args),
+        Command::Env(cmd) => env_cmd::run(cmd),
+        Command::Mpc(args) => env_cmd::mpc(args),
         Command::Pretrain(_) => return pending("pretrain"),
         Command::Train(_) => return pending("train"),
         Command::Actor(_) => return pending("actor"),

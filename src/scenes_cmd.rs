@@ -3,12 +3,12 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
-use clap::{Args, Subcommand};
+use clap::Subcommand;
 use xnavdp_scenes::astar::plan;
 use xnavdp_scenes::episode::{EpisodeConfig, sample_episodes};
 use xnavdp_scenes::render::{Overlay, render};
 use xnavdp_scenes::split::{self, Split};
-use xnavdp_scenes::{RobotId, RobotMap, bench as scene_bench, rosmap};
+use xnavdp_scenes::{RobotId, RobotMap, rosmap};
 
 #[derive(Subcommand)]
 pub enum ScenesCommand {
@@ -76,16 +76,6 @@ pub enum ScenesCommand {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
-}
-
-#[derive(Args)]
-pub struct BenchArgs {
-    /// Also write the figures as JSON here.
-    #[arg(long)]
-    json: Option<PathBuf>,
-    /// Seconds spent on each figure.
-    #[arg(long, default_value_t = 2.0)]
-    seconds: f64,
 }
 
 fn parse_point(s: &str) -> Result<[f64; 2], String> {
@@ -219,7 +209,7 @@ pub fn run(cmd: ScenesCommand) -> Result<()> {
     }
 }
 
-fn write_file(path: &Path, text: &str) -> Result<()> {
+pub fn write_file(path: &Path, text: &str) -> Result<()> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
@@ -259,18 +249,5 @@ fn generate(out: &Path, which: &str) -> Result<()> {
         entries.len(),
         out.display()
     );
-    Ok(())
-}
-
-pub fn bench(args: BenchArgs) -> Result<()> {
-    if !(args.seconds.is_finite() && args.seconds > 0.0) {
-        bail!("--seconds must be positive, got {}", args.seconds);
-    }
-    let figures = scene_bench::run(args.seconds);
-    println!("{}", scene_bench::table(&figures));
-    if let Some(path) = args.json {
-        write_file(&path, &serde_json::to_string_pretty(&figures)?)?;
-        println!("wrote {}", path.display());
-    }
     Ok(())
 }

@@ -296,7 +296,7 @@ fn show_export_and_import_round_trip_through_files() {
 #[test]
 fn commands_of_later_issues_say_not_implemented_with_exit_2() {
     for cmd in [
-        "env", "pretrain", "train", "actor", "learner", "eval", "replay", "serve",
+        "pretrain", "train", "actor", "learner", "eval", "replay", "serve",
     ] {
         let o = xnavdp(&[cmd, "--preset", "quick"]);
         assert_eq!(o.status.code(), Some(2), "{cmd}");
@@ -306,4 +306,106 @@ fn commands_of_later_issues_say_not_implemented_with_exit_2() {
             stderr(&o)
         );
     }
+}
+
+#[test]
+fn env_oracle_writes_a_report_with_rates_in_unit_range() {
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("oracle.json");
+    let o = xnavdp(&[
+        "env",
+        "oracle",
+        "--robot",
+        "quadruped",
+        "--split",
+        "train",
+        "--episodes",
+        "3",
+        "--seed",
+        "2",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    for key in ["sr", "spl"] {
+        let x = v[key].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&x), "{key} = {x}");
+    }
+    assert_eq!(v["episodes"], 3);
+    assert!(v["mean_return"].is_number() && v["collisions_per_episode"].is_number());
+    for term in [
+        "living",
+        "arrival",
+        "collision",
+        "immobility",
+        "stability",
+        "progress",
+    ] {
+        assert!(v["reward_terms"][term].is_number(), "{term}");
+    }
+    let bad = xnavdp(&["env", "oracle", "--robot", "tank", "--episodes", "1"]);
+    assert_eq!(bad.status.code(), Some(1));
+    assert!(stderr(&bad).contains("unknown robot"));
+}
+
+#[test]
+fn mpc_tracks_a_chunk_file_and_rejects_bad_ones() {
+    let dir = tempfile::tempdir().unwrap();
+    let chunk = dir.path().join("chunk.json");
+    let points: Vec<[f64; 2]> = (1..=24).map(|k| [0.1 * k as f64, 0.0]).collect();
+    std::fs::write(
+        &chunk,
+        serde_json::json!({ "waypoints": points }).to_string(),
+    )
+    .unwrap();
+    for (robot, n) in [("dingo", 30), ("g1", 75)] {
+        let o = xnavdp(&[
+            "mpc",
+            "--robot",
+            robot,
+            "--chunk",
+            chunk.to_str().unwrap(),
+            "--json",
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        let controls = v["controls"].as_array().unwrap();
+        assert_eq!(controls.len(), n);
+        assert_eq!(v["states"].as_array().unwrap().len(), n + 1);
+        for u in controls {
+            let (vel, w) = (u["v"].as_f64().unwrap(), u["w"].as_f64().unwrap());
+            assert!(vel.abs() <= 0.5 + 1e-9 && w.abs() <= 0.5 + 1e-9);
+            assert!(w.abs() < 1e-6, "a straight chunk needs no turning");
+        }
+        assert!(v["cost"].as_f64().unwrap() >= 0.0);
+    }
+    for (text, needle) in [
+        (r#"{"waypoints": [[0.5, 0.0]]}"#, "waypoint"),
+        (r#"{"waypoints": [[0.5, 0.0], [1.0, "x"]]}"#, "waypoints"),
+        (r#"{"points": []}"#, "waypoints"),
+        ("not json", "waypoints"),
+    ] {
+        std::fs::write(&chunk, text).unwrap();
+        let o = xnavdp(&[
+            "mpc",
+            "--robot",
+            "go2",
+            "--chunk",
+            chunk.to_str().unwrap(),
+            "--json",
+        ]);
+        assert_eq!(o.status.code(), Some(1), "{text}");
+        assert!(stderr(&o).contains(needle), "{text}: {}", stderr(&o));
+    }
+    let o = xnavdp(&[
+        "mpc",
+        "--robot",
+        "go2",
+        "--chunk",
+        dir.path().join("absent.json").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("cannot read"));
 }

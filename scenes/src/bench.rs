@@ -30,7 +30,7 @@ pub struct Figure {
 }
 
 impl Figure {
-    fn new(name: &str, value: f64, unit: &str, baseline: &str, baseline_value: f64) -> Figure {
+    pub fn new(name: &str, value: f64, unit: &str, baseline: &str, baseline_value: f64) -> Figure {
         Figure {
             name: name.into(),
             value,

@@ -89,7 +89,9 @@ pub fn sample_episodes(
     let mut episodes: Vec<Episode> = Vec::with_capacity(config.count);
     let mut hard = 0;
     let per_goal = 3;
-    for _ in 0..config.max_goals {
+    for round in 0..config.max_goals {
+        // Hard episodes are a target: in the second half of the budget, take what exists.
+        let reserve_hard = round < config.max_goals / 2;
         if episodes.len() >= config.count {
             break;
         }
@@ -120,7 +122,7 @@ pub fn sample_episodes(
             let hardness = classify(map, start, goal, &path);
             let need_hard = hard < want_hard;
             let slots_left = config.count - episodes.len();
-            if hardness.is_none() && need_hard && slots_left <= want_hard - hard {
+            if reserve_hard && hardness.is_none() && need_hard && slots_left <= want_hard - hard {
                 continue;
             }
             hard += usize::from(hardness.is_some());

@@ -1,0 +1,253 @@
+//! Each reward term and each termination on a scripted scenario, through the whole stack:
+//! chunk post-processing, MPC, locomotion, rapier3d physics, rewards.
+
+use xnavdp_actor::embodiment::Embodiment;
+use xnavdp_actor::env::{EnvConfig, StepResult, VecEnv};
+use xnavdp_actor::oracle::Oracle;
+use xnavdp_actor::reward::Termination;
+use xnavdp_scenes::episode::{Episode, EpisodeConfig};
+use xnavdp_scenes::{RobotId, SceneSpec};
+
+/// A 12 x 6 m room with a wall across it at x = 6.
+fn room_with_wall() -> SceneSpec {
+    let text = r#"{"format_version":1,"id":"room","kind":"imported","seed":0,
+      "floor":{"min":[0,0],"max":[12,6]},
+      "primitives":[
+        {"class":"wall","type":"cuboid","center":[6,3,1.25],"half_extents":[0.1,3,1.25],"yaw":0,"color":[0,0,0]},
+        {"class":"wall","type":"cuboid","center":[6,0.05,1.25],"half_extents":[6,0.05,1.25],"yaw":0,"color":[0,0,0]},
+        {"class":"wall","type":"cuboid","center":[6,5.95,1.25],"half_extents":[6,0.05,1.25],"yaw":0,"color":[0,0,0]}
+      ]}"#;
+    SceneSpec::from_json(text).unwrap()
+}
+
+fn episode(start: [f64; 2], yaw: f64, goal: [f64; 2]) -> Episode {
+    Episode {
+        start,
+        start_yaw: yaw,
+        goal,
+        geodesic_m: ((start[0] - goal[0]).powi(2) + (start[1] - goal[1]).powi(2)).sqrt(),
+        euclidean_m: ((start[0] - goal[0]).powi(2) + (start[1] - goal[1]).powi(2)).sqrt(),
+        hard: false,
+        hardness: None,
+    }
+}
+
+fn env_with(robot: RobotId, envs: usize, episodes: &[Episode]) -> VecEnv {
+    // The room is small: a short episode range for the pool the env draws from.
+    let config = EnvConfig {
+        envs,
+        episode_pool: 4,
+        episode: EpisodeConfig {
+            min_geodesic_m: 1.0,
+            max_geodesic_m: 5.0,
+            ..EpisodeConfig::default()
+        },
+        ..EnvConfig::default()
+    };
+    let mut env = VecEnv::new(room_with_wall(), config, &[Embodiment::builtin(robot)]).unwrap();
+    for (i, e) in episodes.iter().enumerate() {
+        env.reset_with(i, Some(e.clone())).unwrap();
+    }
+    env.refresh_observations();
+    env
+}
+
+/// A straight chunk of 24 waypoints `length` metres ahead.
+fn straight(length: f64) -> Vec<[f64; 2]> {
+    (1..=24).map(|k| [length * k as f64 / 24.0, 0.0]).collect()
+}
+
+fn step1(env: &mut VecEnv, chunk: Vec<[f64; 2]>) -> StepResult {
+    env.step(&[chunk]).unwrap().remove(0)
+}
+
+#[test]
+fn driving_into_a_wall_is_penalised_and_repeated_contacts_are_discounted() {
+    // Facing the wall 1.2 m ahead, the goal behind it.
+    let mut env = env_with(RobotId::Dingo, 1, &[episode([4.5, 3.0], 0.0, [9.0, 3.0])]);
+    let first = step1(&mut env, straight(3.0));
+    assert!(first.collisions >= 1, "no impact recorded: {first:?}");
+    assert!(first.terms.collision < 0.0);
+    let (p, _) = env.pose(0);
+    assert!(
+        p[0] < 5.9 - 0.34 + 0.05,
+        "the wall stops the robot, got x = {}",
+        p[0]
+    );
+    let second = step1(&mut env, straight(3.0));
+    assert!(second.collisions >= 1, "still pushing");
+    let per_impact = |r: &StepResult| r.terms.collision / r.collisions as f64;
+    assert!(
+        per_impact(&second) > per_impact(&first),
+        "repeats at the same spot are discounted: {} then {}",
+        per_impact(&first),
+        per_impact(&second)
+    );
+}
+
+#[test]
+fn standing_still_is_penalised_then_terminated_after_12_s() {
+    let mut env = env_with(RobotId::Go2, 1, &[episode([2.0, 3.0], 0.0, [4.5, 3.0])]);
+    let stub: Vec<[f64; 2]> = (1..=24).map(|k| [0.0005 * k as f64, 0.0]).collect();
+    let mut results = Vec::new();
+    for _ in 0..5 {
+        let r = step1(&mut env, stub.clone());
+        let end = r.terminal;
+        results.push(r);
+        if end {
+            break;
+        }
+    }
+    assert_eq!(
+        results[0].terms.immobility, 0.0,
+        "no penalty in the first 3 s"
+    );
+    assert!(
+        results[2].terms.immobility < 0.0,
+        "penalised once 6 s have passed"
+    );
+    let last = results.last().unwrap();
+    assert_eq!(last.termination, Some(Termination::Immobile));
+    assert_eq!(
+        results.len(),
+        4,
+        "terminates at 12 s, the end of the 4th macro step"
+    );
+    assert!(!last.truncated && !last.success);
+}
+
+#[test]
+fn g1_driven_hard_into_a_wall_falls_and_terminates_4_s_later() {
+    let mut env = env_with(RobotId::G1, 1, &[episode([3.5, 3.0], 0.0, [9.0, 3.0])]);
+    let mut results = Vec::new();
+    for _ in 0..5 {
+        let r = step1(&mut env, straight(3.0));
+        let end = r.terminal;
+        results.push(r);
+        if end {
+            break;
+        }
+    }
+    let last = results.last().unwrap();
+    assert_eq!(last.termination, Some(Termination::Fallen), "{results:#?}");
+    let stability: f64 = results.iter().map(|r| r.terms.stability).sum();
+    assert!(stability < 0.0, "the stability penalty runs while fallen");
+    // The fall latch holds 4 s before termination: at least 100 of G1's 0.04 s steps.
+    let penalised_steps = (-stability / (0.4 * 0.04)).round() as usize;
+    assert!(
+        (99..=101).contains(&penalised_steps),
+        "{penalised_steps} fallen steps"
+    );
+}
+
+#[test]
+fn the_oracle_stops_at_the_goal_and_arrival_is_declared_after_4_s() {
+    for robot in RobotId::ALL {
+        let mut env = env_with(robot, 1, &[episode([2.0, 2.0], 0.5, [3.5, 3.5])]);
+        let mut arrived = None;
+        let mut oracle = Oracle::new();
+        for k in 0..10 {
+            let chunk = oracle.chunk(&env, 0);
+            let r = step1(&mut env, chunk);
+            if r.terminal {
+                arrived = Some((k, r));
+                break;
+            }
+        }
+        let (k, r) = arrived.unwrap_or_else(|| panic!("{robot} never finished"));
+        assert_eq!(r.termination, Some(Termination::Arrived), "{robot}: {r:?}");
+        assert!(r.success && r.terms.arrival > 0.0);
+        assert!(
+            k >= 1,
+            "{robot}: 2.1 m plus a 4 s latch cannot finish in one macro step"
+        );
+    }
+}
+
+#[test]
+fn robots_of_different_envs_never_touch() {
+    // Two robots start on top of each other and drive the same way.
+    let e = episode([2.0, 3.0], 0.0, [5.0, 3.0]);
+    let mut env = env_with(RobotId::Dingo, 2, &[e.clone(), e]);
+    let results = env.step(&[straight(2.0), straight(2.0)]).unwrap();
+    for r in &results {
+        assert_eq!(
+            r.collisions, 0,
+            "open floor, only the other robot could be hit"
+        );
+    }
+    let (a, b) = (env.pose(0).0, env.pose(1).0);
+    assert!(a[0] > 2.8 && b[0] > 2.8, "both drove on: {a:?} {b:?}");
+}
+
+#[test]
+fn the_oracle_reaches_the_goal_in_90_percent_of_test_episodes_for_every_robot() {
+    use xnavdp_actor::oracle::evaluate;
+    use xnavdp_scenes::split::Split;
+    for robot in RobotId::ALL {
+        // One episode in each of the 40 held-out scenes.
+        let report = evaluate(robot, Split::Test, 40, 7).unwrap();
+        assert_eq!(report.episodes, 40);
+        assert!(report.sr >= 0.9, "{robot}: {report:#?}");
+        assert!(report.spl > 0.5 && report.spl <= report.sr);
+    }
+}
+
+#[test]
+fn bad_chunks_and_embodiment_files_are_clear_errors() {
+    let mut env = env_with(RobotId::Dingo, 1, &[episode([2.0, 3.0], 0.0, [4.5, 3.0])]);
+    let e = env.step(&[vec![[0.5, 0.0]]]).unwrap_err().to_string();
+    assert!(e.contains("env 0") && e.contains("waypoint"), "{e}");
+    let e = env
+        .step(&[vec![[0.5, f64::NAN], [1.0, 0.0]]])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("finite"), "{e}");
+    assert!(
+        env.step(&[])
+            .unwrap_err()
+            .to_string()
+            .contains("0 chunks for 1 envs")
+    );
+
+    assert!(Embodiment::from_toml("id = \"dingo\"\nmass = ").is_err());
+    let unknown =
+        include_str!("../embodiments/dingo.toml").replace("kappa = 1.0", "kappa = 1.0\nspeed = 3");
+    assert!(
+        Embodiment::from_toml(&unknown)
+            .unwrap_err()
+            .to_string()
+            .contains("speed")
+    );
+    let robot =
+        include_str!("../embodiments/dingo.toml").replace("id = \"dingo\"", "id = \"drone\"");
+    assert!(Embodiment::from_toml(&robot).is_err());
+    let negative = include_str!("../embodiments/go2.toml").replace("mass = 15.0", "mass = -1.0");
+    assert!(
+        Embodiment::from_toml(&negative)
+            .unwrap_err()
+            .to_string()
+            .contains("mass")
+    );
+    let odd_dt =
+        include_str!("../embodiments/go2.toml").replace("control_dt = 0.04", "control_dt = 0.045");
+    assert!(
+        Embodiment::from_toml(&odd_dt)
+            .unwrap_err()
+            .to_string()
+            .contains("control_dt")
+    );
+    for id in RobotId::ALL {
+        let e = Embodiment::builtin(id);
+        assert_eq!(
+            e.body,
+            id.body(),
+            "{id}: the shipped file keeps the world's geometry"
+        );
+        assert_eq!(
+            e.steps_per_macro(3.0),
+            e.mpc_horizon,
+            "{id}: the MPC covers the macro step"
+        );
+    }
+}

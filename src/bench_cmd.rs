@@ -1,0 +1,33 @@
+//! `xnavdp bench`: every crate's performance figures as a table and JSON.
+
+use std::path::PathBuf;
+
+use anyhow::{Result, bail};
+use clap::Args;
+
+use crate::scenes_cmd::write_file;
+
+#[derive(Args)]
+pub struct BenchArgs {
+    /// Also write the figures as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Seconds spent on each figure.
+    #[arg(long, default_value_t = 2.0)]
+    seconds: f64,
+}
+
+pub fn bench(args: BenchArgs) -> Result<()> {
+    if !(args.seconds.is_finite() && args.seconds > 0.0) {
+        bail!("--seconds must be positive, got {}", args.seconds);
+    }
+    eprintln!("measuring, about {:.0} s per figure…", args.seconds);
+    let mut figures = xnavdp_scenes::bench::run(args.seconds);
+    figures.extend(xnavdp_actor::bench::run(args.seconds));
+    println!("{}", xnavdp_scenes::bench::table(&figures));
+    if let Some(path) = args.json {
+        write_file(&path, &serde_json::to_string_pretty(&figures)?)?;
+        println!("wrote {}", path.display());
+    }
+    Ok(())
+}
