@@ -7,7 +7,7 @@
 //! of it and is reset before the next one.
 
 use std::collections::HashMap;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -129,6 +129,28 @@ struct RobotAssets {
     map: RobotMap,
     grid: CostGrid,
     episodes: Vec<Episode>,
+    /// Progress fields by goal: pool episodes share goals, and one Dijkstra over a hall
+    /// costs milliseconds, more than a macro step of physics.
+    fields: Mutex<HashMap<Cell, Arc<CostToGo>>>,
+}
+
+/// Progress fields kept per robot before the cache is cleared (2.5 MB each on a 40 m hall).
+const FIELD_CACHE: usize = 24;
+
+impl RobotAssets {
+    fn field(&self, goal: Cell) -> Arc<CostToGo> {
+        // A poisoned lock only means another thread panicked mid-insert: the map is intact.
+        let mut fields = self.fields.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(f) = fields.get(&goal) {
+            return f.clone();
+        }
+        if fields.len() >= FIELD_CACHE {
+            fields.clear();
+        }
+        let f = Arc::new(CostToGo::from_goal(&self.grid, goal));
+        fields.insert(goal, f.clone());
+        f
+    }
 }
 
 struct Robot {
@@ -144,7 +166,7 @@ struct Slot {
     /// Takes effect at the next reset.
     pending: Option<Arc<Embodiment>>,
     episode: Episode,
-    progress_field: CostToGo,
+    progress_field: Arc<CostToGo>,
     tracker: RewardTracker,
     path_length: f64,
     /// The planar contact force on the robot in the last physics step (N).
@@ -220,13 +242,13 @@ impl VecEnv {
             let assets = env.assets(embodiment.id)?;
             let episode = assets.episodes[0].clone();
             // Filled by the reset below.
-            let progress_field = CostToGo {
+            let progress_field = Arc::new(CostToGo {
                 goal: (0, 0),
                 width: 0,
                 height: 0,
                 cost: Vec::new(),
                 length_cells: Vec::new(),
-            };
+            });
             let tracker =
                 RewardTracker::new(&env.config.reward, embodiment.locomotion.fall.is_some());
             env.slots.push(Slot {
@@ -354,7 +376,7 @@ impl VecEnv {
         let g = assets.map.geometry();
         g.require_cell(episode.start)?;
         let goal: Cell = g.require_cell(episode.goal)?;
-        slot.progress_field = CostToGo::from_goal(&assets.grid, goal);
+        slot.progress_field = assets.field(goal);
         slot.tracker.reset();
         slot.tracker.begin(episode.start);
         slot.robot.locomotion.reset();
@@ -571,6 +593,7 @@ impl VecEnv {
             map,
             grid,
             episodes,
+            fields: Mutex::new(HashMap::new()),
         });
         self.assets.insert(id, assets.clone());
         Ok(assets)

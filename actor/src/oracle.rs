@@ -28,8 +28,9 @@ const TURN_RADIUS: f64 = 0.2;
 /// so its paths keep to the middle of passages and meet doors square, which 3 s of
 /// open-loop tracking needs; the reward keeps the paper's cost.
 pub const CLEARANCE_WEIGHT: f64 = 1.0;
-/// Cost-to-go fields kept per oracle before the cache is cleared.
-const CACHE: usize = 64;
+/// Cost-to-go fields kept per oracle before the cache is cleared (2.5 MB each on a 40 m
+/// hall).
+const CACHE: usize = 24;
 
 /// The A*-following expert. It plans on the robot's own map with its own clearance cost
 /// and caches one cost-to-go field per goal; use one oracle per [`VecEnv`].
