@@ -16,7 +16,7 @@ use rapier3d::prelude::{
     Pose, RigidBodyBuilder, RigidBodyHandle, Rotation, Vector,
 };
 use serde::{Deserialize, Serialize};
-use xnavdp_scenes::astar::{CostGrid, CostToGo};
+use xnavdp_scenes::astar::{CostGrid, CostToGo, MOVES};
 use xnavdp_scenes::camera::{CameraPose, DepthCamera};
 use xnavdp_scenes::episode::{Episode, EpisodeConfig, sample_episodes};
 use xnavdp_scenes::raycast::SceneRaycaster;
@@ -713,21 +713,14 @@ pub(crate) fn nearest_reachable(
     // Breadth-first with exact step lengths; the region is tiny (about 300 cells).
     while let Some((i, j)) = frontier.pop() {
         let d = dist[&(i, j)];
-        for (di, dj) in [
-            (1, 0),
-            (-1, 0),
-            (0, 1),
-            (0, -1),
-            (1, 1),
-            (1, -1),
-            (-1, 1),
-            (-1, -1),
-        ] {
-            let (ni, nj) = (i as i64 + di, j as i64 + dj);
-            if ni < 0 || nj < 0 || ni >= g.width as i64 || nj >= g.height as i64 {
+        for (di, dj) in MOVES {
+            let (Some(ni), Some(nj)) = (i.checked_add_signed(di), j.checked_add_signed(dj)) else {
+                continue;
+            };
+            if ni >= g.width || nj >= g.height {
                 continue;
             }
-            let n = (ni as usize, nj as usize);
+            let n = (ni, nj);
             let nd = d + if di != 0 && dj != 0 {
                 std::f64::consts::SQRT_2
             } else {

@@ -231,50 +231,18 @@ pub fn descend(
 }
 
 /// The optimal move out of `cell`: neighbour and step length in cells.
-fn best_move(grid: &CostGrid, field: &CostToGo, (i, j): Cell) -> Option<(Cell, f64)> {
-    let mut best: Option<(Cell, f64)> = None;
+fn best_move(grid: &CostGrid, field: &CostToGo, cell: Cell) -> Option<(Cell, f64)> {
+    let index = grid.index_of(cell)?;
+    let mut best: Option<(usize, f64)> = None;
     let mut best_total = f64::INFINITY;
-    for (di, dj) in [
-        (1, 0),
-        (-1, 0),
-        (0, 1),
-        (0, -1),
-        (1, 1),
-        (1, -1),
-        (-1, 1),
-        (-1, -1),
-    ] {
-        let (ni, nj) = (i as i64 + di, j as i64 + dj);
-        if ni < 0 || nj < 0 {
-            continue;
-        }
-        let n = (ni as usize, nj as usize);
-        let diagonal = di != 0 && dj != 0;
-        // No corner cutting, as in the A* that made the field.
-        if !grid.is_passable(n)
-            || (diagonal
-                && !(grid.is_passable((ni as usize, j)) && grid.is_passable((i, nj as usize))))
-        {
-            continue;
-        }
-        let Some(to_go) = field.cost_at(n) else {
-            continue;
-        };
-        let len = if diagonal {
-            std::f64::consts::SQRT_2
-        } else {
-            1.0
-        };
-        let Some(idx) = grid.index_of(n) else {
-            continue;
-        };
-        let total = grid.cost[idx] * len + to_go;
+    grid.for_each_move(index, |n, len| {
+        let total = grid.cost[n] * len + field.cost[n];
         if total < best_total {
             best_total = total;
             best = Some((n, len));
         }
-    }
-    best
+    });
+    best.map(|(n, len)| ((n % grid.width, n / grid.width), len))
 }
 
 /// `n` points along a polyline at arc spacing `spacing`, starting one spacing after its first

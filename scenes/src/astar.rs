@@ -22,6 +22,18 @@ use crate::grid::{Cell, GridGeometry, RobotMap};
 const MAX_CELL_COST: f64 = 1000.0;
 
 /// Cost of entering a cell with this clearance: `clip(1 + 0.1 / (clearance + 1e-3), 1, 1000)`.
+/// The 8-connected moves, orthogonal first, in the order searches try them.
+pub const MOVES: [(isize, isize); 8] = [
+    (1, 0),
+    (0, 1),
+    (-1, 0),
+    (0, -1),
+    (1, 1),
+    (-1, 1),
+    (-1, -1),
+    (1, -1),
+];
+
 pub fn cell_cost(clearance_m: f32) -> f64 {
     let raw = 1.0 + 0.1 / (f64::from(clearance_m) + 1e-3);
     // A NaN clearance must not poison the search; `clamp` would pass it through.
@@ -84,19 +96,9 @@ impl CostGrid {
         );
     }
 
-    /// Calls `visit(neighbour, step_length)` for every legal move out of a passable cell, in a
-    /// fixed order so that searches break ties the same way every time.
-    fn for_each_move(&self, index: usize, mut visit: impl FnMut(usize, f64)) {
-        const MOVES: [(isize, isize); 8] = [
-            (1, 0),
-            (0, 1),
-            (-1, 0),
-            (0, -1),
-            (1, 1),
-            (-1, 1),
-            (-1, -1),
-            (1, -1),
-        ];
+    /// Calls `visit(neighbour index, step_length)` for every legal move out of a passable
+    /// cell, in a fixed order so that searches break ties the same way every time.
+    pub fn for_each_move(&self, index: usize, mut visit: impl FnMut(usize, f64)) {
         let (w, h) = (self.width, self.height);
         let (i, j) = (index % w, index / w);
         for (di, dj) in MOVES {
