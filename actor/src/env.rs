@@ -504,8 +504,7 @@ impl VecEnv {
                 self.config.reward.progress_weight * progress_phi(delta, forward > 0.0, dpsi);
             let slot = &mut self.slots[i];
             let e = &slot.robot.embodiment;
-            let steps = run.control_steps.max(1);
-            let reward = macro_reward(run.terms.sum(), progress, e.kappa, steps);
+            let reward = macro_reward(run.terms.sum(), progress, e.kappa, run.control_steps);
             let observation = slot
                 .observation
                 .take()
@@ -627,12 +626,8 @@ impl VecEnv {
                 )),
             Some(body),
         );
-        let mpc = Mpc::new(MpcConfig::for_control_step(e.control_dt, e.mpc_horizon)).map_err(
-            |source| EnvError::Mpc {
-                env: usize::MAX,
-                source,
-            },
-        )?;
+        let mpc = Mpc::new(MpcConfig::for_control_step(e.control_dt, e.mpc_horizon))
+            .map_err(|err| EnvError::Config(format!("{}: {err}", e.id)))?;
         Ok(Robot {
             locomotion: Locomotion::new(e.locomotion.clone(), seed),
             embodiment,
