@@ -5,6 +5,8 @@ use std::path::PathBuf;
 use anyhow::{Result, bail};
 use clap::Args;
 
+use xnavdp_scenes::bench::Figure;
+
 use crate::scenes_cmd::write_file;
 
 #[derive(Args)]
@@ -24,6 +26,16 @@ pub fn bench(args: BenchArgs) -> Result<()> {
     eprintln!("measuring, about {:.0} s per figure…", args.seconds);
     let mut figures = xnavdp_scenes::bench::run(args.seconds);
     figures.extend(xnavdp_actor::bench::run(args.seconds));
+    // One thread, as the other figures: the actors run one env loop per core.
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
+    let rates = pool.install(|| xnavdp_policy::bench::decision_rates(args.seconds))?;
+    figures.push(Figure::new(
+        "policy decisions/s per core, 16 candidates x 10 denoising steps, batch of 8 states",
+        rates.batch8,
+        "decisions/s",
+        "one state per call",
+        rates.single,
+    ));
     println!("{}", xnavdp_scenes::bench::table(&figures));
     if let Some(path) = args.json {
         write_file(&path, &serde_json::to_string_pretty(&figures)?)?;

@@ -2,6 +2,7 @@
 
 mod bench_cmd;
 mod env_cmd;
+mod eval_cmd;
 mod scenes_cmd;
 
 use std::process::ExitCode;
@@ -38,7 +39,7 @@ enum Command {
     /// The learner process (normally started by `train`).
     Learner(Pending),
     /// Closed-loop SR/SPL on held-out scenes for all three robots.
-    Eval(Pending),
+    Eval(eval_cmd::EvalArgs),
     /// Inspect MCAP replay dumps.
     Replay(Pending),
     /// A NavDP-compatible HTTP inference server.
@@ -72,7 +73,11 @@ fn main() -> ExitCode {
         Command::Train(_) => return pending("train"),
         Command::Actor(_) => return pending("actor"),
         Command::Learner(_) => return pending("learner"),
-        Command::Eval(_) => return pending("eval"),
+        Command::Eval(args) => match eval_cmd::run(args) {
+            Ok(true) => Ok(()),
+            Ok(false) => return pending("eval --checkpoint"),
+            Err(e) => Err(e),
+        },
         Command::Replay(_) => return pending("replay"),
         Command::Serve(_) => return pending("serve"),
     };

@@ -295,9 +295,7 @@ fn show_export_and_import_round_trip_through_files() {
 
 #[test]
 fn commands_of_later_issues_say_not_implemented_with_exit_2() {
-    for cmd in [
-        "pretrain", "train", "actor", "learner", "eval", "replay", "serve",
-    ] {
+    for cmd in ["pretrain", "train", "actor", "learner", "replay", "serve"] {
         let o = xnavdp(&[cmd, "--preset", "quick"]);
         assert_eq!(o.status.code(), Some(2), "{cmd}");
         assert!(
@@ -408,4 +406,61 @@ fn mpc_tracks_a_chunk_file_and_rejects_bad_ones() {
     ]);
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("cannot read"));
+}
+
+#[test]
+fn eval_writes_the_paper_table_for_the_oracle() {
+    let dir = tempfile::tempdir().unwrap();
+    let (json, md) = (dir.path().join("eval.json"), dir.path().join("eval.md"));
+    let o = xnavdp(&[
+        "eval",
+        "--oracle",
+        "--split",
+        "test",
+        "--robots",
+        "wheeled,g1",
+        "--episodes-per-scene",
+        "1",
+        "--scenes",
+        "1",
+        "--seed",
+        "3",
+        "--json",
+        json.to_str().unwrap(),
+        "--markdown",
+        md.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let sr = v["overall"]["sr"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&sr) && v["overall"]["spl"].as_f64().unwrap() <= sr + 1e-12);
+    assert_eq!(v["overall"]["episodes"], 4);
+    assert!(
+        v["robots"]["wheeled"]["home"]["sr"].is_number()
+            && v["robots"]["humanoid"]["commercial"]["sr"].is_number()
+    );
+    let table = std::fs::read_to_string(&md).unwrap();
+    assert!(
+        table.contains("Overall SR") && table.contains("Humanoid Home SR"),
+        "{table}"
+    );
+
+    let later = xnavdp(&["eval", "--checkpoint", "policy.safetensors"]);
+    assert_eq!(later.status.code(), Some(2));
+    assert!(stderr(&later).contains("not implemented yet"));
+    let bad = xnavdp(&[
+        "eval",
+        "--oracle",
+        "--latency",
+        "0.25",
+        "--scenes",
+        "1",
+        "--episodes-per-scene",
+        "1",
+        "--robots",
+        "dingo",
+    ]);
+    assert_eq!(bad.status.code(), Some(1));
+    assert!(stderr(&bad).contains("control steps"), "{}", stderr(&bad));
 }

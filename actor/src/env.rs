@@ -405,6 +405,28 @@ impl VecEnv {
 
     /// Executes one chunk per env (robot frame waypoints) for one macro step.
     pub fn step(&mut self, chunks: &[Vec<[f64; 2]>]) -> Result<Vec<StepResult>, EnvError> {
+        self.step_for(chunks, self.config.macro_step_s)
+    }
+
+    /// Like [`VecEnv::step`], but executes only the first `seconds` of each chunk: the
+    /// asynchronous execution of evaluation, where a new chunk replaces the old one whenever
+    /// inference finishes (REFERENCE §6). `seconds` must be a whole number of every env's
+    /// control steps and at most the macro step.
+    pub fn step_for(
+        &mut self,
+        chunks: &[Vec<[f64; 2]>],
+        seconds: f64,
+    ) -> Result<Vec<StepResult>, EnvError> {
+        let whole = |x: f64| x >= 1.0 - 1e-9 && (x - x.round()).abs() < 1e-6;
+        for (i, slot) in self.slots.iter().enumerate() {
+            let dt = slot.robot.embodiment.control_dt;
+            if !(whole(seconds / dt) && seconds <= self.config.macro_step_s + 1e-9) {
+                return Err(EnvError::Config(format!(
+                    "env {i}: {seconds} s is not a whole number of {dt} s control steps within the {} s macro step",
+                    self.config.macro_step_s
+                )));
+            }
+        }
         if chunks.len() != self.slots.len() {
             return Err(EnvError::Config(format!(
                 "step got {} chunks for {} envs",
@@ -439,7 +461,7 @@ impl VecEnv {
             run.start = self.pose(i);
             run.d_start = self.cost_to_goal(i);
         }
-        let physics_steps = (self.config.macro_step_s / dt).round() as usize;
+        let physics_steps = (seconds / dt).round() as usize;
         let mut last = self.poses();
         for k in 0..physics_steps {
             for (slot, run) in self.slots.iter_mut().zip(&running) {

@@ -5,9 +5,11 @@
 
 pub mod bench;
 pub mod chunk;
+pub mod dataset;
 pub mod embodiment;
 pub mod env;
 pub mod locomotion;
 pub mod mpc;
 pub mod oracle;
 pub mod reward;
+pub mod rollout;

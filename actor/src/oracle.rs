@@ -7,6 +7,7 @@ use xnavdp_scenes::astar::{CostGrid, CostToGo};
 use xnavdp_scenes::{Cell, RobotId, RobotMap};
 
 use crate::env::{VecEnv, nearest_reachable};
+use crate::rollout::{EpisodeOutcome, run_first_episodes};
 
 /// Waypoints per chunk (REFERENCE §1).
 pub const CHUNK_LEN: usize = 24;
@@ -52,13 +53,7 @@ impl Oracle {
         let (map, _, progress) = env.planning(i);
         let id = env.embodiment(i).id;
         let goal = progress.goal;
-        let grid = self.grids.entry(id).or_insert_with(|| {
-            let mut grid = CostGrid::from_map(map);
-            for (c, &clearance) in grid.cost.iter_mut().zip(&map.clearance) {
-                *c = (1.0 + CLEARANCE_WEIGHT / (f64::from(clearance) + 1e-3)).clamp(1.0, 1000.0);
-            }
-            grid
-        });
+        let grid = self.grids.entry(id).or_insert_with(|| expert_grid(map));
         if self.fields.len() >= CACHE && !self.fields.contains_key(&(id, goal)) {
             self.fields.clear();
         }
@@ -70,6 +65,41 @@ impl Oracle {
     }
 }
 
+/// The oracle's A* grid: the robot's free space with the clearance cost at
+/// [`CLEARANCE_WEIGHT`].
+pub fn expert_grid(map: &RobotMap) -> CostGrid {
+    let mut grid = CostGrid::from_map(map);
+    for (c, &clearance) in grid.cost.iter_mut().zip(&map.clearance) {
+        *c = (1.0 + CLEARANCE_WEIGHT / (f64::from(clearance) + 1e-3)).clamp(1.0, 1000.0);
+    }
+    grid
+}
+
+/// The expert path from pose `(p, yaw)` in the robot frame, starting at the origin, with
+/// the path points closer than [`SKIP_M`] dropped.
+pub fn local_path(
+    map: &RobotMap,
+    grid: &CostGrid,
+    field: &CostToGo,
+    p: [f64; 2],
+    yaw: f64,
+) -> Vec<[f64; 2]> {
+    let path = descend(map, grid, field, p, CHUNK_LEN as f64 * SPACING_M + 0.5);
+    let (s, c) = yaw.sin_cos();
+    let local = path.into_iter().map(|q| {
+        let (dx, dy) = (q[0] - p[0], q[1] - p[1]);
+        [c * dx + s * dy, -s * dx + c * dy]
+    });
+    std::iter::once([0.0, 0.0])
+        .chain(local.skip_while(|q| q[0].hypot(q[1]) < SKIP_M))
+        .collect()
+}
+
+/// The chunk along a local path: rounded, then [`CHUNK_LEN`] points at [`SPACING_M`].
+pub fn path_chunk(line: &[[f64; 2]]) -> Vec<[f64; 2]> {
+    resample(&smooth(line), SPACING_M, CHUNK_LEN)
+}
+
 fn expert_chunk(
     env: &VecEnv,
     i: usize,
@@ -78,12 +108,7 @@ fn expert_chunk(
     field: &CostToGo,
 ) -> Vec<[f64; 2]> {
     let (p, yaw) = env.pose(i);
-    let path = descend(map, grid, field, p, CHUNK_LEN as f64 * SPACING_M + 0.5);
     let (s, c) = yaw.sin_cos();
-    let to_local = |q: [f64; 2]| {
-        let (dx, dy) = (q[0] - p[0], q[1] - p[1]);
-        [c * dx + s * dy, -s * dx + c * dy]
-    };
     // Pressed against an obstacle ahead: back out along the push it feels, then replan.
     let f = env.contact_force(i);
     let norm = f[0].hypot(f[1]);
@@ -100,12 +125,7 @@ fn expert_chunk(
             })
             .collect();
     }
-    let local: Vec<[f64; 2]> = path
-        .into_iter()
-        .map(to_local)
-        .skip_while(|q| q[0].hypot(q[1]) < SKIP_M)
-        .collect();
-    let line: Vec<[f64; 2]> = std::iter::once([0.0, 0.0]).chain(local).collect();
+    let line = local_path(map, grid, field, p, yaw);
     if let Some(ahead) = line
         .iter()
         .find(|q| q[0].hypot(q[1]) >= 0.6)
@@ -116,7 +136,7 @@ fn expert_chunk(
             return clear_turn(env, i, map, p, yaw, bearing);
         }
     }
-    resample(&smooth(&line), SPACING_M, CHUNK_LEN)
+    path_chunk(&line)
 }
 
 /// The first turning arc towards `bearing` that stays in free space: forwards on the near
@@ -294,19 +314,8 @@ pub struct OracleReport {
     pub terminations: std::collections::BTreeMap<String, usize>,
 }
 
-/// One finished episode.
-#[derive(Clone, Debug)]
-pub struct EpisodeOutcome {
-    pub success: bool,
-    pub spl: f64,
-    pub ret: f64,
-    pub terms: crate::reward::RewardTerms,
-    pub progress: f64,
-    pub collisions: usize,
-    pub termination: Option<crate::reward::Termination>,
-}
-
-/// Runs the oracle in one scene until each of `count` envs has finished one episode.
+/// Runs the oracle in one scene until each of `count` envs has finished one episode, in
+/// macro steps of the training protocol.
 pub fn run_scene(
     spec: xnavdp_scenes::SceneSpec,
     embodiment: &crate::embodiment::Embodiment,
@@ -320,44 +329,11 @@ pub fn run_scene(
         ..Default::default()
     };
     let mut env = VecEnv::new(spec, config, std::slice::from_ref(embodiment))?;
-    let mut acc: Vec<EpisodeOutcome> = (0..count)
-        .map(|_| EpisodeOutcome {
-            success: false,
-            spl: 0.0,
-            ret: 0.0,
-            terms: Default::default(),
-            progress: 0.0,
-            collisions: 0,
-            termination: None,
-        })
-        .collect();
-    let mut done = vec![false; count];
     let mut oracle = Oracle::new();
-    while done.iter().any(|d| !d) {
-        let chunks: Vec<_> = (0..count).map(|i| oracle.chunk(&env, i)).collect();
-        for (i, r) in env.step(&chunks)?.into_iter().enumerate() {
-            if done[i] {
-                continue;
-            }
-            let a = &mut acc[i];
-            a.ret += r.reward;
-            a.terms += r.terms;
-            a.progress += r.progress;
-            a.collisions += r.collisions;
-            if r.terminal {
-                done[i] = true;
-                a.success = r.success;
-                a.termination = r.termination;
-                let d = r.episode.geodesic_m;
-                a.spl = if r.success {
-                    d / r.path_length.max(d)
-                } else {
-                    0.0
-                };
-            }
-        }
-    }
-    Ok(acc)
+    let seconds = env.config().macro_step_s;
+    run_first_episodes(&mut env, seconds, |env| {
+        Ok((0..env.len()).map(|i| oracle.chunk(env, i)).collect())
+    })
 }
 
 /// `episodes` oracle episodes spread over the scenes of a split, scenes in parallel.

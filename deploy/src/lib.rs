@@ -1,2 +1,3 @@
-//! The closed-loop evaluator and the NavDP-compatible HTTP server. Built by the evaluation
-//! and deployment issues; empty until then.
+//! Closed-loop evaluation and (later) the NavDP-compatible HTTP server.
+
+pub mod eval;

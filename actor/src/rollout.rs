@@ -1,0 +1,76 @@
+//! Running every env of a [`VecEnv`] through its first episode with any planner: the loop
+//! shared by the oracle's report and the closed-loop evaluator.
+
+use serde::Serialize;
+use xnavdp_scenes::episode::Episode;
+
+use crate::env::{EnvError, VecEnv};
+use crate::reward::{RewardTerms, Termination};
+
+/// One finished episode.
+#[derive(Clone, Debug, Serialize)]
+pub struct EpisodeOutcome {
+    pub success: bool,
+    /// Success weighted by the geodesic shortest path (Anderson et al. 2018).
+    pub spl: f64,
+    /// The straight-line variant of the reference code.
+    pub spl_straight: f64,
+    /// Undiscounted sum of macro rewards.
+    pub ret: f64,
+    pub terms: RewardTerms,
+    pub progress: f64,
+    pub collisions: usize,
+    pub termination: Option<Termination>,
+    pub path_length: f64,
+    pub episode: Episode,
+}
+
+/// Steps all envs, `seconds` of each new plan at a time, until each has ended one episode;
+/// `plan` returns one chunk per env. Envs that finished keep running (they share the
+/// world) but their later episodes are not recorded.
+pub fn run_first_episodes(
+    env: &mut VecEnv,
+    seconds: f64,
+    mut plan: impl FnMut(&VecEnv) -> Result<Vec<Vec<[f64; 2]>>, EnvError>,
+) -> Result<Vec<EpisodeOutcome>, EnvError> {
+    let n = env.len();
+    let mut acc: Vec<(f64, RewardTerms, f64, usize)> =
+        vec![(0.0, RewardTerms::default(), 0.0, 0); n];
+    let mut out: Vec<Option<EpisodeOutcome>> = vec![None; n];
+    while out.iter().any(Option::is_none) {
+        let chunks = plan(env)?;
+        for (i, r) in env.step_for(&chunks, seconds)?.into_iter().enumerate() {
+            if out[i].is_some() {
+                continue;
+            }
+            let a = &mut acc[i];
+            a.0 += r.reward;
+            a.1 += r.terms;
+            a.2 += r.progress;
+            a.3 += r.collisions;
+            if r.terminal {
+                let (d, e) = (r.episode.geodesic_m, r.episode.euclidean_m);
+                let weighted = |shortest: f64| {
+                    if r.success {
+                        shortest / r.path_length.max(shortest)
+                    } else {
+                        0.0
+                    }
+                };
+                out[i] = Some(EpisodeOutcome {
+                    success: r.success,
+                    spl: weighted(d),
+                    spl_straight: weighted(e),
+                    ret: a.0,
+                    terms: a.1,
+                    progress: a.2,
+                    collisions: a.3,
+                    termination: r.termination,
+                    path_length: r.path_length,
+                    episode: r.episode,
+                });
+            }
+        }
+    }
+    Ok(out.into_iter().flatten().collect())
+}

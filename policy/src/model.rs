@@ -1,0 +1,1140 @@
+//! The policy network (REFERENCE §1): depth and point-goal encoders, the sinusoidal time
+//! embedding, the frozen `base` and fine-tuned `ft` transformer decoders over the H action
+//! tokens, and the embodiment conditioning of the `ft` path.
+//!
+//! # Tensor names
+//! Every parameter lives in the policy's own [`VarMap`] under one of the [`Part`] prefixes:
+//!
+//! | prefix        | contents                                                              |
+//! |---------------|-----------------------------------------------------------------------|
+//! | `encoder.`    | `conv1`, `conv2`, `conv3` (3×3 stride 2), `pool` (spatial Linear to the observation tokens), `proj` |
+//! | `goal.`       | `proj` (Linear 2 → d_model)                                           |
+//! | `time.`       | `fc1`, `fc2` (MLP on the sinusoidal embedding)                        |
+//! | `base.`       | `input`, `pos`, `layers.{i}.{norm1,self_attn,norm2,cross_attn,norm3,ff}`, `norm`, `head` |
+//! | `ft.`         | the same names as `base.`, initialised as an exact copy               |
+//! | `embodiment.` | `table` (z_e), `token` (memory token), and unless soft-prompt-only `delta.fc1`, `delta.fc2`, `film` |
+//!
+//! Attention blocks hold `q`, `k`, `v`, `out`; feed-forward blocks `fc1`, `fc2`; every Linear,
+//! Conv2d and LayerNorm has `weight` and `bias`; `table` has `weight`; `pos` ([H, d_model]) is
+//! a bare tensor. Examples: `encoder.conv1.weight`, `base.layers.0.self_attn.q.weight`,
+//! `ft.layers.1.ff.fc2.bias`, `ft.pos`, `embodiment.film.weight`.
+
+use std::sync::Mutex;
+
+use candle_core::{D, DType, Device, Module, Shape, Tensor, Var};
+use candle_nn::init::NormalOrUniform;
+use candle_nn::var_builder::SimpleBackend;
+use candle_nn::{Conv2d, Conv2dConfig, Embedding, Init, Linear, VarBuilder, VarMap};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::config::{PolicyConfig, PolicyError};
+use crate::diffusion::{Ddpm, standard_normal};
+
+/// Parameter groups, each under its own name prefix (see the module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Part {
+    /// The depth CNN.
+    Encoder,
+    /// The point-goal encoder.
+    Goal,
+    /// The time-embedding MLP.
+    Time,
+    /// The frozen base decoder.
+    Base,
+    /// The fine-tuned decoder copy used for k < finetuned_steps.
+    Ft,
+    /// z_e, the delta MLP, the memory-token projection and FiLM.
+    Embodiment,
+}
+
+impl Part {
+    /// Every part, in checkpoint order.
+    pub const ALL: [Part; 6] = [
+        Part::Encoder,
+        Part::Goal,
+        Part::Time,
+        Part::Base,
+        Part::Ft,
+        Part::Embodiment,
+    ];
+
+    /// The tensor-name prefix of this part, including the trailing dot.
+    pub fn prefix(self) -> &'static str {
+        match self {
+            Part::Encoder => "encoder.",
+            Part::Goal => "goal.",
+            Part::Time => "time.",
+            Part::Base => "base.",
+            Part::Ft => "ft.",
+            Part::Embodiment => "embodiment.",
+        }
+    }
+
+    /// The part a tensor name belongs to, if any.
+    pub fn of(name: &str) -> Option<Part> {
+        Part::ALL.into_iter().find(|p| name.starts_with(p.prefix()))
+    }
+}
+
+/// Which parameters an optimiser updates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    /// Imitation pretraining: encoders, goal, time and the base decoder.
+    Pretrain,
+    /// RL post-training: the ft decoder and the embodiment modules only (REFERENCE §1).
+    Rl,
+}
+
+impl Mode {
+    fn parts(self) -> &'static [Part] {
+        match self {
+            Mode::Pretrain => &[Part::Encoder, Part::Goal, Part::Time, Part::Base],
+            Mode::Rl => &[Part::Ft, Part::Embodiment],
+        }
+    }
+}
+
+/// An encoded observation: the goal token and the observation tokens, one row per state or
+/// candidate. The time token is added per step by [`Policy::epsilon`].
+#[derive(Debug, Clone)]
+pub struct Memory {
+    /// [N, 1, d_model]; zeros for the no-goal branch (REFERENCE §1).
+    goal: Tensor,
+    /// [N, obs_tokens, d_model].
+    obs: Tensor,
+}
+
+impl Memory {
+    /// Rows (states or candidates).
+    pub fn len(&self) -> usize {
+        self.obs.dims()[0]
+    }
+
+    /// Whether there are no rows.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The same observations with the goal token replaced by zeros in embedding space
+    /// (the goal-agnostic branch, REFERENCE §1).
+    pub fn without_goal(&self) -> Result<Memory, PolicyError> {
+        Ok(Memory {
+            goal: self.goal.zeros_like()?,
+            obs: self.obs.clone(),
+        })
+    }
+
+    /// Rows picked by `index` ([M] u32): repeats one encoding for many candidates.
+    pub fn select(&self, index: &Tensor) -> Result<Memory, PolicyError> {
+        Ok(Memory {
+            goal: self.goal.index_select(index, 0)?,
+            obs: self.obs.index_select(index, 0)?,
+        })
+    }
+
+    /// Each row repeated `n` times in place (row b becomes rows b*n .. b*n + n).
+    pub fn repeat_interleave(&self, n: usize) -> Result<Memory, PolicyError> {
+        let rows = u32::try_from(self.len() * n)
+            .map_err(|_| PolicyError::InvalidRequest("too many candidates".into()))?;
+        let n32 = u32::try_from(n.max(1))
+            .map_err(|_| PolicyError::InvalidRequest("too many candidates".into()))?;
+        let index: Vec<u32> = (0..rows).map(|i| i / n32).collect();
+        let index = Tensor::from_vec(index, rows as usize, self.obs.device())?;
+        self.select(&index)
+    }
+
+    /// Rows `start .. start + len`.
+    pub fn narrow(&self, start: usize, len: usize) -> Result<Memory, PolicyError> {
+        Ok(Memory {
+            goal: self.goal.narrow(0, start, len)?,
+            obs: self.obs.narrow(0, start, len)?,
+        })
+    }
+
+    /// The rows of several memories stacked.
+    pub fn cat(parts: &[&Memory]) -> Result<Memory, PolicyError> {
+        let goals: Vec<&Tensor> = parts.iter().map(|m| &m.goal).collect();
+        let obs: Vec<&Tensor> = parts.iter().map(|m| &m.obs).collect();
+        Ok(Memory {
+            goal: Tensor::cat(&goals, 0)?,
+            obs: Tensor::cat(&obs, 0)?,
+        })
+    }
+
+    /// The same memory cut off from the graph (frozen encoders in RL).
+    fn detach(&self) -> Memory {
+        Memory {
+            goal: self.goal.detach(),
+            obs: self.obs.detach(),
+        }
+    }
+}
+
+/// A [`VarMap`] backend that creates missing variables from a seeded RNG, so that
+/// `PolicyConfig::seed` fixes the initialisation (candle cannot seed its CPU generator).
+struct SeededVarMap {
+    varmap: VarMap,
+    rng: Mutex<ChaCha8Rng>,
+}
+
+/// Draws `shape`'s values from `init` (the same distributions as candle's `Init::var`).
+fn init_values(init: Init, shape: &Shape, rng: &mut ChaCha8Rng) -> Vec<f32> {
+    let n = shape.elem_count();
+    let uniform = |rng: &mut ChaCha8Rng, lo: f64, up: f64| {
+        (0..n)
+            .map(|_| (lo + (up - lo) * rng.random::<f64>()) as f32)
+            .collect()
+    };
+    let normal = |rng: &mut ChaCha8Rng, mean: f64, stdev: f64| {
+        (0..n)
+            .map(|_| (mean + stdev * standard_normal(rng)) as f32)
+            .collect()
+    };
+    match init {
+        Init::Const(v) => vec![v as f32; n],
+        Init::Uniform { lo, up } => uniform(rng, lo, up),
+        Init::Randn { mean, stdev } => normal(rng, mean, stdev),
+        Init::Kaiming {
+            dist,
+            fan,
+            non_linearity,
+        } => {
+            let std = non_linearity.gain() / (fan.for_shape(shape) as f64).sqrt();
+            match dist {
+                NormalOrUniform::Uniform => {
+                    let bound = 3f64.sqrt() * std;
+                    uniform(rng, -bound, bound)
+                }
+                NormalOrUniform::Normal => normal(rng, 0.0, std),
+            }
+        }
+    }
+}
+
+impl SimpleBackend for SeededVarMap {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        init: Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let poisoned = |_| candle_core::Error::Msg("policy variable map lock poisoned".into());
+        let mut data = self.varmap.data().lock().map_err(poisoned)?;
+        if let Some(var) = data.get(name) {
+            if var.shape() != &s {
+                candle_core::bail!("shape mismatch on {name}: {s:?} <> {:?}", var.shape());
+            }
+            return Ok(var.as_tensor().clone());
+        }
+        let values = {
+            let mut rng = self
+                .rng
+                .lock()
+                .map_err(|_| candle_core::Error::Msg("policy init rng lock poisoned".into()))?;
+            init_values(init, &s, &mut rng)
+        };
+        let tensor = Tensor::from_vec(values, s, dev)?.to_dtype(dtype)?;
+        let var = Var::from_tensor(&tensor)?;
+        let out = var.as_tensor().clone();
+        data.insert(name.to_string(), var);
+        Ok(out)
+    }
+
+    fn get_unchecked(
+        &self,
+        name: &str,
+        _dtype: DType,
+        _dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        candle_core::bail!("the policy's variable map has no unchecked access ({name})")
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.varmap
+            .data()
+            .lock()
+            .is_ok_and(|data| data.contains_key(name))
+    }
+}
+
+/// Which kernels the forward pass uses. candle_nn's fused layer-norm and `softmax_last_dim`
+/// kernels have no backward pass (gradients would stop there silently), so training uses the
+/// composed primitives and only inference the fused kernels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Kernels {
+    /// Composed primitives with gradients.
+    Differentiable,
+    /// Fused kernels, no gradients through norms and softmax.
+    Fused,
+}
+
+/// LayerNorm with `weight` and `bias`.
+#[derive(Debug, Clone)]
+struct Norm {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl Norm {
+    const EPS: f32 = 1e-5;
+
+    fn new(d: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+        Ok(Self {
+            weight: vb.get_with_hints(d, "weight", Init::Const(1.0))?,
+            bias: vb.get_with_hints(d, "bias", Init::Const(0.0))?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor, kernels: Kernels) -> candle_core::Result<Tensor> {
+        match kernels {
+            Kernels::Differentiable => {
+                candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, Self::EPS)
+            }
+            Kernels::Fused => {
+                candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, Self::EPS)
+            }
+        }
+    }
+}
+
+fn zero_linear(in_dim: usize, out_dim: usize, vb: VarBuilder) -> candle_core::Result<Linear> {
+    let w = vb.get_with_hints((out_dim, in_dim), "weight", Init::Const(0.0))?;
+    let b = vb.get_with_hints(out_dim, "bias", Init::Const(0.0))?;
+    Ok(Linear::new(w, Some(b)))
+}
+
+/// Small CNN on the normalised depth image → `obs_tokens` tokens (REFERENCE §1).
+#[derive(Debug, Clone)]
+struct DepthEncoder {
+    convs: [Conv2d; 3],
+    /// Learned pooling over the spatial positions: positions → obs_tokens.
+    pool: Linear,
+    proj: Linear,
+    depth_max_m: f64,
+}
+
+impl DepthEncoder {
+    fn new(c: &PolicyConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+        let cfg = Conv2dConfig {
+            padding: 1,
+            stride: 2,
+            ..Conv2dConfig::default()
+        };
+        let widths = [1, 16, 32, c.d_model];
+        let conv = |i: usize| {
+            candle_nn::conv2d(
+                widths[i],
+                widths[i + 1],
+                3,
+                cfg,
+                vb.pp(format!("conv{}", i + 1)),
+            )
+        };
+        Ok(Self {
+            convs: [conv(0)?, conv(1)?, conv(2)?],
+            pool: candle_nn::linear(c.encoder_positions(), c.obs_tokens, vb.pp("pool"))?,
+            proj: candle_nn::linear(c.d_model, c.d_model, vb.pp("proj"))?,
+            depth_max_m: c.depth_max_m,
+        })
+    }
+
+    /// depth [B, 1, H, W] in metres → [B, obs_tokens, d_model].
+    fn forward(&self, depth: &Tensor) -> candle_core::Result<Tensor> {
+        let mut x = (depth / self.depth_max_m)?.clamp(0.0, 1.0)?;
+        for conv in &self.convs {
+            x = conv.forward(&x)?.relu()?;
+        }
+        // [B, d, h, w] → [B, d, positions] → pooled [B, d, tokens] → [B, tokens, d].
+        let x = x.flatten_from(2)?;
+        let x = self.pool.forward(&x)?.transpose(1, 2)?.contiguous()?;
+        self.proj.forward(&x)
+    }
+}
+
+/// Multi-head attention with separate q, k, v and output projections.
+#[derive(Debug, Clone)]
+struct Attention {
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    out: Linear,
+    heads: usize,
+}
+
+impl Attention {
+    fn new(c: &PolicyConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+        let d = c.d_model;
+        Ok(Self {
+            q: candle_nn::linear(d, d, vb.pp("q"))?,
+            k: candle_nn::linear(d, d, vb.pp("k"))?,
+            v: candle_nn::linear(d, d, vb.pp("v"))?,
+            out: candle_nn::linear(d, d, vb.pp("out"))?,
+            heads: c.heads,
+        })
+    }
+
+    /// [N, L, d] → [N, heads, L, d / heads].
+    fn split(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let (n, l, d) = x.dims3()?;
+        x.reshape((n, l, self.heads, d / self.heads))?
+            .transpose(1, 2)?
+            .contiguous()
+    }
+
+    /// Queries from `x` [N, L, d], keys and values from `ctx` [N, S, d]; `mask` [L, S] is
+    /// added to the scores (0 or -inf).
+    fn forward(
+        &self,
+        x: &Tensor,
+        ctx: &Tensor,
+        mask: Option<&Tensor>,
+        kernels: Kernels,
+    ) -> candle_core::Result<Tensor> {
+        let (n, l, d) = x.dims3()?;
+        let scale = 1.0 / ((d / self.heads) as f64).sqrt();
+        let q = self.split(&self.q.forward(x)?)?;
+        let k = self.split(&self.k.forward(ctx)?)?;
+        let v = self.split(&self.v.forward(ctx)?)?;
+        let mut scores = (q.matmul(&k.t()?)? * scale)?;
+        if let Some(mask) = mask {
+            scores = scores.broadcast_add(mask)?;
+        }
+        let attn = match kernels {
+            Kernels::Differentiable => candle_nn::ops::softmax(&scores, D::Minus1)?,
+            Kernels::Fused => candle_nn::ops::softmax_last_dim(&scores)?,
+        };
+        let y = attn.matmul(&v)?.transpose(1, 2)?.reshape((n, l, d))?;
+        self.out.forward(&y)
+    }
+}
+
+/// Pre-norm decoder layer: causal self-attention, cross-attention to the memory, ReLU
+/// feed-forward (PyTorch's TransformerDecoderLayer default, as NavDP uses).
+#[derive(Debug, Clone)]
+struct DecoderLayer {
+    norm1: Norm,
+    self_attn: Attention,
+    norm2: Norm,
+    cross_attn: Attention,
+    norm3: Norm,
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl DecoderLayer {
+    fn new(c: &PolicyConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+        let d = c.d_model;
+        Ok(Self {
+            norm1: Norm::new(d, vb.pp("norm1"))?,
+            self_attn: Attention::new(c, vb.pp("self_attn"))?,
+            norm2: Norm::new(d, vb.pp("norm2"))?,
+            cross_attn: Attention::new(c, vb.pp("cross_attn"))?,
+            norm3: Norm::new(d, vb.pp("norm3"))?,
+            fc1: candle_nn::linear(d, c.ff, vb.pp("ff").pp("fc1"))?,
+            fc2: candle_nn::linear(c.ff, d, vb.pp("ff").pp("fc2"))?,
+        })
+    }
+
+    fn forward(
+        &self,
+        x: &Tensor,
+        memory: &Tensor,
+        causal: &Tensor,
+        kernels: Kernels,
+    ) -> candle_core::Result<Tensor> {
+        let h = self.norm1.forward(x, kernels)?;
+        let x = (x + self.self_attn.forward(&h, &h, Some(causal), kernels)?)?;
+        let h = self.norm2.forward(&x, kernels)?;
+        let x = (&x + self.cross_attn.forward(&h, memory, None, kernels)?)?;
+        let h = self.fc2.forward(
+            &self
+                .fc1
+                .forward(&self.norm3.forward(&x, kernels)?)?
+                .relu()?,
+        )?;
+        x + h
+    }
+}
+
+/// Transformer decoder over the H action tokens with the epsilon head (`base.` or `ft.`).
+#[derive(Debug, Clone)]
+struct Decoder {
+    input: Linear,
+    /// Learned positional embedding of the action tokens, [H, d_model].
+    pos: Tensor,
+    layers: Vec<DecoderLayer>,
+    norm: Norm,
+    head: Linear,
+}
+
+impl Decoder {
+    fn new(c: &PolicyConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+        let d = c.d_model;
+        let pos = vb.get_with_hints(
+            (c.horizon, d),
+            "pos",
+            Init::Randn {
+                mean: 0.0,
+                stdev: 0.02,
+            },
+        )?;
+        let layers = (0..c.decoder_layers)
+            .map(|i| DecoderLayer::new(c, vb.pp("layers").pp(i)))
+            .collect::<candle_core::Result<_>>()?;
+        Ok(Self {
+            input: candle_nn::linear(c.action_dim, d, vb.pp("input"))?,
+            pos,
+            layers,
+            norm: Norm::new(d, vb.pp("norm"))?,
+            head: candle_nn::linear(d, c.action_dim, vb.pp("head"))?,
+        })
+    }
+
+    /// x_k [N, H, 2] → eps [N, H, 2]. `delta` [N, 1, d] is added to every action token before
+    /// the layers; `film` = (dgamma, dbeta), each [N, 1, d], is applied after the final norm.
+    fn forward(
+        &self,
+        x_k: &Tensor,
+        memory: &Tensor,
+        causal: &Tensor,
+        delta: Option<&Tensor>,
+        film: Option<(&Tensor, &Tensor)>,
+        kernels: Kernels,
+    ) -> candle_core::Result<Tensor> {
+        let mut h = self.input.forward(x_k)?.broadcast_add(&self.pos)?;
+        if let Some(delta) = delta {
+            h = h.broadcast_add(delta)?;
+        }
+        for layer in &self.layers {
+            h = layer.forward(&h, memory, causal, kernels)?;
+        }
+        let mut h = self.norm.forward(&h, kernels)?;
+        if let Some((dgamma, dbeta)) = film {
+            // REFERENCE §1 (c): h_e = (1 + dgamma) * h + dbeta.
+            h = (h.broadcast_mul(&(dgamma + 1.0)?)?).broadcast_add(dbeta)?;
+        }
+        self.head.forward(&h)
+    }
+}
+
+/// Embodiment conditioning of the ft path (REFERENCE §1).
+#[derive(Debug, Clone)]
+struct EmbodimentModules {
+    /// z_e, [embodiments, embodiment_dim].
+    table: Embedding,
+    /// (b) z_e → one extra memory token.
+    token: Linear,
+    /// (a) f_delta(z_e) = fc2(silu(fc1(z_e))) with fc2 zero-initialised, and (c) FiLM
+    /// [dgamma, dbeta] = Linear(z_e) zero-initialised; absent in the soft-prompt-only variant.
+    full: Option<(Linear, Linear, Linear)>,
+}
+
+impl EmbodimentModules {
+    fn new(c: &PolicyConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+        let e = c.embodiment_dim;
+        let d = c.d_model;
+        let full = if c.soft_prompt_only {
+            None
+        } else {
+            Some((
+                candle_nn::linear(e, d, vb.pp("delta").pp("fc1"))?,
+                zero_linear(d, d, vb.pp("delta").pp("fc2"))?,
+                zero_linear(e, 2 * d, vb.pp("film"))?,
+            ))
+        };
+        Ok(Self {
+            table: candle_nn::embedding(c.embodiments, e, vb.pp("table"))?,
+            token: candle_nn::linear(e, d, vb.pp("token"))?,
+            full,
+        })
+    }
+}
+
+/// The diffusion policy: all networks, their variables and the DDPM schedule.
+pub struct Policy {
+    config: PolicyConfig,
+    device: Device,
+    varmap: VarMap,
+    ddpm: Ddpm,
+    encoder: DepthEncoder,
+    goal: Linear,
+    time_fc1: Linear,
+    time_fc2: Linear,
+    base: Decoder,
+    ft: Decoder,
+    embodiment: EmbodimentModules,
+    /// [H, H], 0 on and below the diagonal, -inf above.
+    causal: Tensor,
+    /// Whether the ft path appends the embodiment memory token (b).
+    embodiment_token: bool,
+}
+
+impl std::fmt::Debug for Policy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Policy")
+            .field("config", &self.config)
+            .field("device", &self.device)
+            .field("embodiment_token", &self.embodiment_token)
+            .finish_non_exhaustive()
+    }
+}
+
+/// Copies every `from` variable to the same name under `to`: sets existing variables, creates
+/// missing ones as fresh storage (never aliasing the source).
+fn copy_prefix(varmap: &VarMap, from: &str, to: &str) -> Result<(), PolicyError> {
+    let mut data = varmap
+        .data()
+        .lock()
+        .map_err(|_| PolicyError::InvalidRequest("variable map lock poisoned".into()))?;
+    let sources: Vec<(String, Tensor)> = data
+        .iter()
+        .filter_map(|(name, var)| {
+            name.strip_prefix(from)
+                .map(|rest| (format!("{to}{rest}"), var.as_tensor().detach()))
+        })
+        .collect();
+    for (name, value) in sources {
+        match data.get(&name) {
+            Some(var) => var.set(&value)?,
+            None => {
+                data.insert(name, Var::from_tensor(&value)?);
+            }
+        }
+    }
+    Ok(())
+}
+
+impl Policy {
+    /// Builds a freshly initialised policy on `device`, seeded by `config.seed`; the ft decoder
+    /// starts as an exact copy of the base.
+    pub fn new(config: PolicyConfig, device: &Device) -> Result<Policy, PolicyError> {
+        config.validate()?;
+        let varmap = VarMap::new();
+        let backend = SeededVarMap {
+            varmap: varmap.clone(),
+            rng: Mutex::new(ChaCha8Rng::seed_from_u64(config.seed)),
+        };
+        let vb = VarBuilder::from_backend(Box::new(backend), DType::F32, device.clone());
+        let c = &config;
+        let encoder = DepthEncoder::new(c, vb.pp("encoder"))?;
+        let goal = candle_nn::linear(c.action_dim, c.d_model, vb.pp("goal").pp("proj"))?;
+        let time_fc1 = candle_nn::linear(c.d_model, c.d_model, vb.pp("time").pp("fc1"))?;
+        let time_fc2 = candle_nn::linear(c.d_model, c.d_model, vb.pp("time").pp("fc2"))?;
+        let base = Decoder::new(c, vb.pp("base"))?;
+        copy_prefix(&varmap, Part::Base.prefix(), Part::Ft.prefix())?;
+        let ft = Decoder::new(c, vb.pp("ft"))?;
+        let embodiment = EmbodimentModules::new(c, vb.pp("embodiment"))?;
+        let h = c.horizon;
+        let mask: Vec<f32> = (0..h * h)
+            .map(|i| {
+                if i % h > i / h {
+                    f32::NEG_INFINITY
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let causal = Tensor::from_vec(mask, (h, h), device)?;
+        Ok(Policy {
+            ddpm: Ddpm::cosine(c.diffusion_steps)?,
+            config,
+            device: device.clone(),
+            varmap,
+            encoder,
+            goal,
+            time_fc1,
+            time_fc2,
+            base,
+            ft,
+            embodiment,
+            causal,
+            embodiment_token: true,
+        })
+    }
+
+    /// The configuration the policy was built with.
+    pub fn config(&self) -> &PolicyConfig {
+        &self.config
+    }
+
+    /// The device its tensors live on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// The DDPM schedule.
+    pub fn ddpm(&self) -> &Ddpm {
+        &self.ddpm
+    }
+
+    /// Every variable, by tensor name (see the module docs for the naming scheme).
+    pub fn varmap(&self) -> &VarMap {
+        &self.varmap
+    }
+
+    /// Total number of scalar parameters.
+    pub fn parameter_count(&self) -> usize {
+        self.varmap.all_vars().iter().map(|v| v.elem_count()).sum()
+    }
+
+    /// Switches the embodiment memory token (b) of the ft path on or off.
+    pub fn set_embodiment_token(&mut self, on: bool) {
+        self.embodiment_token = on;
+    }
+
+    /// Whether step k of a branch uses the ft decoder: only goal-conditioned steps
+    /// k < finetuned_steps (REFERENCE §1).
+    pub fn uses_ft(&self, k: usize, goal_conditioned: bool) -> bool {
+        goal_conditioned && k < self.config.finetuned_steps
+    }
+
+    /// Copies the base decoder into the ft decoder (after pretraining, before RL).
+    pub fn sync_ft_from_base(&self) -> Result<(), PolicyError> {
+        copy_prefix(&self.varmap, Part::Base.prefix(), Part::Ft.prefix())
+    }
+
+    /// The variables an optimiser should update in `mode`, sorted by name.
+    pub fn trainable_vars(&self, mode: Mode) -> Result<Vec<Var>, PolicyError> {
+        let parts = mode.parts();
+        let data =
+            self.varmap.data().lock().map_err(|_| {
+                PolicyError::InvalidRequest("policy variable map lock poisoned".into())
+            })?;
+        let mut named: Vec<(&String, &Var)> = data
+            .iter()
+            .filter(|(name, _)| Part::of(name).is_some_and(|p| parts.contains(&p)))
+            .collect();
+        named.sort_by(|a, b| a.0.cmp(b.0));
+        Ok(named.into_iter().map(|(_, v)| v.clone()).collect())
+    }
+
+    /// Encodes depth [B, 1, H, W] (metres) and an optional robot-frame goal [B, 2] (metres).
+    /// Without a goal the goal token is zeros in embedding space (REFERENCE §1).
+    pub fn encode_observation(
+        &self,
+        depth: &Tensor,
+        goal: Option<&Tensor>,
+    ) -> Result<Memory, PolicyError> {
+        let c = &self.config;
+        let dims = depth.dims();
+        if dims.len() != 4 || dims[1] != 1 || dims[2] != c.depth_height || dims[3] != c.depth_width
+        {
+            return Err(PolicyError::Shape {
+                what: "depth",
+                expected: format!("[B, 1, {}, {}]", c.depth_height, c.depth_width),
+                got: dims.to_vec(),
+            });
+        }
+        let b = dims[0];
+        let obs = self.encoder.forward(&depth.to_dtype(DType::F32)?)?;
+        let goal = match goal {
+            Some(g) => {
+                if g.dims() != [b, c.action_dim] {
+                    return Err(PolicyError::Shape {
+                        what: "goal",
+                        expected: format!("[{b}, {}]", c.action_dim),
+                        got: g.dims().to_vec(),
+                    });
+                }
+                // REFERENCE §1: norm clipped to goal_clip_m; divided by it so the Linear sees
+                // the unit disc.
+                let g = g.to_dtype(DType::F32)?;
+                let norm = g.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?;
+                let scale = norm.clamp(c.goal_clip_m, f64::INFINITY)?.recip()?;
+                let g = g.broadcast_mul(&scale)?;
+                self.goal.forward(&g)?.unsqueeze(1)?
+            }
+            None => Tensor::zeros((b, 1, c.d_model), DType::F32, &self.device)?,
+        };
+        Ok(Memory { goal, obs })
+    }
+
+    /// The time token for step k: MLP of the sinusoidal embedding, [1, 1, d_model].
+    fn time_token(&self, k: usize) -> Result<Tensor, PolicyError> {
+        let half = self.config.d_model / 2;
+        let t = k as f64;
+        let mut emb = Vec::with_capacity(2 * half);
+        let freqs: Vec<f64> = (0..half)
+            .map(|i| (-(10_000f64).ln() * i as f64 / half as f64).exp())
+            .collect();
+        emb.extend(freqs.iter().map(|f| (t * f).sin() as f32));
+        emb.extend(freqs.iter().map(|f| (t * f).cos() as f32));
+        let emb = Tensor::from_vec(emb, (1, 1, 2 * half), &self.device)?;
+        let h = self.time_fc1.forward(&emb)?.silu()?;
+        Ok(self.time_fc2.forward(&h)?)
+    }
+
+    /// Predicted noise for x_k [N, H, 2] at step k, with memory rows [N] and embodiment ids
+    /// [N] (u32; only read on the ft path). `use_ft` picks the fine-tuned decoder with the
+    /// embodiment conditioning; gradients of the ft path never reach the frozen encoders.
+    /// Differentiable: the training entry point.
+    pub fn epsilon(
+        &self,
+        x_k: &Tensor,
+        k: usize,
+        memory: &Memory,
+        embodiment: &Tensor,
+        use_ft: bool,
+    ) -> Result<Tensor, PolicyError> {
+        self.epsilon_with(x_k, k, memory, embodiment, use_ft, Kernels::Differentiable)
+    }
+
+    /// [`Policy::epsilon`] with candle's fused kernels and no gradients: the sampling hot path.
+    /// Equal to `epsilon` up to float rounding.
+    pub fn epsilon_inference(
+        &self,
+        x_k: &Tensor,
+        k: usize,
+        memory: &Memory,
+        embodiment: &Tensor,
+        use_ft: bool,
+    ) -> Result<Tensor, PolicyError> {
+        let eps = self.epsilon_with(x_k, k, memory, embodiment, use_ft, Kernels::Fused)?;
+        Ok(eps.detach())
+    }
+
+    fn epsilon_with(
+        &self,
+        x_k: &Tensor,
+        k: usize,
+        memory: &Memory,
+        embodiment: &Tensor,
+        use_ft: bool,
+        kernels: Kernels,
+    ) -> Result<Tensor, PolicyError> {
+        let c = &self.config;
+        if k >= c.diffusion_steps {
+            return Err(PolicyError::Step {
+                k,
+                steps: c.diffusion_steps,
+            });
+        }
+        let n = memory.len();
+        if x_k.dims() != [n, c.horizon, c.action_dim] {
+            return Err(PolicyError::Shape {
+                what: "x_k",
+                expected: format!("[{n}, {}, {}]", c.horizon, c.action_dim),
+                got: x_k.dims().to_vec(),
+            });
+        }
+        if embodiment.dims() != [n] {
+            return Err(PolicyError::Shape {
+                what: "embodiment ids",
+                expected: format!("[{n}]"),
+                got: embodiment.dims().to_vec(),
+            });
+        }
+        let time = self.time_token(k)?.broadcast_as((n, 1, c.d_model))?;
+        if !use_ft {
+            let mem = Tensor::cat(&[&time, &memory.goal, &memory.obs], 1)?;
+            return Ok(self
+                .base
+                .forward(x_k, &mem, &self.causal, None, None, kernels)?);
+        }
+        // Frozen encoders and time embedding in RL: the ft loss sees them as constants.
+        let memory = memory.detach();
+        let time = time.detach();
+        let z = self.embodiment.table.forward(embodiment)?;
+        let mut tokens = vec![time, memory.goal, memory.obs];
+        if self.embodiment_token {
+            tokens.push(self.embodiment.token.forward(&z)?.unsqueeze(1)?);
+        }
+        let mem = Tensor::cat(&tokens, 1)?;
+        let eps = match &self.embodiment.full {
+            None => self
+                .ft
+                .forward(x_k, &mem, &self.causal, None, None, kernels)?,
+            Some((fc1, fc2, film)) => {
+                let delta = fc2.forward(&fc1.forward(&z)?.silu()?)?.unsqueeze(1)?;
+                let gb = film.forward(&z)?.unsqueeze(1)?;
+                let dgamma = gb.narrow(2, 0, c.d_model)?;
+                let dbeta = gb.narrow(2, c.d_model, c.d_model)?;
+                self.ft.forward(
+                    x_k,
+                    &mem,
+                    &self.causal,
+                    Some(&delta),
+                    Some((&dgamma, &dbeta)),
+                    kernels,
+                )?
+            }
+        };
+        Ok(eps)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_nn::Optimizer;
+
+    /// Seeded uniform test data (candle's own CPU generator cannot be seeded).
+    fn uniform(shape: &[usize], lo: f64, up: f64, seed: u64) -> Tensor {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let shape = Shape::from(shape.to_vec());
+        let values = init_values(Init::Uniform { lo, up }, &shape, &mut rng);
+        Tensor::from_vec(values, shape, &Device::Cpu).expect("tensor")
+    }
+
+    fn inputs(policy: &Policy, b: usize) -> (Tensor, Tensor, Tensor) {
+        let c = policy.config();
+        let dev = policy.device();
+        let depth = uniform(&[b, 1, c.depth_height, c.depth_width], 0.0, 5.0, 1);
+        let goal = uniform(&[b, 2], -10.0, 10.0, 2);
+        let ids: Vec<u32> = (0..b as u32).map(|i| i % 3).collect();
+        let ids = Tensor::from_vec(ids, b, dev).expect("ids");
+        (depth, goal, ids)
+    }
+
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .and_then(|d| d.abs())
+            .and_then(|d| d.max_all())
+            .and_then(|d| d.to_scalar::<f32>())
+            .expect("diff")
+    }
+
+    #[test]
+    fn shapes_through_the_network() {
+        let policy = Policy::new(PolicyConfig::default(), &Device::Cpu).expect("policy");
+        let (depth, goal, ids) = inputs(&policy, 3);
+        let mem = policy.encode_observation(&depth, Some(&goal)).expect("mem");
+        assert_eq!(mem.obs.dims(), [3, 8, 64]);
+        assert_eq!(mem.goal.dims(), [3, 1, 64]);
+        let x = Tensor::randn(0f32, 1f32, (3, 24, 2), &Device::Cpu).expect("x");
+        for use_ft in [false, true] {
+            let eps = policy.epsilon(&x, 7, &mem, &ids, use_ft).expect("eps");
+            assert_eq!(eps.dims(), [3, 24, 2]);
+        }
+        let wrong = Tensor::zeros((3, 24, 3), DType::F32, &Device::Cpu).expect("wrong");
+        assert!(matches!(
+            policy.epsilon(&wrong, 0, &mem, &ids, false),
+            Err(PolicyError::Shape { .. })
+        ));
+        assert!(policy.epsilon(&x, 10, &mem, &ids, false).is_err());
+        let bad_ids = Tensor::new(&[0u32, 1, 7], &Device::Cpu).expect("ids");
+        assert!(policy.epsilon(&x, 0, &mem, &bad_ids, true).is_err());
+        let no_goal = policy.encode_observation(&depth, None).expect("no goal");
+        let zero = no_goal.goal.abs().and_then(|t| t.sum_all()).expect("sum");
+        assert_eq!(zero.to_scalar::<f32>().expect("scalar"), 0.0);
+        let reps = mem.repeat_interleave(4).expect("repeat");
+        assert_eq!(reps.len(), 12);
+        assert_eq!(
+            max_abs_diff(
+                &reps.obs.get(5).expect("row"),
+                &mem.obs.get(1).expect("row")
+            ),
+            0.0
+        );
+        println!("default parameter count: {}", policy.parameter_count());
+    }
+
+    #[test]
+    fn names_have_known_prefixes_and_ft_copies_base() {
+        let policy = Policy::new(PolicyConfig::default(), &Device::Cpu).expect("policy");
+        let data = policy.varmap().data().lock().expect("lock");
+        for (name, var) in data.iter() {
+            assert!(Part::of(name).is_some(), "unprefixed tensor {name}");
+            if let Some(rest) = name.strip_prefix("base.") {
+                let ft = data.get(&format!("ft.{rest}")).expect("ft copy");
+                assert_eq!(max_abs_diff(var.as_tensor(), ft.as_tensor()), 0.0);
+            }
+        }
+        assert!(data.contains_key("embodiment.film.weight"));
+        assert!(data.contains_key("encoder.conv1.weight"));
+        assert!(data.contains_key("base.layers.1.cross_attn.q.weight"));
+        // The copy has its own storage: changing ft leaves base alone.
+        let ft = &data["ft.head.weight"];
+        ft.set(&ft.zeros_like().expect("zeros")).expect("set");
+        let base = data["base.head.weight"].abs().and_then(|t| t.sum_all());
+        assert!(base.and_then(|t| t.to_scalar::<f32>()).expect("sum") > 0.0);
+    }
+
+    #[test]
+    fn ft_path_reproduces_base_with_zero_film_delta_and_no_token() {
+        let mut policy = Policy::new(PolicyConfig::default(), &Device::Cpu).expect("policy");
+        policy.set_embodiment_token(false);
+        let (depth, goal, ids) = inputs(&policy, 4);
+        let mem = policy.encode_observation(&depth, Some(&goal)).expect("mem");
+        let x = Tensor::randn(0f32, 1f32, (4, 24, 2), &Device::Cpu).expect("x");
+        for k in [0, 3, 5] {
+            let base = policy.epsilon(&x, k, &mem, &ids, false).expect("base");
+            let ft = policy.epsilon(&x, k, &mem, &ids, true).expect("ft");
+            assert!(max_abs_diff(&base, &ft) < 1e-6);
+        }
+        for use_ft in [false, true] {
+            let train = policy.epsilon(&x, 4, &mem, &ids, use_ft).expect("train");
+            let fused = policy
+                .epsilon_inference(&x, 4, &mem, &ids, use_ft)
+                .expect("fused");
+            assert!(
+                max_abs_diff(&train, &fused) < 1e-4,
+                "fused kernels disagree"
+            );
+        }
+        policy.set_embodiment_token(true);
+        let base = policy.epsilon(&x, 0, &mem, &ids, false).expect("base");
+        let ft = policy.epsilon(&x, 0, &mem, &ids, true).expect("ft");
+        assert!(
+            max_abs_diff(&base, &ft) > 1e-6,
+            "the token must change the output"
+        );
+    }
+
+    #[test]
+    fn rl_gradients_reach_only_ft_and_embodiment_and_base_stays_bit_identical() {
+        let policy = Policy::new(PolicyConfig::default(), &Device::Cpu).expect("policy");
+        let (depth, goal, ids) = inputs(&policy, 2);
+        let mem = policy.encode_observation(&depth, Some(&goal)).expect("mem");
+        let x = Tensor::randn(0f32, 1f32, (2, 24, 2), &Device::Cpu).expect("x");
+        let loss = policy
+            .epsilon(&x, 2, &mem, &ids, true)
+            .and_then(|e| Ok(e.sqr()?.mean_all()?))
+            .expect("loss");
+        let grads = loss.backward().expect("backward");
+        let trainable = policy.trainable_vars(Mode::Rl).expect("vars");
+        let frozen_before: Vec<(String, Vec<f32>)> = {
+            let data = policy.varmap().data().lock().expect("lock");
+            data.iter()
+                .map(|(name, var)| {
+                    let in_rl = matches!(Part::of(name), Some(Part::Ft | Part::Embodiment));
+                    let got = grads.get(var.as_tensor()).is_some();
+                    if in_rl {
+                        assert!(got, "no gradient for trainable {name}");
+                    } else {
+                        assert!(!got, "gradient leaked into frozen {name}");
+                    }
+                    (
+                        name.clone(),
+                        var.flatten_all().and_then(|t| t.to_vec1()).expect("v"),
+                    )
+                })
+                .filter(|(name, _)| !matches!(Part::of(name), Some(Part::Ft | Part::Embodiment)))
+                .collect()
+        };
+        let ft_before = policy
+            .varmap()
+            .data()
+            .lock()
+            .expect("lock")
+            .get("ft.head.weight")
+            .map(|v| v.flatten_all().and_then(|t| t.to_vec1::<f32>()).expect("v"))
+            .expect("ft head");
+        let mut opt = candle_nn::AdamW::new_lr(trainable, 1e-2).expect("adamw");
+        opt.step(&grads).expect("step");
+        let data = policy.varmap().data().lock().expect("lock");
+        for (name, before) in frozen_before {
+            let after: Vec<f32> = data[&name]
+                .flatten_all()
+                .and_then(|t| t.to_vec1())
+                .expect("v");
+            let same = before
+                .iter()
+                .zip(after.iter())
+                .all(|(a, b)| a.to_bits() == b.to_bits());
+            assert!(same, "frozen {name} changed");
+        }
+        let ft_after: Vec<f32> = data["ft.head.weight"]
+            .flatten_all()
+            .and_then(|t| t.to_vec1())
+            .expect("v");
+        assert_ne!(ft_before, ft_after, "the ft decoder must move");
+    }
+
+    #[test]
+    fn pretrain_gradients_reach_every_encoder_and_base_parameter() {
+        let policy = Policy::new(PolicyConfig::default(), &Device::Cpu).expect("policy");
+        let (depth, goal, ids) = inputs(&policy, 2);
+        let mem = policy.encode_observation(&depth, Some(&goal)).expect("mem");
+        let x = Tensor::randn(0f32, 1f32, (2, 24, 2), &Device::Cpu).expect("x");
+        let loss = policy
+            .epsilon(&x, 8, &mem, &ids, false)
+            .and_then(|e| Ok(e.sqr()?.mean_all()?))
+            .expect("loss");
+        let grads = loss.backward().expect("backward");
+        let trainable = policy.trainable_vars(Mode::Pretrain).expect("vars");
+        let data = policy.varmap().data().lock().expect("lock");
+        for (name, var) in data.iter() {
+            let in_pretrain = trainable.iter().any(|v| v.as_tensor().id() == var.id());
+            let got = grads.get(var.as_tensor()).is_some();
+            assert_eq!(got, in_pretrain, "gradient presence wrong for {name}");
+        }
+    }
+
+    #[test]
+    fn pretraining_overfits_four_samples() {
+        let config = PolicyConfig {
+            d_model: 32,
+            heads: 2,
+            ff: 64,
+            decoder_layers: 1,
+            ..PolicyConfig::default()
+        };
+        let policy = Policy::new(config, &Device::Cpu).expect("policy");
+        let dev = Device::Cpu;
+        let (depth, goal, ids) = inputs(&policy, 4);
+        let x0 = uniform(&[4, 24, 2], -1.0, 1.0, 3);
+        let k_all = policy.config().diffusion_steps;
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let eps: Vec<Tensor> = (0..k_all)
+            .map(|_| {
+                let normal = Init::Randn {
+                    mean: 0.0,
+                    stdev: 1.0,
+                };
+                let values = init_values(normal, &Shape::from((4, 24, 2)), &mut rng);
+                Tensor::from_vec(values, (4, 24, 2), &dev).expect("eps")
+            })
+            .collect();
+        let loss_at = |k: usize| -> Result<Tensor, PolicyError> {
+            let mem = policy.encode_observation(&depth, Some(&goal))?;
+            let x_k = policy.ddpm().add_noise(&x0, &eps[k], k)?;
+            let eps_hat = policy.epsilon(&x_k, k, &mem, &ids, false)?;
+            Ok((eps_hat - &eps[k])?.sqr()?.mean_all()?)
+        };
+        let mean_loss = || -> f32 {
+            (0..k_all)
+                .map(|k| {
+                    loss_at(k)
+                        .and_then(|l| Ok(l.to_scalar::<f32>()?))
+                        .expect("loss")
+                })
+                .sum::<f32>()
+                / k_all as f32
+        };
+        let before = mean_loss();
+        let params = candle_nn::ParamsAdamW {
+            lr: 5e-3,
+            weight_decay: 0.0,
+            ..Default::default()
+        };
+        let vars = policy.trainable_vars(Mode::Pretrain).expect("vars");
+        let mut opt = candle_nn::AdamW::new(vars, params).expect("adamw");
+        for step in 0..600 {
+            if step == 450 {
+                opt.set_learning_rate(1e-3);
+            }
+            let loss = loss_at(step % k_all).expect("loss");
+            opt.backward_step(&loss).expect("step");
+        }
+        let after = mean_loss();
+        println!("overfit: denoising loss {before:.4} -> {after:.4}");
+        assert!(after < before / 10.0, "loss {before} -> {after}");
+    }
+
+    #[test]
+    fn soft_prompt_only_has_no_delta_or_film() {
+        let config = PolicyConfig {
+            soft_prompt_only: true,
+            ..PolicyConfig::default()
+        };
+        let policy = Policy::new(config, &Device::Cpu).expect("policy");
+        let data = policy.varmap().data().lock().expect("lock");
+        assert!(data.contains_key("embodiment.token.weight"));
+        assert!(!data.keys().any(|k| k.starts_with("embodiment.film")));
+        assert!(!data.keys().any(|k| k.starts_with("embodiment.delta")));
+    }
+}

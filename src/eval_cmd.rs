@@ -1,0 +1,78 @@
+//! `xnavdp eval`: closed-loop SR/SPL on held-out scenes in the paper's table layout.
+
+use std::path::PathBuf;
+
+use anyhow::{Result, bail};
+use clap::Args;
+use xnavdp_deploy::eval::{EvalConfig, OraclePlanner, evaluate};
+use xnavdp_scenes::RobotId;
+
+use crate::scenes_cmd::write_file;
+
+#[derive(Args)]
+pub struct EvalArgs {
+    /// The policy checkpoint to evaluate.
+    #[arg(long, conflicts_with = "oracle", required_unless_present = "oracle")]
+    checkpoint: Option<PathBuf>,
+    /// Evaluate the A* oracle instead: the reference row of the table.
+    #[arg(long)]
+    oracle: bool,
+    #[arg(long, default_value = "test")]
+    split: String,
+    /// Comma-separated robots (ids or wheeled, quadruped, humanoid).
+    #[arg(long, default_value = "dingo,go2,g1")]
+    robots: String,
+    #[arg(long, default_value_t = 2)]
+    episodes_per_scene: usize,
+    /// Only the first N scenes of each kind.
+    #[arg(long)]
+    scenes: Option<usize>,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Simulated inference latency (s): each chunk runs this long before the next.
+    #[arg(long, default_value_t = 0.4)]
+    latency: f64,
+    #[arg(long)]
+    json: Option<PathBuf>,
+    #[arg(long)]
+    markdown: Option<PathBuf>,
+}
+
+/// Returns `Ok(false)` when the requested planner is not built yet.
+pub fn run(args: EvalArgs) -> Result<bool> {
+    if args.checkpoint.is_some() {
+        return Ok(false);
+    }
+    let robots = args
+        .robots
+        .split(',')
+        .map(|r| r.trim().parse::<RobotId>())
+        .collect::<Result<Vec<_>, _>>()?;
+    if !(args.latency.is_finite() && args.latency > 0.0) {
+        bail!("--latency must be positive, got {}", args.latency);
+    }
+    let config = EvalConfig {
+        split: args.split.parse().map_err(anyhow::Error::msg)?,
+        robots,
+        episodes_per_scene: args.episodes_per_scene,
+        scenes: args.scenes,
+        latency_s: args.latency,
+        seed: args.seed,
+    };
+    eprintln!(
+        "evaluating the oracle: {} robots x {} episodes per scene on the {} split…",
+        config.robots.len(),
+        config.episodes_per_scene,
+        config.split.as_str()
+    );
+    let report = evaluate(&OraclePlanner::default(), &config)?;
+    let table = report.markdown("A* oracle");
+    println!("{table}");
+    if let Some(path) = args.json {
+        write_file(&path, &serde_json::to_string_pretty(&report)?)?;
+    }
+    if let Some(path) = args.markdown {
+        write_file(&path, &table)?;
+    }
+    Ok(true)
+}
