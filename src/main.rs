@@ -3,6 +3,7 @@
 mod bench_cmd;
 mod env_cmd;
 mod eval_cmd;
+mod pretrain_cmd;
 mod scenes_cmd;
 
 use std::process::ExitCode;
@@ -31,7 +32,7 @@ enum Command {
     /// Solve the tracking MPC for one chunk.
     Mpc(env_cmd::MpcArgs),
     /// Imitation pretraining of the diffusion policy from the A* oracle.
-    Pretrain(Pending),
+    Pretrain(pretrain_cmd::PretrainArgs),
     /// The RL post-training run: a learner and a fleet of actor processes.
     Train(Pending),
     /// One actor process (normally started by `train`).
@@ -69,7 +70,7 @@ fn main() -> ExitCode {
         Command::Bench(args) => bench_cmd::bench(args),
         Command::Env(cmd) => env_cmd::run(cmd),
         Command::Mpc(args) => env_cmd::mpc(args),
-        Command::Pretrain(_) => return pending("pretrain"),
+        Command::Pretrain(args) => pretrain_cmd::run(args),
         Command::Train(_) => return pending("train"),
         Command::Actor(_) => return pending("actor"),
         Command::Learner(_) => return pending("learner"),

@@ -295,7 +295,7 @@ fn show_export_and_import_round_trip_through_files() {
 
 #[test]
 fn commands_of_later_issues_say_not_implemented_with_exit_2() {
-    for cmd in ["pretrain", "train", "actor", "learner", "replay", "serve"] {
+    for cmd in ["train", "actor", "learner", "replay", "serve"] {
         let o = xnavdp(&[cmd, "--preset", "quick"]);
         assert_eq!(o.status.code(), Some(2), "{cmd}");
         assert!(
@@ -463,4 +463,73 @@ fn eval_writes_the_paper_table_for_the_oracle() {
     ]);
     assert_eq!(bad.status.code(), Some(1));
     assert!(stderr(&bad).contains("control steps"), "{}", stderr(&bad));
+}
+
+#[test]
+fn pretrain_writes_data_checkpoint_and_loss_curve_and_can_rerun_from_the_data() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("tiny.safetensors");
+    let o = xnavdp(&[
+        "pretrain",
+        "--preset",
+        "quick",
+        "--out",
+        out.to_str().unwrap(),
+        "--steps",
+        "4",
+        "--max-scenes",
+        "1",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let data = dir.path().join("tiny.data.safetensors");
+    assert!(out.exists() && data.exists());
+    let csv = std::fs::read_to_string(dir.path().join("tiny.loss.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 1 + 4);
+    let header = u64::from_le_bytes(std::fs::read(&out).unwrap()[..8].try_into().unwrap()) as usize;
+    let meta: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&out).unwrap()[8..8 + header]).unwrap();
+    assert_eq!(meta["__metadata__"]["format"], "xnavdp-checkpoint");
+    assert!(
+        meta["__metadata__"]["parts"]
+            .as_str()
+            .unwrap()
+            .contains("base")
+    );
+
+    let again = dir.path().join("again.safetensors");
+    let o = xnavdp(&[
+        "pretrain",
+        "--out",
+        again.to_str().unwrap(),
+        "--data",
+        data.to_str().unwrap(),
+        "--steps",
+        "2",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    std::fs::write(&data, b"truncated").unwrap();
+    let o = xnavdp(&[
+        "pretrain",
+        "--out",
+        again.to_str().unwrap(),
+        "--data",
+        data.to_str().unwrap(),
+        "--steps",
+        "2",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("not a safetensors file"),
+        "{}",
+        stderr(&o)
+    );
+    let o = xnavdp(&[
+        "pretrain",
+        "--preset",
+        "huge",
+        "--out",
+        again.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("unknown preset"));
 }

@@ -10,7 +10,7 @@ use crate::env::{VecEnv, nearest_reachable};
 use crate::rollout::{EpisodeOutcome, run_first_episodes};
 
 /// Waypoints per chunk (REFERENCE §1).
-pub const CHUNK_LEN: usize = 24;
+pub const CHUNK_LEN: usize = xnavdp_policy::dataset::CHUNK_LEN;
 /// Spacing of the oracle's waypoints along the path (m): a chunk covers 2.4 m, more than
 /// the 1.5 m a 3 s macro step drives at 0.5 m/s.
 pub const SPACING_M: f64 = 0.1;

@@ -1,2 +1,4 @@
-//! Replay shards, critics' TD, GQRM, gradient averaging, checkpoints, weight broadcast and
-//! MCAP replay dumps. Built by the fleet and GQRM issues; empty until then.
+//! The learner: imitation pretraining now; replay shards, critics' TD, GQRM, gradient
+//! averaging, checkpoints and weight broadcast with the fleet and RL issues.
+
+pub mod pretrain;

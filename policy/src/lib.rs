@@ -6,6 +6,7 @@
 pub mod bench;
 pub mod checkpoint;
 pub mod config;
+pub mod dataset;
 pub mod diffusion;
 pub mod model;
 pub mod sample;

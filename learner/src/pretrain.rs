@@ -1,0 +1,268 @@
+//! Imitation pretraining of the diffusion policy (NavDP-style, REFERENCE §1): the DDPM
+//! denoising loss on the oracle's data, for the goal-conditioned branch and, on the same
+//! samples with the goal zeroed in embedding space, the no-goal branch. Only the base path
+//! and the encoders train; the fine-tuned copy is synced from the base at the end.
+
+use candle_core::{Device, Tensor};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use xnavdp_policy::config::PolicyError;
+use xnavdp_policy::dataset::{CHUNK_LEN, Dataset};
+use xnavdp_policy::diffusion::{standard_normal, waypoints_to_network};
+use xnavdp_policy::model::{Mode, Policy};
+
+/// Hyperparameters of pretraining.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PretrainConfig {
+    /// Optimiser steps.
+    pub steps: usize,
+    /// Samples per step.
+    pub batch: usize,
+    /// Adam learning rate: linear warm-up to `lr`, then linear decay to `lr_final`.
+    pub lr: f64,
+    pub lr_final: f64,
+    pub warmup: usize,
+    /// Global gradient-norm clip.
+    pub grad_clip: f64,
+    /// Seeds minibatches, diffusion steps and noise.
+    pub seed: u64,
+}
+
+impl Default for PretrainConfig {
+    fn default() -> Self {
+        PretrainConfig {
+            steps: 2000,
+            batch: 32,
+            lr: 1e-3,
+            lr_final: 1e-4,
+            warmup: 100,
+            grad_clip: 5.0,
+            seed: 0,
+        }
+    }
+}
+
+impl PretrainConfig {
+    /// The learning rate at `step` (warm-up, then linear decay).
+    pub fn lr_at(&self, step: usize) -> f64 {
+        if step < self.warmup {
+            return self.lr * (step + 1) as f64 / self.warmup as f64;
+        }
+        let span = self.steps.saturating_sub(self.warmup).max(1) as f64;
+        let t = ((step - self.warmup) as f64 / span).min(1.0);
+        self.lr + (self.lr_final - self.lr) * t
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum PretrainError {
+    #[error(transparent)]
+    Policy(#[from] PolicyError),
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    #[error("{0}")]
+    Data(String),
+}
+
+/// One minibatch as tensors: depth [B,1,H,W] in metres, goal [B,2], x0 [B,24,2] in
+/// network units.
+fn minibatch(
+    data: &Dataset,
+    index: &[usize],
+    device: &Device,
+) -> Result<(Tensor, Tensor, Tensor), PretrainError> {
+    let (h, w) = (data.height as usize, data.width as usize);
+    let b = index.len();
+    let mut depth = Vec::with_capacity(b * h * w);
+    let mut goal = Vec::with_capacity(b * 2);
+    let mut wp: Vec<f32> = Vec::with_capacity(b * CHUNK_LEN * 2);
+    for &i in index {
+        depth.extend(data.depth_m(i));
+        goal.extend(data.goals[i]);
+        wp.extend(data.waypoints[i].iter().flatten());
+    }
+    let depth = Tensor::from_vec(depth, (b, 1, h, w), device)?;
+    let goal = Tensor::from_vec(goal, (b, 2), device)?;
+    let waypoints = Tensor::from_vec(wp, (b, CHUNK_LEN, 2), device)?;
+    let x0 = waypoints_to_network(&waypoints, 4.0)?.clamp(-1f32, 1f32)?;
+    Ok((depth, goal, x0))
+}
+
+/// Trains the base path and encoders of `policy` on `data`; calls `progress(step, loss)`
+/// after every step and returns the loss of every step.
+pub fn pretrain(
+    policy: &Policy,
+    data: &Dataset,
+    config: &PretrainConfig,
+    mut progress: impl FnMut(usize, f32),
+) -> Result<Vec<f32>, PretrainError> {
+    let c = policy.config();
+    if data.is_empty() || config.batch == 0 {
+        return Err(PretrainError::Data(
+            "pretraining needs a non-empty dataset and batch".into(),
+        ));
+    }
+    if (data.width as usize, data.height as usize) != (c.depth_width, c.depth_height) {
+        return Err(PretrainError::Data(format!(
+            "the dataset's depth is {}x{}, the policy's camera {}x{}",
+            data.width, data.height, c.depth_width, c.depth_height
+        )));
+    }
+    let device = policy.device().clone();
+    let vars = policy.trainable_vars(Mode::Pretrain)?;
+    let params = ParamsAdamW {
+        lr: config.lr_at(0),
+        weight_decay: 0.0,
+        ..ParamsAdamW::default()
+    };
+    let mut opt = AdamW::new(vars.clone(), params)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
+    // The nominal robot: pretraining data is embodiment-blind (REFERENCE §1).
+    let ids = Tensor::zeros(config.batch, candle_core::DType::U32, &device)?;
+    let mut losses = Vec::with_capacity(config.steps);
+    for step in 0..config.steps {
+        let index: Vec<usize> = (0..config.batch)
+            .map(|_| rng.random_range(0..data.len()))
+            .collect();
+        let (depth, goal, x0) = minibatch(data, &index, &device)?;
+        let k = rng.random_range(0..c.diffusion_steps);
+        let noise: Vec<f32> = (0..x0.elem_count())
+            .map(|_| standard_normal(&mut rng) as f32)
+            .collect();
+        let eps = Tensor::from_vec(noise, x0.shape(), &device)?;
+        let x_k = policy.ddpm().add_noise(&x0, &eps, k)?;
+        let memory = policy.encode_observation(&depth, Some(&goal))?;
+        let with_goal = policy.epsilon(&x_k, k, &memory, &ids, false)?;
+        let no_goal = policy.epsilon(&x_k, k, &memory.without_goal()?, &ids, false)?;
+        // Eq. L_dp for both branches on the same samples.
+        let loss =
+            ((with_goal - &eps)?.sqr()?.mean_all()? + (no_goal - &eps)?.sqr()?.mean_all()?)?;
+        let mut grads = loss.backward()?;
+        clip(&mut grads, &vars, config.grad_clip)?;
+        opt.set_learning_rate(config.lr_at(step));
+        opt.step(&grads)?;
+        let value = loss.to_scalar::<f32>()?;
+        losses.push(value);
+        progress(step, value);
+    }
+    policy.sync_ft_from_base()?;
+    Ok(losses)
+}
+
+/// Scales every gradient so that their global norm is at most `max_norm`.
+fn clip(
+    grads: &mut candle_core::backprop::GradStore,
+    vars: &[candle_core::Var],
+    max_norm: f64,
+) -> Result<(), PretrainError> {
+    let mut total = 0.0f64;
+    for v in vars {
+        if let Some(g) = grads.get(v.as_tensor()) {
+            total += f64::from(g.sqr()?.sum_all()?.to_scalar::<f32>()?);
+        }
+    }
+    let norm = total.sqrt();
+    if norm > max_norm && norm.is_finite() {
+        let scale = max_norm / norm;
+        for v in vars {
+            if let Some(g) = grads.remove(v.as_tensor()) {
+                grads.insert(v.as_tensor(), (g * scale)?);
+            }
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use xnavdp_policy::config::PolicyConfig;
+
+    /// A tiny synthetic dataset: a wall at a distance that sets how far the straight label
+    /// goes, so depth and label are related and the loss can fall.
+    fn synthetic(n: usize, config: &PolicyConfig) -> Dataset {
+        let (w, h) = (config.depth_width as u32, config.depth_height as u32);
+        let mut data = Dataset {
+            width: w,
+            height: h,
+            depth_mm: Vec::new(),
+            goals: Vec::new(),
+            waypoints: Vec::new(),
+            config: String::new(),
+        };
+        for i in 0..n {
+            let d = 1.0 + (i % 4) as f32;
+            data.depth_mm
+                .extend(std::iter::repeat_n((d * 1000.0) as u16, (w * h) as usize));
+            data.goals.push([d, 0.0]);
+            let mut wp = [[0.0f32; 2]; CHUNK_LEN];
+            for (k, p) in wp.iter_mut().enumerate() {
+                *p = [0.02 * d * (k + 1) as f32, 0.0];
+            }
+            data.waypoints.push(wp);
+        }
+        data
+    }
+
+    #[test]
+    fn the_schedule_warms_up_then_decays() {
+        let c = PretrainConfig {
+            steps: 100,
+            warmup: 10,
+            lr: 1.0,
+            lr_final: 0.1,
+            ..Default::default()
+        };
+        assert!((c.lr_at(0) - 0.1).abs() < 1e-12 && (c.lr_at(9) - 1.0).abs() < 1e-12);
+        assert!((c.lr_at(10) - 1.0).abs() < 1e-12 && (c.lr_at(99) - 0.11).abs() < 1e-9);
+        assert!((c.lr_at(500) - 0.1).abs() < 1e-12);
+    }
+
+    #[test]
+    fn pretraining_on_a_tiny_dataset_drives_the_loss_down_and_keeps_ft_equal_to_base() {
+        let config = PolicyConfig {
+            d_model: 32,
+            decoder_layers: 1,
+            ff: 64,
+            ..PolicyConfig::default()
+        };
+        let policy = Policy::new(config.clone(), &Device::Cpu).unwrap();
+        let data = synthetic(8, &config);
+        let train = PretrainConfig {
+            steps: 300,
+            batch: 8,
+            lr: 3e-3,
+            lr_final: 3e-4,
+            warmup: 20,
+            ..Default::default()
+        };
+        let losses = pretrain(&policy, &data, &train, |_, _| {}).unwrap();
+        let mean = |s: &[f32]| s.iter().sum::<f32>() / s.len() as f32;
+        let (first, last) = (mean(&losses[..20]), mean(&losses[losses.len() - 20..]));
+        assert!(last < first / 5.0, "loss {first} -> {last}");
+        let vars = policy.varmap().data().lock().unwrap();
+        for (name, var) in vars.iter().filter(|(n, _)| n.starts_with("base.")) {
+            let ft = &vars[&name.replacen("base.", "ft.", 1)];
+            let diff = (var.as_tensor() - ft.as_tensor())
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap();
+            assert_eq!(diff.to_scalar::<f32>().unwrap(), 0.0, "{name}");
+        }
+    }
+
+    #[test]
+    fn mismatched_data_is_refused() {
+        let config = PolicyConfig::default();
+        let policy = Policy::new(config.clone(), &Device::Cpu).unwrap();
+        let mut data = synthetic(2, &config);
+        data.width += 1;
+        let e = pretrain(&policy, &data, &PretrainConfig::default(), |_, _| {}).unwrap_err();
+        assert!(e.to_string().contains("depth"), "{e}");
+    }
+}

@@ -1,0 +1,261 @@
+//! The imitation dataset as the policy trains on it (issue 4, REFERENCE §1): depth images,
+//! robot-frame goals and the expert's next 24 waypoints, as a safetensors file that
+//! training can reread (and PyTorch can open). The actor crate generates it.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+
+/// Waypoints per label (REFERENCE §1).
+pub const CHUNK_LEN: usize = 24;
+/// The file format this build reads and writes.
+pub const DATASET_FORMAT_VERSION: u32 = 1;
+const FORMAT: &str = "xnavdp-imitation";
+
+#[derive(Debug, thiserror::Error)]
+pub enum DatasetError {
+    #[error("cannot read or write {path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path} is not a safetensors file: {reason}")]
+    NotSafetensors { path: PathBuf, reason: String },
+    #[error("{path}: {reason}")]
+    Invalid { path: PathBuf, reason: String },
+}
+
+/// Samples in memory: depth in millimetres (0 = no reading), goals and waypoints in metres.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Dataset {
+    pub width: u32,
+    pub height: u32,
+    /// `len × height × width`, row-major, top row first.
+    pub depth_mm: Vec<u16>,
+    pub goals: Vec<[f32; 2]>,
+    /// The expert's next [`CHUNK_LEN`] waypoints in the robot frame.
+    pub waypoints: Vec<[[f32; 2]; CHUNK_LEN]>,
+    /// The config that made it, as JSON.
+    pub config: String,
+}
+
+impl Dataset {
+    pub fn len(&self) -> usize {
+        self.goals.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.goals.is_empty()
+    }
+
+    /// Sample `i`'s depth image in metres.
+    pub fn depth_m(&self, i: usize) -> Vec<f32> {
+        let n = (self.width * self.height) as usize;
+        self.depth_mm[i * n..(i + 1) * n]
+            .iter()
+            .map(|&d| f32::from(d) / 1000.0)
+            .collect()
+    }
+}
+
+fn bytes_of<T: Copy>(v: &[T], f: impl Fn(T) -> Vec<u8>) -> Vec<u8> {
+    v.iter().flat_map(|&x| f(x)).collect()
+}
+
+/// Writes `PATH` atomically (via `PATH.tmp`): tensors `depth_mm` (U16, N×H×W), `goal`
+/// (F32, N×2) and `waypoints` (F32, N×24×2), with the format and config in the metadata.
+pub fn save(data: &Dataset, path: &Path) -> Result<(), DatasetError> {
+    let n = data.len();
+    let (h, w) = (data.height as usize, data.width as usize);
+    let depth = bytes_of(&data.depth_mm, |d| d.to_le_bytes().to_vec());
+    let goals = bytes_of(&data.goals, |g| {
+        g.iter().flat_map(|v| v.to_le_bytes()).collect()
+    });
+    let wps = bytes_of(&data.waypoints, |c| {
+        c.iter().flatten().flat_map(|v| v.to_le_bytes()).collect()
+    });
+    let invalid = |reason: String| DatasetError::Invalid {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let views = [
+        (
+            "depth_mm",
+            TensorView::new(Dtype::U16, vec![n, h, w], &depth),
+        ),
+        ("goal", TensorView::new(Dtype::F32, vec![n, 2], &goals)),
+        (
+            "waypoints",
+            TensorView::new(Dtype::F32, vec![n, CHUNK_LEN, 2], &wps),
+        ),
+    ];
+    let mut tensors = Vec::with_capacity(3);
+    for (name, view) in views {
+        tensors.push((name, view.map_err(|e| invalid(e.to_string()))?));
+    }
+    let meta = HashMap::from([
+        ("format".to_string(), FORMAT.to_string()),
+        (
+            "format_version".to_string(),
+            DATASET_FORMAT_VERSION.to_string(),
+        ),
+        ("config".to_string(), data.config.clone()),
+    ]);
+    let bytes = safetensors::serialize(tensors, Some(meta)).map_err(|e| invalid(e.to_string()))?;
+    let io = |p: &Path| {
+        let p = p.to_path_buf();
+        move |source| DatasetError::Io { path: p, source }
+    };
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(io(dir))?;
+    }
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).map_err(io(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(io(path))
+}
+
+/// Reads a dataset written by [`save`], checking format, version, dtypes and shapes.
+pub fn load(path: &Path) -> Result<Dataset, DatasetError> {
+    let bytes = std::fs::read(path).map_err(|source| DatasetError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let invalid = |reason: String| DatasetError::Invalid {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| DatasetError::NotSafetensors {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    })?;
+    let (_, meta) = SafeTensors::read_metadata(&bytes).map_err(|e| invalid(e.to_string()))?;
+    let meta = meta.metadata().clone().unwrap_or_default();
+    if meta.get("format").map(String::as_str) != Some(FORMAT) {
+        return Err(invalid(format!(
+            "not an xnavdp imitation dataset (format {:?})",
+            meta.get("format")
+        )));
+    }
+    let version = meta.get("format_version").cloned().unwrap_or_default();
+    if version != DATASET_FORMAT_VERSION.to_string() {
+        return Err(invalid(format!(
+            "dataset format version {version} is not supported (this build reads {DATASET_FORMAT_VERSION})"
+        )));
+    }
+    let tensor = |name: &str, dtype: Dtype| {
+        let t = st
+            .tensor(name)
+            .map_err(|_| invalid(format!("tensor `{name}` is missing")))?;
+        if t.dtype() != dtype {
+            return Err(invalid(format!(
+                "tensor `{name}` is {:?}, expected {dtype:?}",
+                t.dtype()
+            )));
+        }
+        Ok(t)
+    };
+    let depth = tensor("depth_mm", Dtype::U16)?;
+    let goal = tensor("goal", Dtype::F32)?;
+    let wps = tensor("waypoints", Dtype::F32)?;
+    let (ds, gs, ws) = (depth.shape(), goal.shape(), wps.shape());
+    let n = gs.first().copied().unwrap_or(0);
+    if ds.len() != 3 || ds[0] != n || gs != [n, 2] || ws != [n, CHUNK_LEN, 2] {
+        return Err(invalid(format!(
+            "shapes disagree: depth_mm {ds:?}, goal {gs:?}, waypoints {ws:?} (expected [N, H, W], [N, 2], [N, {CHUNK_LEN}, 2])"
+        )));
+    }
+    let f32s = |b: &[u8]| -> Vec<f32> {
+        b.chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect()
+    };
+    let goals = f32s(goal.data());
+    let flat = f32s(wps.data());
+    if !goals.iter().chain(&flat).all(|v| v.is_finite()) {
+        return Err(invalid("goal or waypoints hold non-finite numbers".into()));
+    }
+    let (height, width) = (u32::try_from(ds[1]), u32::try_from(ds[2]));
+    let (Ok(height), Ok(width)) = (height, width) else {
+        return Err(invalid(format!(
+            "depth images of {} x {} are too large",
+            ds[2], ds[1]
+        )));
+    };
+    Ok(Dataset {
+        width,
+        height,
+        depth_mm: depth
+            .data()
+            .chunks_exact(2)
+            .map(|c| u16::from_le_bytes([c[0], c[1]]))
+            .collect(),
+        goals: goals.chunks_exact(2).map(|c| [c[0], c[1]]).collect(),
+        waypoints: flat
+            .chunks_exact(CHUNK_LEN * 2)
+            .map(|c| {
+                let mut wp = [[0.0f32; 2]; CHUNK_LEN];
+                for (k, dst) in wp.iter_mut().enumerate() {
+                    *dst = [c[2 * k], c[2 * k + 1]];
+                }
+                wp
+            })
+            .collect(),
+        config: meta.get("config").cloned().unwrap_or_default(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny() -> Dataset {
+        Dataset {
+            width: 3,
+            height: 2,
+            depth_mm: (0..12).map(|v| v * 400).collect(),
+            goals: vec![[1.0, -2.0], [0.5, 0.25]],
+            waypoints: vec![[[0.1, 0.0]; CHUNK_LEN], [[0.0, -0.1]; CHUNK_LEN]],
+            config: "{}".into(),
+        }
+    }
+
+    #[test]
+    fn files_round_trip_and_bad_files_are_clear_errors() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("data.safetensors");
+        let data = tiny();
+        save(&data, &path).unwrap();
+        assert!(!path.with_extension("tmp").exists());
+        assert_eq!(load(&path).unwrap(), data);
+        let bytes = std::fs::read(&path).unwrap();
+        for cut in [0, 7, bytes.len() / 2, bytes.len() - 1] {
+            std::fs::write(&path, &bytes[..cut]).unwrap();
+            assert!(
+                matches!(load(&path), Err(DatasetError::NotSafetensors { .. })),
+                "cut {cut}"
+            );
+        }
+        std::fs::write(&path, b"{\"not\": \"safetensors\"}").unwrap();
+        assert!(load(&path).is_err());
+        let foreign = safetensors::serialize(
+            [(
+                "x",
+                TensorView::new(Dtype::F32, vec![1], &[0u8; 4]).unwrap(),
+            )],
+            None,
+        )
+        .unwrap();
+        std::fs::write(&path, foreign).unwrap();
+        assert!(
+            load(&path)
+                .unwrap_err()
+                .to_string()
+                .contains("not an xnavdp imitation dataset")
+        );
+        assert!(matches!(
+            load(&dir.path().join("absent")),
+            Err(DatasetError::Io { .. })
+        ));
+    }
+}
