@@ -4,10 +4,14 @@ use std::path::PathBuf;
 
 use anyhow::{Result, bail};
 use clap::Args;
-use xnavdp_deploy::eval::{EvalConfig, OraclePlanner, evaluate};
+use xnavdp_deploy::eval::{EvalConfig, OraclePlanner, Planner, evaluate};
+use xnavdp_deploy::policy_planner::{PolicyPlanner, load_policy};
 use xnavdp_scenes::RobotId;
 
 use crate::scenes_cmd::write_file;
+
+/// Candidates sampled per decision.
+const CANDIDATES: usize = 8;
 
 #[derive(Args)]
 pub struct EvalArgs {
@@ -38,11 +42,7 @@ pub struct EvalArgs {
     markdown: Option<PathBuf>,
 }
 
-/// Returns `Ok(false)` when the requested planner is not built yet.
-pub fn run(args: EvalArgs) -> Result<bool> {
-    if args.checkpoint.is_some() {
-        return Ok(false);
-    }
+pub fn run(args: EvalArgs) -> Result<()> {
     let robots = args
         .robots
         .split(',')
@@ -59,14 +59,25 @@ pub fn run(args: EvalArgs) -> Result<bool> {
         latency_s: args.latency,
         seed: args.seed,
     };
+    let (planner, method): (Box<dyn Planner>, String) = match &args.checkpoint {
+        Some(path) => {
+            let policy = load_policy(path)?;
+            let method = format!("policy {} (first of {CANDIDATES} samples)", path.display());
+            (
+                Box::new(PolicyPlanner::new(policy, CANDIDATES, args.seed)),
+                method,
+            )
+        }
+        None => (Box::new(OraclePlanner::default()), "A* oracle".to_string()),
+    };
     eprintln!(
-        "evaluating the oracle: {} robots x {} episodes per scene on the {} split…",
+        "evaluating {method}: {} robots x {} episodes per scene on the {} split…",
         config.robots.len(),
         config.episodes_per_scene,
         config.split.as_str()
     );
-    let report = evaluate(&OraclePlanner::default(), &config)?;
-    let table = report.markdown("A* oracle");
+    let report = evaluate(planner.as_ref(), &config)?;
+    let table = report.markdown(&method);
     println!("{table}");
     if let Some(path) = args.json {
         write_file(&path, &serde_json::to_string_pretty(&report)?)?;
@@ -74,5 +85,5 @@ pub fn run(args: EvalArgs) -> Result<bool> {
     if let Some(path) = args.markdown {
         write_file(&path, &table)?;
     }
-    Ok(true)
+    Ok(())
 }

@@ -74,11 +74,7 @@ fn main() -> ExitCode {
         Command::Train(_) => return pending("train"),
         Command::Actor(_) => return pending("actor"),
         Command::Learner(_) => return pending("learner"),
-        Command::Eval(args) => match eval_cmd::run(args) {
-            Ok(true) => Ok(()),
-            Ok(false) => return pending("eval --checkpoint"),
-            Err(e) => Err(e),
-        },
+        Command::Eval(args) => eval_cmd::run(args),
         Command::Replay(_) => return pending("replay"),
         Command::Serve(_) => return pending("serve"),
     };

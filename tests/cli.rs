@@ -446,9 +446,13 @@ fn eval_writes_the_paper_table_for_the_oracle() {
         "{table}"
     );
 
-    let later = xnavdp(&["eval", "--checkpoint", "policy.safetensors"]);
-    assert_eq!(later.status.code(), Some(2));
-    assert!(stderr(&later).contains("not implemented yet"));
+    let missing = xnavdp(&["eval", "--checkpoint", "absent.safetensors"]);
+    assert_eq!(missing.status.code(), Some(1));
+    assert!(
+        stderr(&missing).contains("absent.safetensors"),
+        "{}",
+        stderr(&missing)
+    );
     let bad = xnavdp(&[
         "eval",
         "--oracle",
@@ -523,6 +527,25 @@ fn pretrain_writes_data_checkpoint_and_loss_curve_and_can_rerun_from_the_data() 
         "{}",
         stderr(&o)
     );
+    // The checkpoint drives the closed loop.
+    let json = dir.path().join("eval.json");
+    let o = xnavdp(&[
+        "eval",
+        "--checkpoint",
+        out.to_str().unwrap(),
+        "--scenes",
+        "1",
+        "--episodes-per-scene",
+        "1",
+        "--robots",
+        "go2",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(v["overall"]["episodes"], 2);
     let o = xnavdp(&[
         "pretrain",
         "--preset",
