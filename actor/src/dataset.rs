@@ -4,7 +4,7 @@
 //! in the robot frame. Generated in parallel over scenes into the policy's
 //! [`Dataset`](xnavdp_policy::dataset::Dataset), which saves itself as safetensors.
 
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use xnavdp_policy::dataset::Dataset;
@@ -16,6 +16,7 @@ use xnavdp_scenes::split::{self, Split};
 use xnavdp_scenes::{RobotId, RobotMap, SceneError};
 
 use crate::embodiment::Embodiment;
+use crate::locomotion::gaussian;
 use crate::oracle::{CHUNK_LEN, descend, expert_grid, local_path, path_chunk};
 
 /// How the data is drawn.
@@ -168,12 +169,6 @@ fn scene_samples(
         }
     }
     Ok(out)
-}
-
-fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
-    let u1: f64 = rng.random_range(f64::EPSILON..1.0);
-    let u2: f64 = rng.random_range(0.0..1.0);
-    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
 }
 
 #[cfg(test)]

@@ -221,7 +221,7 @@ impl Locomotion {
 }
 
 /// A standard normal draw (Box–Muller), so no distribution crate is needed.
-fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
+pub(crate) fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
     let u1: f64 = rng.random_range(f64::EPSILON..1.0);
     let u2: f64 = rng.random_range(0.0..1.0);
     (-2.0 * u1.ln()).sqrt() * (TAU * u2).cos()
