@@ -185,6 +185,7 @@ pub fn decisions_per_second(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::tests::max_abs_diff;
 
     fn setup(b: usize) -> (Policy, Tensor, Tensor, Vec<u32>) {
         let config = PolicyConfig::default();
@@ -195,14 +196,6 @@ mod tests {
         let goals = Tensor::rand(-8f32, 8f32, (b, 2), &dev).expect("goals");
         let ids = (0..b as u32).map(|i| i % 3).collect();
         (policy, depth, goals, ids)
-    }
-
-    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .and_then(|d| d.abs())
-            .and_then(|d| d.max_all())
-            .and_then(|d| d.to_scalar::<f32>())
-            .expect("diff")
     }
 
     #[test]
