@@ -29,12 +29,36 @@ pub fn bench(args: BenchArgs) -> Result<()> {
     // One thread, as the other figures: the actors run one env loop per core.
     let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
     let rates = pool.install(|| xnavdp_policy::bench::decision_rates(args.seconds))?;
+    let training = pool.install(|| xnavdp_learner::bench::pretrain_rate(32, args.seconds))?;
+    let matmul =
+        pool.install(|| xnavdp_policy::bench::matmul_flops_per_second(512, args.seconds))?;
     figures.push(Figure::new(
         "policy decisions/s per core, 16 candidates x 10 denoising steps, batch of 8 states",
         rates.batch8,
         "decisions/s",
         "one state per call",
         rates.single,
+    ));
+    figures.push(Figure::new(
+        "policy sampling FLOP/s per core (batch of 8 states)",
+        rates.batch8_flops,
+        "FLOP/s",
+        "512x512 f32 matmul",
+        matmul,
+    ));
+    figures.push(Figure::new(
+        "pretraining samples/s per core (batch 32, both branches + filtering score)",
+        training.samples_per_second,
+        "samples/s",
+        "sampling decisions/s, batch of 8",
+        rates.batch8,
+    ));
+    figures.push(Figure::new(
+        "pretraining FLOP/s per core (forward + backward)",
+        training.flops,
+        "FLOP/s",
+        "512x512 f32 matmul",
+        matmul,
     ));
     println!("{}", xnavdp_scenes::bench::table(&figures));
     if let Some(path) = args.json {

@@ -5,7 +5,8 @@ use std::path::PathBuf;
 use anyhow::{Result, bail};
 use clap::Args;
 use xnavdp_deploy::eval::{EvalConfig, OraclePlanner, Planner, evaluate};
-use xnavdp_deploy::policy_planner::{PolicyPlanner, load_policy};
+use xnavdp_deploy::policy_planner::PolicyPlanner;
+use xnavdp_policy::load::load_policy;
 use xnavdp_scenes::RobotId;
 
 use crate::scenes_cmd::write_file;
@@ -62,7 +63,10 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let (planner, method): (Box<dyn Planner>, String) = match &args.checkpoint {
         Some(path) => {
             let policy = load_policy(path)?;
-            let method = format!("policy {} (first of {CANDIDATES} samples)", path.display());
+            let method = format!(
+                "policy {} (best of {CANDIDATES} samples by its filtering score)",
+                path.display()
+            );
             (
                 Box::new(PolicyPlanner::new(policy, CANDIDATES, args.seed)),
                 method,

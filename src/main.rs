@@ -3,8 +3,10 @@
 mod bench_cmd;
 mod env_cmd;
 mod eval_cmd;
+mod plot;
 mod pretrain_cmd;
 mod scenes_cmd;
+mod train_cmd;
 
 use std::process::ExitCode;
 
@@ -34,11 +36,11 @@ enum Command {
     /// Imitation pretraining of the diffusion policy from the A* oracle.
     Pretrain(pretrain_cmd::PretrainArgs),
     /// The RL post-training run: a learner and a fleet of actor processes.
-    Train(Pending),
+    Train(train_cmd::TrainArgs),
     /// One actor process (normally started by `train`).
-    Actor(Pending),
+    Actor(train_cmd::ActorArgs),
     /// The learner process (normally started by `train`).
-    Learner(Pending),
+    Learner(train_cmd::LearnerArgs),
     /// Closed-loop SR/SPL on held-out scenes for all three robots.
     Eval(eval_cmd::EvalArgs),
     /// Inspect MCAP replay dumps.
@@ -61,6 +63,8 @@ const NOT_IMPLEMENTED: u8 = 2;
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // iceoryx2 warns on every start that it runs without a config file: we want its defaults.
+    iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
     let pending = |name: &str| {
         eprintln!("xnavdp {name}: not implemented yet");
         ExitCode::from(NOT_IMPLEMENTED)
@@ -71,9 +75,9 @@ fn main() -> ExitCode {
         Command::Env(cmd) => env_cmd::run(cmd),
         Command::Mpc(args) => env_cmd::mpc(args),
         Command::Pretrain(args) => pretrain_cmd::run(args),
-        Command::Train(_) => return pending("train"),
-        Command::Actor(_) => return pending("actor"),
-        Command::Learner(_) => return pending("learner"),
+        Command::Train(args) => train_cmd::train(args),
+        Command::Actor(args) => train_cmd::actor(args),
+        Command::Learner(args) => train_cmd::learner(args),
         Command::Eval(args) => eval_cmd::run(args),
         Command::Replay(_) => return pending("replay"),
         Command::Serve(_) => return pending("serve"),

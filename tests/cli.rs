@@ -295,7 +295,7 @@ fn show_export_and_import_round_trip_through_files() {
 
 #[test]
 fn commands_of_later_issues_say_not_implemented_with_exit_2() {
-    for cmd in ["train", "actor", "learner", "replay", "serve"] {
+    for cmd in ["replay", "serve"] {
         let o = xnavdp(&[cmd, "--preset", "quick"]);
         assert_eq!(o.status.code(), Some(2), "{cmd}");
         assert!(
@@ -489,6 +489,9 @@ fn pretrain_writes_data_checkpoint_and_loss_curve_and_can_rerun_from_the_data() 
     assert!(out.exists() && data.exists());
     let csv = std::fs::read_to_string(dir.path().join("tiny.loss.csv")).unwrap();
     assert_eq!(csv.lines().count(), 1 + 4);
+    assert_eq!(csv.lines().next(), Some("step,denoise,score"));
+    let png = std::fs::read(dir.path().join("tiny.loss.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
     let header = u64::from_le_bytes(std::fs::read(&out).unwrap()[..8].try_into().unwrap()) as usize;
     let meta: serde_json::Value =
         serde_json::from_slice(&std::fs::read(&out).unwrap()[8..8 + header]).unwrap();
@@ -498,6 +501,12 @@ fn pretrain_writes_data_checkpoint_and_loss_curve_and_can_rerun_from_the_data() 
             .as_str()
             .unwrap()
             .contains("base")
+    );
+    assert!(
+        meta["__metadata__"]["parts"]
+            .as_str()
+            .unwrap()
+            .contains("score")
     );
 
     let again = dir.path().join("again.safetensors");

@@ -1,13 +1,15 @@
 //! Imitation data from the oracle, like NavDP's embodiment-blind data (issue 4, REFERENCE §1):
 //! poses along and near expert paths of the nominal robot on the train scenes, the depth
 //! image there, the goal in the robot frame, and the label = the expert's next 24 waypoints
-//! in the robot frame. Generated in parallel over scenes into the policy's
+//! in the robot frame; beside it, scored candidate chunks (the expert's and perturbed ones)
+//! that train the filtering score ([`chunk_score`]). Generated in parallel over scenes into the
+//! policy's
 //! [`Dataset`](xnavdp_policy::dataset::Dataset), which saves itself as safetensors.
 
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use xnavdp_policy::dataset::Dataset;
+use xnavdp_policy::dataset::{Dataset, SCORE_CANDIDATES};
 use xnavdp_scenes::astar::CostToGo;
 use xnavdp_scenes::camera::{CameraPose, DepthCamera};
 use xnavdp_scenes::episode::{EpisodeConfig, sample_episodes};
@@ -79,21 +81,105 @@ pub fn generate(config: &DatasetConfig) -> Result<Dataset, DatasetError> {
         })
         .collect::<Result<_, _>>()?;
     let camera = embodiment.intrinsics();
-    let mut all = Dataset {
-        width: camera.width,
-        height: camera.height,
-        depth_mm: Vec::new(),
-        goals: Vec::new(),
-        waypoints: Vec::new(),
-        // Plain data serialises.
-        config: serde_json::to_string(config).expect("config serialises"),
-    };
+    // Plain data serialises.
+    let mut all = Dataset::new(camera.width, camera.height);
+    all.config = serde_json::to_string(config).expect("config serialises");
     for p in parts {
-        all.depth_mm.extend(p.depth_mm);
-        all.goals.extend(p.goals);
-        all.waypoints.extend(p.waypoints);
+        all.extend(p);
     }
     Ok(all)
+}
+
+/// Nominal length of a chunk: [`CHUNK_LEN`] waypoints at the expert's 0.1 m spacing.
+const CHUNK_REACH_M: f64 = 0.1 * CHUNK_LEN as f64;
+/// Margin over the footprint below which a waypoint counts as close to an obstacle.
+const NEAR_M: f64 = 0.3;
+
+/// The filtering-score label of a robot-frame `chunk` driven from pose `(p, yaw)` (ours, in
+/// the spirit of NavDP's ESDF-based critic labels): the geodesic progress towards the goal up
+/// to the last waypoint where the robot fits, over the nominal reach; minus 2 when the chunk
+/// enters space the robot does not fit; minus 0.5 × the mean closeness
+/// max(0, 1 − margin / 0.3 m) of the waypoints before that. About 1 for a clear expert
+/// chunk, negative for one that turns away or collides.
+pub fn chunk_score(
+    map: &RobotMap,
+    field: &CostToGo,
+    p: [f64; 2],
+    yaw: f64,
+    chunk: &[[f64; 2]],
+) -> Option<f32> {
+    let g = map.geometry();
+    let metres = |cell| field.length_cells_at(cell).map(|l| l * g.resolution);
+    let start = metres(g.cell_at(p)?)?;
+    let (s, c) = yaw.sin_cos();
+    let mut reached = start;
+    let mut closeness = 0.0;
+    let mut valid = 0usize;
+    let mut collided = false;
+    for q in chunk {
+        let world = [p[0] + c * q[0] - s * q[1], p[1] + s * q[0] + c * q[1]];
+        let Some(cell) = g.cell_at(world).filter(|&cell| map.is_free(cell)) else {
+            collided = true;
+            break;
+        };
+        let Some(l) = metres(cell) else {
+            collided = true;
+            break;
+        };
+        reached = l;
+        let margin = f64::from(map.clearance_at(cell)) - map.body.footprint_radius;
+        closeness += (1.0 - margin / NEAR_M).max(0.0);
+        valid += 1;
+    }
+    let progress = (start - reached) / CHUNK_REACH_M;
+    let near = if valid > 0 {
+        closeness / valid as f64
+    } else {
+        1.0
+    };
+    Some((progress - 2.0 * f64::from(u8::from(collided)) - 0.5 * near) as f32)
+}
+
+/// The expert chunk and [`SCORE_CANDIDATES`] − 1 perturbations of it: turned away by
+/// 0.3–1.2 rad, stretched or shrunk (×0.4–1.6, ±0.3 rad), and a constant-curvature arc.
+fn score_candidates(expert: &[[f64; 2]], rng: &mut ChaCha8Rng) -> Vec<Vec<[f64; 2]>> {
+    let rotate = |chunk: &[[f64; 2]], a: f64, scale: f64| -> Vec<[f64; 2]> {
+        let (s, c) = a.sin_cos();
+        chunk
+            .iter()
+            .map(|q| [scale * (c * q[0] - s * q[1]), scale * (s * q[0] + c * q[1])])
+            .collect()
+    };
+    let sign = if rng.random::<bool>() { 1.0 } else { -1.0 };
+    let turned = rotate(expert, sign * rng.random_range(0.3..1.2), 1.0);
+    let stretched = rotate(
+        expert,
+        rng.random_range(-0.3..0.3),
+        rng.random_range(0.4..1.6),
+    );
+    let length: f64 = rng.random_range(0.5..CHUNK_REACH_M);
+    let kappa: f64 = rng.random_range(-1.5..1.5);
+    let arc = (1..=CHUNK_LEN)
+        .map(|k| {
+            let s = length * k as f64 / CHUNK_LEN as f64;
+            if kappa.abs() < 1e-6 {
+                [s, 0.0]
+            } else {
+                [(kappa * s).sin() / kappa, (1.0 - (kappa * s).cos()) / kappa]
+            }
+        })
+        .collect();
+    let out = vec![expert.to_vec(), turned, stretched, arc];
+    debug_assert_eq!(out.len(), SCORE_CANDIDATES);
+    out
+}
+
+fn to_f32(chunk: &[[f64; 2]]) -> [[f32; 2]; CHUNK_LEN] {
+    let mut wp = [[0.0f32; 2]; CHUNK_LEN];
+    for (dst, src) in wp.iter_mut().zip(chunk) {
+        *dst = [src[0] as f32, src[1] as f32];
+    }
+    wp
 }
 
 fn scene_samples(
@@ -116,14 +202,7 @@ fn scene_samples(
     )?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
     let g = map.geometry();
-    let mut out = Dataset {
-        width: camera.intrinsics.width,
-        height: camera.intrinsics.height,
-        depth_mm: Vec::new(),
-        goals: Vec::new(),
-        waypoints: Vec::new(),
-        config: String::new(),
-    };
+    let mut out = Dataset::new(camera.intrinsics.width, camera.intrinsics.height);
     let mut image = vec![0.0f32; camera.intrinsics.pixel_count()];
     for episode in &episodes {
         let goal = g.require_cell(episode.goal)?;
@@ -147,6 +226,16 @@ fn scene_samples(
                 continue;
             }
             let label = path_chunk(&local_path(&map, &grid, &field, p, yaw));
+            let mut scored = Vec::with_capacity(SCORE_CANDIDATES);
+            for chunk in score_candidates(&label, &mut rng) {
+                match chunk_score(&map, &field, p, yaw, &chunk) {
+                    Some(score) => scored.push((to_f32(&chunk), score)),
+                    None => break,
+                }
+            }
+            if scored.len() != SCORE_CANDIDATES {
+                continue;
+            }
             camera.render(
                 &caster,
                 &CameraPose::mounted(&embodiment.body, p[0], p[1], yaw),
@@ -161,11 +250,11 @@ fn scene_samples(
             let (dx, dy) = (episode.goal[0] - p[0], episode.goal[1] - p[1]);
             out.goals
                 .push([(c * dx + s * dy) as f32, (-s * dx + c * dy) as f32]);
-            let mut wp = [[0.0f32; 2]; CHUNK_LEN];
-            for (dst, src) in wp.iter_mut().zip(&label) {
-                *dst = [src[0] as f32, src[1] as f32];
+            out.waypoints.push(to_f32(&label));
+            for (chunk, score) in scored {
+                out.candidates.push(chunk);
+                out.scores.push(score);
             }
-            out.waypoints.push(wp);
         }
     }
     Ok(out)
@@ -211,6 +300,24 @@ mod tests {
             "{forward} of {} labels lead forwards",
             a.len()
         );
+        // The expert's chunk scores above every perturbation of it on most samples, and
+        // colliding candidates exist and score below zero.
+        let best = (0..a.len())
+            .filter(|&i| {
+                let (_, s) = a.scored(i);
+                s[1..].iter().all(|&x| s[0] >= x)
+            })
+            .count();
+        assert!(
+            best * 10 > a.len() * 6,
+            "expert best on {best} of {}",
+            a.len()
+        );
+        assert!(
+            a.scores.iter().any(|&s| s < -1.5),
+            "some candidates collide"
+        );
+        assert_eq!(a.candidates.len(), a.len() * SCORE_CANDIDATES);
         let seen = a.depth_mm.iter().filter(|&&d| d > 0).count();
         assert!(seen * 2 > a.depth_mm.len(), "most pixels see something");
     }

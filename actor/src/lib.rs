@@ -4,6 +4,7 @@
 //! terminations of REFERENCE §5 and an A*-following oracle.
 
 pub mod bench;
+pub mod candidates;
 pub mod chunk;
 pub mod dataset;
 pub mod embodiment;
@@ -11,5 +12,6 @@ pub mod env;
 pub mod locomotion;
 pub mod mpc;
 pub mod oracle;
+pub mod process;
 pub mod reward;
 pub mod rollout;

@@ -1,4 +1,10 @@
-//! The learner: imitation pretraining now; replay shards, critics' TD, GQRM, gradient
-//! averaging, checkpoints and weight broadcast with the fleet and RL issues.
+//! The learner: imitation pretraining, replay shards, the critics' TD update with
+//! DDP-style gradient averaging, Adam with checkpointable state, and the learner process
+//! that receives transitions and broadcasts weights over iceoryx2.
 
+pub mod bench;
+pub mod critic_update;
+pub mod optim;
 pub mod pretrain;
+pub mod process;
+pub mod replay;

@@ -1,17 +1,20 @@
 //! Imitation pretraining of the diffusion policy (NavDP-style, REFERENCE §1): the DDPM
 //! denoising loss on the oracle's data, for the goal-conditioned branch and, on the same
-//! samples with the goal zeroed in embedding space, the no-goal branch. Only the base path
-//! and the encoders train; the fine-tuned copy is synced from the base at the end.
+//! samples with the goal zeroed in embedding space, the no-goal branch; and the filtering
+//! score, regressed on the dataset's scored candidate chunks (NavDP trains its critic beside
+//! the policy the same way). Only the base path, the encoders and the score train; the
+//! fine-tuned copy is synced from the base at the end.
 
 use candle_core::{Device, Tensor};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use xnavdp_policy::config::PolicyError;
-use xnavdp_policy::dataset::{CHUNK_LEN, Dataset};
+use xnavdp_policy::dataset::{CHUNK_LEN, Dataset, SCORE_CANDIDATES};
 use xnavdp_policy::diffusion::{standard_normal, waypoints_to_network};
 use xnavdp_policy::model::{Mode, Policy};
+
+use crate::optim::{Adam, AdamConfig, clip_grad_norm};
 
 /// Hyperparameters of pretraining.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -27,6 +30,8 @@ pub struct PretrainConfig {
     pub warmup: usize,
     /// Global gradient-norm clip.
     pub grad_clip: f64,
+    /// Weight of the filtering score's MSE beside the two denoising losses.
+    pub score_weight: f64,
     /// Seeds minibatches, diffusion steps and noise.
     pub seed: u64,
 }
@@ -40,6 +45,7 @@ impl Default for PretrainConfig {
             lr_final: 1e-4,
             warmup: 100,
             grad_clip: 5.0,
+            score_weight: 1.0,
             seed: 0,
         }
     }
@@ -57,6 +63,15 @@ impl PretrainConfig {
     }
 }
 
+/// The losses of one optimiser step.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StepLoss {
+    /// Goal-conditioned plus no-goal denoising MSE (eq. L_dp for both branches).
+    pub denoise: f32,
+    /// The filtering score's MSE against its labels.
+    pub score: f32,
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum PretrainError {
     #[error(transparent)]
@@ -67,38 +82,70 @@ pub enum PretrainError {
     Data(String),
 }
 
-/// One minibatch as tensors: depth [B,1,H,W] in metres, goal [B,2], x0 [B,24,2] in
-/// network units.
+/// One minibatch as tensors.
+struct Minibatch {
+    /// [B, 1, H, W], metres.
+    depth: Tensor,
+    /// [B, 2], metres in the robot frame.
+    goal: Tensor,
+    /// The expert chunks, [B, 24, 2] in network units.
+    x0: Tensor,
+    /// The scored candidates, [B * M, 24, 2] in network units, sample-major.
+    candidates: Tensor,
+    /// Their labels, [B * M].
+    scores: Tensor,
+}
+
+/// Robot-frame waypoints [N, 24, 2] (m) → the network's clipped scaled deltas.
+fn to_network(
+    flat: Vec<f32>,
+    n: usize,
+    scale: f64,
+    device: &Device,
+) -> Result<Tensor, PretrainError> {
+    let waypoints = Tensor::from_vec(flat, (n, CHUNK_LEN, 2), device)?;
+    Ok(waypoints_to_network(&waypoints, scale)?.clamp(-1f32, 1f32)?)
+}
+
 fn minibatch(
     data: &Dataset,
     index: &[usize],
+    scale: f64,
     device: &Device,
-) -> Result<(Tensor, Tensor, Tensor), PretrainError> {
+) -> Result<Minibatch, PretrainError> {
     let (h, w) = (data.height as usize, data.width as usize);
     let b = index.len();
+    let m = SCORE_CANDIDATES;
     let mut depth = Vec::with_capacity(b * h * w);
     let mut goal = Vec::with_capacity(b * 2);
     let mut wp: Vec<f32> = Vec::with_capacity(b * CHUNK_LEN * 2);
+    let mut cand: Vec<f32> = Vec::with_capacity(b * m * CHUNK_LEN * 2);
+    let mut scores = Vec::with_capacity(b * m);
     for &i in index {
         depth.extend(data.depth_m(i));
         goal.extend(data.goals[i]);
         wp.extend(data.waypoints[i].iter().flatten());
+        let (chunks, labels) = data.scored(i);
+        cand.extend(chunks.iter().flatten().flatten());
+        scores.extend_from_slice(labels);
     }
-    let depth = Tensor::from_vec(depth, (b, 1, h, w), device)?;
-    let goal = Tensor::from_vec(goal, (b, 2), device)?;
-    let waypoints = Tensor::from_vec(wp, (b, CHUNK_LEN, 2), device)?;
-    let x0 = waypoints_to_network(&waypoints, 4.0)?.clamp(-1f32, 1f32)?;
-    Ok((depth, goal, x0))
+    Ok(Minibatch {
+        depth: Tensor::from_vec(depth, (b, 1, h, w), device)?,
+        goal: Tensor::from_vec(goal, (b, 2), device)?,
+        x0: to_network(wp, b, scale, device)?,
+        candidates: to_network(cand, b * m, scale, device)?,
+        scores: Tensor::from_vec(scores, b * m, device)?,
+    })
 }
 
-/// Trains the base path and encoders of `policy` on `data`; calls `progress(step, loss)`
-/// after every step and returns the loss of every step.
+/// Trains the base path, the encoders and the filtering score of `policy` on `data`; calls
+/// `progress(step, loss)` after every step and returns the losses of every step.
 pub fn pretrain(
     policy: &Policy,
     data: &Dataset,
     config: &PretrainConfig,
-    mut progress: impl FnMut(usize, f32),
-) -> Result<Vec<f32>, PretrainError> {
+    mut progress: impl FnMut(usize, StepLoss),
+) -> Result<Vec<StepLoss>, PretrainError> {
     let c = policy.config();
     if data.is_empty() || config.batch == 0 {
         return Err(PretrainError::Data(
@@ -113,12 +160,7 @@ pub fn pretrain(
     }
     let device = policy.device().clone();
     let vars = policy.trainable_vars(Mode::Pretrain)?;
-    let params = ParamsAdamW {
-        lr: config.lr_at(0),
-        weight_decay: 0.0,
-        ..ParamsAdamW::default()
-    };
-    let mut opt = AdamW::new(vars.clone(), params)?;
+    let mut opt = Adam::new(vars.clone(), AdamConfig::default())?;
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
     // The nominal robot: pretraining data is embodiment-blind (REFERENCE §1).
     let ids = Tensor::zeros(config.batch, candle_core::DType::U32, &device)?;
@@ -127,53 +169,37 @@ pub fn pretrain(
         let index: Vec<usize> = (0..config.batch)
             .map(|_| rng.random_range(0..data.len()))
             .collect();
-        let (depth, goal, x0) = minibatch(data, &index, &device)?;
+        let batch = minibatch(data, &index, c.action_scale, &device)?;
         let k = rng.random_range(0..c.diffusion_steps);
-        let noise: Vec<f32> = (0..x0.elem_count())
+        let noise: Vec<f32> = (0..batch.x0.elem_count())
             .map(|_| standard_normal(&mut rng) as f32)
             .collect();
-        let eps = Tensor::from_vec(noise, x0.shape(), &device)?;
-        let x_k = policy.ddpm().add_noise(&x0, &eps, k)?;
-        let memory = policy.encode_observation(&depth, Some(&goal))?;
+        let eps = Tensor::from_vec(noise, batch.x0.shape(), &device)?;
+        let x_k = policy.ddpm().add_noise(&batch.x0, &eps, k)?;
+        let memory = policy.encode_observation(&batch.depth, Some(&batch.goal))?;
         let with_goal = policy.epsilon(&x_k, k, &memory, &ids, false)?;
         let no_goal = policy.epsilon(&x_k, k, &memory.without_goal()?, &ids, false)?;
         // Eq. L_dp for both branches on the same samples.
-        let loss =
+        let denoise =
             ((with_goal - &eps)?.sqr()?.mean_all()? + (no_goal - &eps)?.sqr()?.mean_all()?)?;
+        let predicted = policy.score(
+            &memory.repeat_interleave(SCORE_CANDIDATES)?,
+            &batch.candidates,
+        )?;
+        let score = (predicted - &batch.scores)?.sqr()?.mean_all()?;
+        let loss = (&denoise + (&score * config.score_weight)?)?;
         let mut grads = loss.backward()?;
-        clip(&mut grads, &vars, config.grad_clip)?;
-        opt.set_learning_rate(config.lr_at(step));
-        opt.step(&grads)?;
-        let value = loss.to_scalar::<f32>()?;
+        clip_grad_norm(&mut grads, &vars, config.grad_clip)?;
+        opt.step(&grads, config.lr_at(step))?;
+        let value = StepLoss {
+            denoise: denoise.to_scalar::<f32>()?,
+            score: score.to_scalar::<f32>()?,
+        };
         losses.push(value);
         progress(step, value);
     }
     policy.sync_ft_from_base()?;
     Ok(losses)
-}
-
-/// Scales every gradient so that their global norm is at most `max_norm`.
-fn clip(
-    grads: &mut candle_core::backprop::GradStore,
-    vars: &[candle_core::Var],
-    max_norm: f64,
-) -> Result<(), PretrainError> {
-    let mut total = 0.0f64;
-    for v in vars {
-        if let Some(g) = grads.get(v.as_tensor()) {
-            total += f64::from(g.sqr()?.sum_all()?.to_scalar::<f32>()?);
-        }
-    }
-    let norm = total.sqrt();
-    if norm > max_norm && norm.is_finite() {
-        let scale = max_norm / norm;
-        for v in vars {
-            if let Some(g) = grads.remove(v.as_tensor()) {
-                grads.insert(v.as_tensor(), (g * scale)?);
-            }
-        }
-    }
-    Ok(())
 }
 
 #[cfg(test)]
@@ -182,17 +208,11 @@ mod tests {
     use xnavdp_policy::config::PolicyConfig;
 
     /// A tiny synthetic dataset: a wall at a distance that sets how far the straight label
-    /// goes, so depth and label are related and the loss can fall.
+    /// goes, so depth and label are related and the loss can fall; candidates are the label
+    /// bent sideways, scored by how far they bend.
     fn synthetic(n: usize, config: &PolicyConfig) -> Dataset {
         let (w, h) = (config.depth_width as u32, config.depth_height as u32);
-        let mut data = Dataset {
-            width: w,
-            height: h,
-            depth_mm: Vec::new(),
-            goals: Vec::new(),
-            waypoints: Vec::new(),
-            config: String::new(),
-        };
+        let mut data = Dataset::new(w, h);
         for i in 0..n {
             let d = 1.0 + (i % 4) as f32;
             data.depth_mm
@@ -203,6 +223,15 @@ mod tests {
                 *p = [0.02 * d * (k + 1) as f32, 0.0];
             }
             data.waypoints.push(wp);
+            for j in 0..SCORE_CANDIDATES {
+                let bend = 0.01 * j as f32;
+                let mut c = wp;
+                for (k, p) in c.iter_mut().enumerate() {
+                    p[1] = bend * (k + 1) as f32;
+                }
+                data.candidates.push(c);
+                data.scores.push(1.0 - j as f32 * d / 4.0);
+            }
         }
         data
     }
@@ -240,9 +269,13 @@ mod tests {
             ..Default::default()
         };
         let losses = pretrain(&policy, &data, &train, |_, _| {}).unwrap();
-        let mean = |s: &[f32]| s.iter().sum::<f32>() / s.len() as f32;
-        let (first, last) = (mean(&losses[..20]), mean(&losses[losses.len() - 20..]));
-        assert!(last < first / 5.0, "loss {first} -> {last}");
+        let mean =
+            |s: &[StepLoss], f: fn(&StepLoss) -> f32| s.iter().map(f).sum::<f32>() / s.len() as f32;
+        let (head, tail) = (&losses[..20], &losses[losses.len() - 20..]);
+        let (first, last) = (mean(head, |l| l.denoise), mean(tail, |l| l.denoise));
+        assert!(last < first / 10.0, "denoising loss {first} -> {last}");
+        let (first, last) = (mean(head, |l| l.score), mean(tail, |l| l.score));
+        assert!(last < first / 10.0, "score loss {first} -> {last}");
         let vars = policy.varmap().data().lock().unwrap();
         for (name, var) in vars.iter().filter(|(n, _)| n.starts_with("base.")) {
             let ft = &vars[&name.replacen("base.", "ft.", 1)];

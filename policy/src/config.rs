@@ -85,6 +85,8 @@ pub struct PolicyConfig {
     pub embodiment_dim: usize,
     /// The point goal's norm is clipped to this many metres (25).
     pub goal_clip_m: f64,
+    /// The goal encoder's input unit (m): the clipped goal is divided by it.
+    pub goal_scale_m: f64,
     /// Network units per metre of per-step delta (4: a delta of 1 is 0.25 m).
     pub action_scale: f64,
     /// The ablation's "soft-prompt concat" variant: embodiment memory token only, no delta MLP
@@ -112,6 +114,7 @@ impl Default for PolicyConfig {
             embodiments: 3,
             embodiment_dim: 16,
             goal_clip_m: 25.0,
+            goal_scale_m: 5.0,
             action_scale: 4.0,
             soft_prompt_only: false,
             seed: 0,
@@ -174,6 +177,7 @@ impl PolicyConfig {
         let reals = [
             ("depth_max_m", self.depth_max_m),
             ("goal_clip_m", self.goal_clip_m),
+            ("goal_scale_m", self.goal_scale_m),
             ("action_scale", self.action_scale),
         ];
         for (name, value) in reals {

@@ -1,6 +1,7 @@
 //! The imitation dataset as the policy trains on it (issue 4, REFERENCE §1): depth images,
-//! robot-frame goals and the expert's next 24 waypoints, as a safetensors file that
-//! training can reread (and PyTorch can open). The actor crate generates it.
+//! robot-frame goals and the expert's next 24 waypoints, plus scored candidate chunks for the
+//! filtering score (NavDP's critic data), as a safetensors file that training can reread (and
+//! PyTorch can open). The actor crate generates it.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -9,8 +10,10 @@ use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
 /// Waypoints per label (REFERENCE §1).
 pub const CHUNK_LEN: usize = 24;
-/// The file format this build reads and writes.
-pub const DATASET_FORMAT_VERSION: u32 = 1;
+/// Scored candidate chunks per sample: the expert's and perturbed ones.
+pub const SCORE_CANDIDATES: usize = 4;
+/// The file format this build reads and writes (2 added the scored candidates).
+pub const DATASET_FORMAT_VERSION: u32 = 2;
 const FORMAT: &str = "xnavdp-imitation";
 
 #[derive(Debug, thiserror::Error)]
@@ -36,17 +39,50 @@ pub struct Dataset {
     pub goals: Vec<[f32; 2]>,
     /// The expert's next [`CHUNK_LEN`] waypoints in the robot frame.
     pub waypoints: Vec<[[f32; 2]; CHUNK_LEN]>,
+    /// [`SCORE_CANDIDATES`] robot-frame chunks per sample, sample-major.
+    pub candidates: Vec<[[f32; 2]; CHUNK_LEN]>,
+    /// The filtering-score label of each candidate, same order.
+    pub scores: Vec<f32>,
     /// The config that made it, as JSON.
     pub config: String,
 }
 
 impl Dataset {
+    /// No samples yet, of `width` × `height` depth images.
+    pub fn new(width: u32, height: u32) -> Dataset {
+        Dataset {
+            width,
+            height,
+            depth_mm: Vec::new(),
+            goals: Vec::new(),
+            waypoints: Vec::new(),
+            candidates: Vec::new(),
+            scores: Vec::new(),
+            config: String::new(),
+        }
+    }
+
     pub fn len(&self) -> usize {
         self.goals.len()
     }
 
     pub fn is_empty(&self) -> bool {
         self.goals.is_empty()
+    }
+
+    /// Sample `i`'s scored candidates and their labels.
+    pub fn scored(&self, i: usize) -> (&[[[f32; 2]; CHUNK_LEN]], &[f32]) {
+        let r = i * SCORE_CANDIDATES..(i + 1) * SCORE_CANDIDATES;
+        (&self.candidates[r.clone()], &self.scores[r])
+    }
+
+    /// Appends every sample of `other` (same image size).
+    pub fn extend(&mut self, other: Dataset) {
+        self.depth_mm.extend(other.depth_mm);
+        self.goals.extend(other.goals);
+        self.waypoints.extend(other.waypoints);
+        self.candidates.extend(other.candidates);
+        self.scores.extend(other.scores);
     }
 
     /// Sample `i`'s depth image in metres.
@@ -64,7 +100,8 @@ fn bytes_of<T: Copy>(v: &[T], f: impl Fn(T) -> Vec<u8>) -> Vec<u8> {
 }
 
 /// Writes `PATH` atomically (via `PATH.tmp`): tensors `depth_mm` (U16, N×H×W), `goal`
-/// (F32, N×2) and `waypoints` (F32, N×24×2), with the format and config in the metadata.
+/// (F32, N×2), `waypoints` (F32, N×24×2), `candidates` (F32, N×M×24×2) and `scores` (F32,
+/// N×M) with M = [`SCORE_CANDIDATES`], the format and config in the metadata.
 pub fn save(data: &Dataset, path: &Path) -> Result<(), DatasetError> {
     let n = data.len();
     let (h, w) = (data.height as usize, data.width as usize);
@@ -72,9 +109,13 @@ pub fn save(data: &Dataset, path: &Path) -> Result<(), DatasetError> {
     let goals = bytes_of(&data.goals, |g| {
         g.iter().flat_map(|v| v.to_le_bytes()).collect()
     });
-    let wps = bytes_of(&data.waypoints, |c| {
+    let chunk_bytes = |c: [[f32; 2]; CHUNK_LEN]| -> Vec<u8> {
         c.iter().flatten().flat_map(|v| v.to_le_bytes()).collect()
-    });
+    };
+    let wps = bytes_of(&data.waypoints, chunk_bytes);
+    let cands = bytes_of(&data.candidates, chunk_bytes);
+    let scores = bytes_of(&data.scores, |v| v.to_le_bytes().to_vec());
+    let m = SCORE_CANDIDATES;
     let invalid = |reason: String| DatasetError::Invalid {
         path: path.to_path_buf(),
         reason,
@@ -89,8 +130,13 @@ pub fn save(data: &Dataset, path: &Path) -> Result<(), DatasetError> {
             "waypoints",
             TensorView::new(Dtype::F32, vec![n, CHUNK_LEN, 2], &wps),
         ),
+        (
+            "candidates",
+            TensorView::new(Dtype::F32, vec![n, m, CHUNK_LEN, 2], &cands),
+        ),
+        ("scores", TensorView::new(Dtype::F32, vec![n, m], &scores)),
     ];
-    let mut tensors = Vec::with_capacity(3);
+    let mut tensors = Vec::with_capacity(views.len());
     for (name, view) in views {
         tensors.push((name, view.map_err(|e| invalid(e.to_string()))?));
     }
@@ -158,11 +204,22 @@ pub fn load(path: &Path) -> Result<Dataset, DatasetError> {
     let depth = tensor("depth_mm", Dtype::U16)?;
     let goal = tensor("goal", Dtype::F32)?;
     let wps = tensor("waypoints", Dtype::F32)?;
+    let cands = tensor("candidates", Dtype::F32)?;
+    let scores = tensor("scores", Dtype::F32)?;
     let (ds, gs, ws) = (depth.shape(), goal.shape(), wps.shape());
+    let (cs, ss) = (cands.shape(), scores.shape());
     let n = gs.first().copied().unwrap_or(0);
-    if ds.len() != 3 || ds[0] != n || gs != [n, 2] || ws != [n, CHUNK_LEN, 2] {
+    let m = SCORE_CANDIDATES;
+    if ds.len() != 3
+        || ds[0] != n
+        || gs != [n, 2]
+        || ws != [n, CHUNK_LEN, 2]
+        || cs != [n, m, CHUNK_LEN, 2]
+        || ss != [n, m]
+    {
         return Err(invalid(format!(
-            "shapes disagree: depth_mm {ds:?}, goal {gs:?}, waypoints {ws:?} (expected [N, H, W], [N, 2], [N, {CHUNK_LEN}, 2])"
+            "shapes disagree: depth_mm {ds:?}, goal {gs:?}, waypoints {ws:?}, candidates {cs:?}, \
+             scores {ss:?} (expected [N, H, W], [N, 2], [N, {CHUNK_LEN}, 2], [N, {m}, {CHUNK_LEN}, 2], [N, {m}])"
         )));
     }
     let f32s = |b: &[u8]| -> Vec<f32> {
@@ -172,9 +229,30 @@ pub fn load(path: &Path) -> Result<Dataset, DatasetError> {
     };
     let goals = f32s(goal.data());
     let flat = f32s(wps.data());
-    if !goals.iter().chain(&flat).all(|v| v.is_finite()) {
-        return Err(invalid("goal or waypoints hold non-finite numbers".into()));
+    let cand_flat = f32s(cands.data());
+    let scores = f32s(scores.data());
+    if !goals
+        .iter()
+        .chain(&flat)
+        .chain(&cand_flat)
+        .chain(&scores)
+        .all(|v| v.is_finite())
+    {
+        return Err(invalid(
+            "goal, waypoints, candidates or scores hold non-finite numbers".into(),
+        ));
     }
+    let chunks = |flat: &[f32]| -> Vec<[[f32; 2]; CHUNK_LEN]> {
+        flat.chunks_exact(CHUNK_LEN * 2)
+            .map(|c| {
+                let mut wp = [[0.0f32; 2]; CHUNK_LEN];
+                for (k, dst) in wp.iter_mut().enumerate() {
+                    *dst = [c[2 * k], c[2 * k + 1]];
+                }
+                wp
+            })
+            .collect()
+    };
     let (height, width) = (u32::try_from(ds[1]), u32::try_from(ds[2]));
     let (Ok(height), Ok(width)) = (height, width) else {
         return Err(invalid(format!(
@@ -191,16 +269,9 @@ pub fn load(path: &Path) -> Result<Dataset, DatasetError> {
             .map(|c| u16::from_le_bytes([c[0], c[1]]))
             .collect(),
         goals: goals.chunks_exact(2).map(|c| [c[0], c[1]]).collect(),
-        waypoints: flat
-            .chunks_exact(CHUNK_LEN * 2)
-            .map(|c| {
-                let mut wp = [[0.0f32; 2]; CHUNK_LEN];
-                for (k, dst) in wp.iter_mut().enumerate() {
-                    *dst = [c[2 * k], c[2 * k + 1]];
-                }
-                wp
-            })
-            .collect(),
+        waypoints: chunks(&flat),
+        candidates: chunks(&cand_flat),
+        scores,
         config: meta.get("config").cloned().unwrap_or_default(),
     })
 }
@@ -216,6 +287,10 @@ mod tests {
             depth_mm: (0..12).map(|v| v * 400).collect(),
             goals: vec![[1.0, -2.0], [0.5, 0.25]],
             waypoints: vec![[[0.1, 0.0]; CHUNK_LEN], [[0.0, -0.1]; CHUNK_LEN]],
+            candidates: (0..2 * SCORE_CANDIDATES)
+                .map(|i| [[0.1 * i as f32, -0.05]; CHUNK_LEN])
+                .collect(),
+            scores: (0..2 * SCORE_CANDIDATES).map(|i| i as f32 - 3.5).collect(),
             config: "{}".into(),
         }
     }

@@ -1,12 +1,16 @@
 //! The NavDP-style diffusion navigation policy, shared by actor, learner and deploy
 //! (REFERENCE §1): depth and goal encoders, a transformer decoder over 24 action tokens,
 //! DDPM with K = 10, the frozen base and fine-tuned decoders with embodiment conditioning,
-//! batched sampling, and checkpoints. The critics come with the RL issue.
+//! batched sampling, the chunk critics (twin Q and the filtering score), and checkpoints.
 
 pub mod bench;
 pub mod checkpoint;
 pub mod config;
+pub mod critic;
 pub mod dataset;
 pub mod diffusion;
+pub mod flops;
+pub mod load;
 pub mod model;
 pub mod sample;
+pub mod weights;

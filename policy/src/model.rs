@@ -13,6 +13,7 @@
 //! | `base.`       | `input`, `pos`, `layers.{i}.{norm1,self_attn,norm2,cross_attn,norm3,ff}`, `norm`, `head` |
 //! | `ft.`         | the same names as `base.`, initialised as an exact copy               |
 //! | `embodiment.` | `table` (z_e), `token` (memory token), and unless soft-prompt-only `delta.fc1`, `delta.fc2`, `film` |
+//! | `score.`      | the filtering score ([`ChunkCritic`](crate::critic::ChunkCritic)): `input`, `pos`, `layers.0.…`, `norm`, `fc1`, `fc2` |
 //!
 //! Attention blocks hold `q`, `k`, `v`, `out`; feed-forward blocks `fc1`, `fc2`; every Linear,
 //! Conv2d and LayerNorm has `weight` and `bias`; `table` has `weight`; `pos` ([H, d_model]) is
@@ -29,6 +30,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::config::{PolicyConfig, PolicyError};
+use crate::critic::ChunkCritic;
 use crate::diffusion::{Ddpm, standard_normal};
 
 /// Parameter groups, each under its own name prefix (see the module docs).
@@ -46,17 +48,20 @@ pub enum Part {
     Ft,
     /// z_e, the delta MLP, the memory-token projection and FiLM.
     Embodiment,
+    /// The filtering score of the pretrained policy (NavDP's critic).
+    Score,
 }
 
 impl Part {
     /// Every part, in checkpoint order.
-    pub const ALL: [Part; 6] = [
+    pub const ALL: [Part; 7] = [
         Part::Encoder,
         Part::Goal,
         Part::Time,
         Part::Base,
         Part::Ft,
         Part::Embodiment,
+        Part::Score,
     ];
 
     /// The tensor-name prefix of this part, including the trailing dot.
@@ -68,6 +73,7 @@ impl Part {
             Part::Base => "base.",
             Part::Ft => "ft.",
             Part::Embodiment => "embodiment.",
+            Part::Score => "score.",
         }
     }
 
@@ -80,7 +86,7 @@ impl Part {
 /// Which parameters an optimiser updates.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Mode {
-    /// Imitation pretraining: encoders, goal, time and the base decoder.
+    /// Imitation pretraining: encoders, goal, time, the base decoder and the filtering score.
     Pretrain,
     /// RL post-training: the ft decoder and the embodiment modules only (REFERENCE §1).
     Rl,
@@ -89,7 +95,13 @@ pub enum Mode {
 impl Mode {
     fn parts(self) -> &'static [Part] {
         match self {
-            Mode::Pretrain => &[Part::Encoder, Part::Goal, Part::Time, Part::Base],
+            Mode::Pretrain => &[
+                Part::Encoder,
+                Part::Goal,
+                Part::Time,
+                Part::Base,
+                Part::Score,
+            ],
             Mode::Rl => &[Part::Ft, Part::Embodiment],
         }
     }
@@ -162,8 +174,13 @@ impl Memory {
         })
     }
 
+    /// [goal; observation] tokens, [N, 1 + obs_tokens, d_model]: what the critics attend to.
+    pub fn tokens(&self) -> Result<Tensor, PolicyError> {
+        Ok(Tensor::cat(&[&self.goal, &self.obs], 1)?)
+    }
+
     /// The same memory cut off from the graph (frozen encoders in RL).
-    fn detach(&self) -> Memory {
+    pub fn detach(&self) -> Memory {
         Memory {
             goal: self.goal.detach(),
             obs: self.obs.detach(),
@@ -210,6 +227,16 @@ fn init_values(init: Init, shape: &Shape, rng: &mut ChaCha8Rng) -> Vec<f32> {
             }
         }
     }
+}
+
+/// A builder whose new variables land in `varmap`, initialised from a ChaCha RNG seeded
+/// with `seed` in creation order (candle's own initialisers draw from an unseeded RNG).
+pub(crate) fn seeded_builder(varmap: &VarMap, seed: u64, device: &Device) -> VarBuilder<'static> {
+    let backend = SeededVarMap {
+        varmap: varmap.clone(),
+        rng: Mutex::new(ChaCha8Rng::seed_from_u64(seed)),
+    };
+    VarBuilder::from_backend(Box::new(backend), DType::F32, device.clone())
 }
 
 impl SimpleBackend for SeededVarMap {
@@ -264,7 +291,7 @@ impl SimpleBackend for SeededVarMap {
 /// kernels have no backward pass (gradients would stop there silently), so training uses the
 /// composed primitives and only inference the fused kernels.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Kernels {
+pub(crate) enum Kernels {
     /// Composed primitives with gradients.
     Differentiable,
     /// Fused kernels, no gradients through norms and softmax.
@@ -273,7 +300,7 @@ enum Kernels {
 
 /// LayerNorm with `weight` and `bias`.
 #[derive(Debug, Clone)]
-struct Norm {
+pub(crate) struct Norm {
     weight: Tensor,
     bias: Tensor,
 }
@@ -281,14 +308,14 @@ struct Norm {
 impl Norm {
     const EPS: f32 = 1e-5;
 
-    fn new(d: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+    pub(crate) fn new(d: usize, vb: VarBuilder) -> candle_core::Result<Self> {
         Ok(Self {
             weight: vb.get_with_hints(d, "weight", Init::Const(1.0))?,
             bias: vb.get_with_hints(d, "bias", Init::Const(0.0))?,
         })
     }
 
-    fn forward(&self, x: &Tensor, kernels: Kernels) -> candle_core::Result<Tensor> {
+    pub(crate) fn forward(&self, x: &Tensor, kernels: Kernels) -> candle_core::Result<Tensor> {
         match kernels {
             Kernels::Differentiable => {
                 candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, Self::EPS)
@@ -414,7 +441,7 @@ impl Attention {
 /// Pre-norm decoder layer: causal self-attention, cross-attention to the memory, ReLU
 /// feed-forward (PyTorch's TransformerDecoderLayer default, as NavDP uses).
 #[derive(Debug, Clone)]
-struct DecoderLayer {
+pub(crate) struct DecoderLayer {
     norm1: Norm,
     self_attn: Attention,
     norm2: Norm,
@@ -425,7 +452,7 @@ struct DecoderLayer {
 }
 
 impl DecoderLayer {
-    fn new(c: &PolicyConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+    pub(crate) fn new(c: &PolicyConfig, vb: VarBuilder) -> candle_core::Result<Self> {
         let d = c.d_model;
         Ok(Self {
             norm1: Norm::new(d, vb.pp("norm1"))?,
@@ -438,7 +465,7 @@ impl DecoderLayer {
         })
     }
 
-    fn forward(
+    pub(crate) fn forward(
         &self,
         x: &Tensor,
         memory: &Tensor,
@@ -566,6 +593,7 @@ pub struct Policy {
     base: Decoder,
     ft: Decoder,
     embodiment: EmbodimentModules,
+    score: ChunkCritic,
     /// [H, H], 0 on and below the diagonal, -inf above.
     causal: Tensor,
     /// Whether the ft path appends the embodiment memory token (b).
@@ -584,7 +612,7 @@ impl std::fmt::Debug for Policy {
 
 /// Copies every `from` variable to the same name under `to`: sets existing variables, creates
 /// missing ones as fresh storage (never aliasing the source).
-fn copy_prefix(varmap: &VarMap, from: &str, to: &str) -> Result<(), PolicyError> {
+pub(crate) fn copy_prefix(varmap: &VarMap, from: &str, to: &str) -> Result<(), PolicyError> {
     let mut data = varmap
         .data()
         .lock()
@@ -613,11 +641,7 @@ impl Policy {
     pub fn new(config: PolicyConfig, device: &Device) -> Result<Policy, PolicyError> {
         config.validate()?;
         let varmap = VarMap::new();
-        let backend = SeededVarMap {
-            varmap: varmap.clone(),
-            rng: Mutex::new(ChaCha8Rng::seed_from_u64(config.seed)),
-        };
-        let vb = VarBuilder::from_backend(Box::new(backend), DType::F32, device.clone());
+        let vb = seeded_builder(&varmap, config.seed, device);
         let c = &config;
         let encoder = DepthEncoder::new(c, vb.pp("encoder"))?;
         let goal = candle_nn::linear(c.action_dim, c.d_model, vb.pp("goal").pp("proj"))?;
@@ -627,6 +651,7 @@ impl Policy {
         copy_prefix(&varmap, Part::Base.prefix(), Part::Ft.prefix())?;
         let ft = Decoder::new(c, vb.pp("ft"))?;
         let embodiment = EmbodimentModules::new(c, vb.pp("embodiment"))?;
+        let score = ChunkCritic::new(c, vb.pp("score"))?;
         let h = c.horizon;
         let mask: Vec<f32> = (0..h * h)
             .map(|i| {
@@ -650,6 +675,7 @@ impl Policy {
             base,
             ft,
             embodiment,
+            score,
             causal,
             embodiment_token: true,
         })
@@ -739,17 +765,24 @@ impl Policy {
                         got: g.dims().to_vec(),
                     });
                 }
-                // REFERENCE §1: norm clipped to goal_clip_m; divided by it so the Linear sees
-                // the unit disc.
+                // REFERENCE §1: norm clipped to goal_clip_m, then in units of goal_scale_m so
+                // that the usual goals (a few metres) reach the Linear at order one.
                 let g = g.to_dtype(DType::F32)?;
                 let norm = g.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?;
-                let scale = norm.clamp(c.goal_clip_m, f64::INFINITY)?.recip()?;
+                let scale = (norm.clamp(c.goal_clip_m, f64::INFINITY)?.recip()?
+                    * (c.goal_clip_m / c.goal_scale_m))?;
                 let g = g.broadcast_mul(&scale)?;
                 self.goal.forward(&g)?.unsqueeze(1)?
             }
             None => Tensor::zeros((b, 1, c.d_model), DType::F32, &self.device)?,
         };
         Ok(Memory { goal, obs })
+    }
+
+    /// The filtering score of chunks [N, H, 2] (network units) with memory rows [N] → [N]:
+    /// higher is a safer chunk that makes more progress (NavDP's critic). Differentiable.
+    pub fn score(&self, memory: &Memory, chunk: &Tensor) -> Result<Tensor, PolicyError> {
+        self.score.forward(memory, chunk)
     }
 
     /// The time token for step k: MLP of the sinusoidal embedding, [1, 1, d_model].
@@ -1046,15 +1079,17 @@ pub(crate) mod tests {
     }
 
     #[test]
-    fn pretrain_gradients_reach_every_encoder_and_base_parameter() {
+    fn pretrain_gradients_reach_every_encoder_base_and_score_parameter() {
         let policy = Policy::new(PolicyConfig::default(), &Device::Cpu).expect("policy");
         let (depth, goal, ids) = inputs(&policy, 2);
         let mem = policy.encode_observation(&depth, Some(&goal)).expect("mem");
         let x = Tensor::randn(0f32, 1f32, (2, 24, 2), &Device::Cpu).expect("x");
-        let loss = policy
+        let denoise = policy
             .epsilon(&x, 8, &mem, &ids, false)
             .and_then(|e| Ok(e.sqr()?.mean_all()?))
             .expect("loss");
+        let score = policy.score(&mem, &x).expect("score").sqr().expect("sq");
+        let loss = (denoise + score.mean_all().expect("mean")).expect("loss");
         let grads = loss.backward().expect("backward");
         let trainable = policy.trainable_vars(Mode::Pretrain).expect("vars");
         let data = policy.varmap().data().lock().expect("lock");

@@ -122,7 +122,8 @@ fn contains(shape: &Shape, p: [f64; 2]) -> bool {
 }
 
 impl TopDownImage {
-    fn put(&mut self, px: u32, py: u32, color: [u8; 3]) {
+    /// Sets one pixel; outside the image it does nothing.
+    pub fn put(&mut self, px: u32, py: u32, color: [u8; 3]) {
         if px < self.width && py < self.height {
             let i = ((py * self.width + px) * 3) as usize;
             self.rgb[i..i + 3].copy_from_slice(&color);

@@ -24,6 +24,16 @@ pub enum RobotId {
 impl RobotId {
     pub const ALL: [RobotId; 3] = [RobotId::Dingo, RobotId::Go2, RobotId::G1];
 
+    /// Position in [`RobotId::ALL`]: the row of the policy's embodiment table and the
+    /// embodiment id in transition records.
+    pub fn index(self) -> usize {
+        match self {
+            RobotId::Dingo => 0,
+            RobotId::Go2 => 1,
+            RobotId::G1 => 2,
+        }
+    }
+
     pub fn as_str(self) -> &'static str {
         match self {
             RobotId::Dingo => "dingo",

@@ -1,2 +1,490 @@
-//! Shared-memory message layouts between actors and the learner (`#[repr(C)]` records,
-//! service names, versioning, validation). Built by the fleet issue; empty until then.
+//! Shared-memory message layouts between the actors and the learner (DESIGN "Processes and
+//! data flow"): `#[repr(C)]` records that actors write in place into loaned iceoryx2 memory,
+//! the service names of a run, the service limits of a fleet, and the validation of every
+//! record a process receives.
+//!
+//! | service                      | payload                         | direction        |
+//! |------------------------------|---------------------------------|------------------|
+//! | `xnavdp/{run}/transitions`   | [`Transition`]                  | actors → learner |
+//! | `xnavdp/{run}/weights`       | `[u8]` with a [`WeightHeader`]  | learner → actors |
+//! | `xnavdp/{run}/control`       | [`Control`]                     | learner → actors |
+//! | `xnavdp/{run}/heartbeat`     | [`Heartbeat`]                   | actors → learner |
+//!
+//! Every record starts with [`MAGIC`] and [`PROTOCOL_VERSION`]; a process drops (and counts)
+//! whatever does not validate, it never trusts another process's bytes.
+
+use iceoryx2::prelude::ZeroCopySend;
+
+pub mod services;
+
+/// "XNAV", little endian: the first four bytes of every record.
+pub const MAGIC: u32 = u32::from_le_bytes(*b"XNAV");
+/// Bumped on every layout change.
+pub const PROTOCOL_VERSION: u32 = 1;
+/// Depth image of a transition (the policy's default camera).
+pub const DEPTH_WIDTH: usize = 64;
+pub const DEPTH_HEIGHT: usize = 48;
+pub const DEPTH_PIXELS: usize = DEPTH_WIDTH * DEPTH_HEIGHT;
+/// Waypoints of an executed chunk (REFERENCE §1).
+pub const CHUNK_LEN: usize = 24;
+/// Largest finite reward a record may carry (the macro reward is clipped to ±100).
+pub const REWARD_LIMIT: f32 = 100.0;
+
+/// Transition flags.
+pub mod flags {
+    /// The episode ended here, by any cause.
+    pub const TERMINAL: u32 = 1;
+    /// It ended by time-out (bootstrap through it, REFERENCE §2 "we").
+    pub const TRUNCATED: u32 = 2;
+    /// From an evaluation episode (best unperturbed candidate).
+    pub const EVAL: u32 = 4;
+    /// The episode succeeded (only with TERMINAL).
+    pub const SUCCESS: u32 = 8;
+    /// Every defined bit.
+    pub const ALL: u32 = TERMINAL | TRUNCATED | EVAL | SUCCESS;
+}
+
+/// What every record starts with.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[type_name("xnavdp::RecordHeader")]
+pub struct RecordHeader {
+    pub magic: u32,
+    pub version: u32,
+    /// The run's id: records of another run are foreign.
+    pub run_id: u64,
+    pub actor_id: u32,
+    pub env_id: u32,
+    /// Per actor, strictly increasing from 0 over everything it sends.
+    pub sequence: u64,
+    /// The weight version that chose the chunk (0 = the pretrained checkpoint).
+    pub policy_version: u64,
+    /// 0 Dingo, 1 Go2, 2 G1.
+    pub embodiment: u32,
+    pub flags: u32,
+    /// The actor's vectorised steps so far (its clock).
+    pub actor_steps: u64,
+}
+
+impl RecordHeader {
+    pub fn new(run_id: u64, actor_id: u32) -> RecordHeader {
+        RecordHeader {
+            magic: MAGIC,
+            version: PROTOCOL_VERSION,
+            run_id,
+            actor_id,
+            env_id: 0,
+            sequence: 0,
+            policy_version: 0,
+            embodiment: 0,
+            flags: 0,
+            actor_steps: 0,
+        }
+    }
+}
+
+/// The macro reward's terms (REFERENCE §5), each summed over the macro step before scaling.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("xnavdp::RewardTerms")]
+pub struct RewardTerms {
+    pub living: f32,
+    pub arrival: f32,
+    pub collision: f32,
+    pub immobility: f32,
+    pub stability: f32,
+    pub progress: f32,
+}
+
+impl RewardTerms {
+    fn values(&self) -> [f32; 6] {
+        [
+            self.living,
+            self.arrival,
+            self.collision,
+            self.immobility,
+            self.stability,
+            self.progress,
+        ]
+    }
+}
+
+/// One macro step of one env: the observation before planning, the executed chunk and the
+/// macro reward (REFERENCE §2). The next observation is the next record of the same env.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("xnavdp::Transition")]
+pub struct Transition {
+    pub header: RecordHeader,
+    /// The goal in the robot frame (m).
+    pub goal: [f32; 2],
+    /// Planar depth (m), row-major, 0 = no reading.
+    pub depth: [f32; DEPTH_PIXELS],
+    /// The executed chunk in the policy's network units (scaled per-step deltas).
+    pub chunk: [[f32; 2]; CHUNK_LEN],
+    /// R (REFERENCE §2).
+    pub reward: f32,
+    pub terms: RewardTerms,
+    /// Control steps executed (L).
+    pub steps: u32,
+}
+
+/// The user header of a weight blob; the payload is the tensors' f32 little-endian bytes in
+/// the order both sides derive from the model config.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[type_name("xnavdp::WeightHeader")]
+pub struct WeightHeader {
+    pub magic: u32,
+    pub version: u32,
+    pub run_id: u64,
+    /// Strictly increasing per run; 1 is the first update.
+    pub policy_version: u64,
+    /// Learner updates so far.
+    pub updates: u64,
+    pub byte_len: u64,
+    /// [`checksum`] of the payload.
+    pub checksum: u64,
+    /// The actor update is active (after the critic-only warm-up).
+    pub actor_updates: u32,
+    pub _pad: u32,
+}
+
+/// What the learner or launcher tells the actors.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[type_name("xnavdp::Control")]
+pub struct Control {
+    pub magic: u32,
+    pub version: u32,
+    pub run_id: u64,
+    /// One of the `CONTROL_*` kinds.
+    pub kind: u32,
+    pub _pad: u32,
+}
+
+/// Stop sending, flush, exit 0.
+pub const CONTROL_SHUTDOWN: u32 = 1;
+
+impl Control {
+    pub fn new(run_id: u64, kind: u32) -> Control {
+        Control {
+            magic: MAGIC,
+            version: PROTOCOL_VERSION,
+            run_id,
+            kind,
+            _pad: 0,
+        }
+    }
+}
+
+/// An actor's periodic sign of life with its counters.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[type_name("xnavdp::Heartbeat")]
+pub struct Heartbeat {
+    pub header: RecordHeader,
+    /// Simulator control steps of all its envs so far.
+    pub env_steps: u64,
+    pub episodes: u64,
+    pub successes: u64,
+    /// Evaluation episodes finished and their successes.
+    pub eval_episodes: u64,
+    pub eval_successes: u64,
+    /// 1 on the actor's last heartbeat: everything it sent precedes it, and
+    /// `header.sequence` is one past its last transition.
+    pub last: u32,
+    pub _pad: u32,
+}
+
+/// Why a received record was rejected.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RecordError {
+    #[error("bad magic {0:#010x}")]
+    Magic(u32),
+    #[error("protocol version {found}, expected {PROTOCOL_VERSION}")]
+    Version { found: u32 },
+    #[error("record of run {found}, this is run {expected}")]
+    ForeignRun { found: u64, expected: u64 },
+    #[error("actor id {found} out of range (fleet of {actors})")]
+    Actor { found: u32, actors: u32 },
+    #[error("env id {found} out of range ({envs} envs per actor)")]
+    Env { found: u32, envs: u32 },
+    #[error("embodiment {0} out of range")]
+    Embodiment(u32),
+    #[error("unknown flag bits {0:#x}")]
+    Flags(u32),
+    #[error("non-finite or out-of-range number in {0}")]
+    Number(&'static str),
+    #[error("weight blob of {found} bytes, expected {expected}")]
+    Length { found: u64, expected: u64 },
+    #[error("weight blob checksum {found:#018x}, header says {expected:#018x}")]
+    Checksum { found: u64, expected: u64 },
+}
+
+/// What a receiver expects of the records of its run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Expect {
+    pub run_id: u64,
+    pub actors: u32,
+    pub envs: u32,
+}
+
+fn check_header(h: &RecordHeader, e: &Expect) -> Result<(), RecordError> {
+    if h.magic != MAGIC {
+        return Err(RecordError::Magic(h.magic));
+    }
+    if h.version != PROTOCOL_VERSION {
+        return Err(RecordError::Version { found: h.version });
+    }
+    if h.run_id != e.run_id {
+        return Err(RecordError::ForeignRun {
+            found: h.run_id,
+            expected: e.run_id,
+        });
+    }
+    if h.actor_id >= e.actors {
+        return Err(RecordError::Actor {
+            found: h.actor_id,
+            actors: e.actors,
+        });
+    }
+    Ok(())
+}
+
+/// Checks everything a learner relies on: header, ids, flags, finite numbers in range.
+pub fn validate_transition(t: &Transition, e: &Expect) -> Result<(), RecordError> {
+    let h = &t.header;
+    check_header(h, e)?;
+    if h.env_id >= e.envs {
+        return Err(RecordError::Env {
+            found: h.env_id,
+            envs: e.envs,
+        });
+    }
+    if h.embodiment > 2 {
+        return Err(RecordError::Embodiment(h.embodiment));
+    }
+    if h.flags & !flags::ALL != 0 {
+        return Err(RecordError::Flags(h.flags & !flags::ALL));
+    }
+    if !t.goal.iter().all(|v| v.is_finite()) {
+        return Err(RecordError::Number("goal"));
+    }
+    if !t.depth.iter().all(|v| v.is_finite() && *v >= 0.0) {
+        return Err(RecordError::Number("depth"));
+    }
+    // Network units are clipped to [-1, 1] by the sampler.
+    if !t
+        .chunk
+        .iter()
+        .flatten()
+        .all(|v| v.is_finite() && v.abs() <= 1.0 + 1e-4)
+    {
+        return Err(RecordError::Number("chunk"));
+    }
+    if !(t.reward.is_finite() && t.reward.abs() <= REWARD_LIMIT) {
+        return Err(RecordError::Number("reward"));
+    }
+    if !t.terms.values().iter().all(|v| v.is_finite()) {
+        return Err(RecordError::Number("reward terms"));
+    }
+    Ok(())
+}
+
+/// Checks a heartbeat's header.
+pub fn validate_heartbeat(b: &Heartbeat, e: &Expect) -> Result<(), RecordError> {
+    check_header(&b.header, e)
+}
+
+/// Checks a weight blob against its header and the expected size.
+pub fn validate_weights(
+    h: &WeightHeader,
+    payload: &[u8],
+    run_id: u64,
+    expected_len: u64,
+) -> Result<(), RecordError> {
+    if h.magic != MAGIC {
+        return Err(RecordError::Magic(h.magic));
+    }
+    if h.version != PROTOCOL_VERSION {
+        return Err(RecordError::Version { found: h.version });
+    }
+    if h.run_id != run_id {
+        return Err(RecordError::ForeignRun {
+            found: h.run_id,
+            expected: run_id,
+        });
+    }
+    let len = payload.len() as u64;
+    if h.byte_len != expected_len || len != expected_len {
+        return Err(RecordError::Length {
+            found: len.min(h.byte_len),
+            expected: expected_len,
+        });
+    }
+    let found = checksum(payload);
+    if found != h.checksum {
+        return Err(RecordError::Checksum {
+            found,
+            expected: h.checksum,
+        });
+    }
+    Ok(())
+}
+
+/// FNV-1a 64 over 8-byte words (then the tail bytes): detects torn or corrupted blobs at
+/// memory speed; not cryptographic.
+pub fn checksum(bytes: &[u8]) -> u64 {
+    const PRIME: u64 = 0x0000_0100_0000_01b3;
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut words = bytes.chunks_exact(8);
+    for w in &mut words {
+        let mut a = [0u8; 8];
+        a.copy_from_slice(w);
+        h = (h ^ u64::from_le_bytes(a)).wrapping_mul(PRIME);
+    }
+    for &b in words.remainder() {
+        h = (h ^ u64::from(b)).wrapping_mul(PRIME);
+    }
+    h
+}
+
+/// The service names of one run: `xnavdp/{run_id:016x}/…`, so two runs never meet.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ServiceNames {
+    pub transitions: String,
+    pub weights: String,
+    pub control: String,
+    pub heartbeat: String,
+}
+
+impl ServiceNames {
+    pub fn new(run_id: u64) -> ServiceNames {
+        let base = format!("xnavdp/{run_id:016x}");
+        ServiceNames {
+            transitions: format!("{base}/transitions"),
+            weights: format!("{base}/weights"),
+            control: format!("{base}/control"),
+            heartbeat: format!("{base}/heartbeat"),
+        }
+    }
+}
+
+/// Service limits derived from the fleet, not iceoryx2's defaults.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ServiceLimits {
+    /// Every actor, a restarted one overlapping its dead predecessor, the learner, the
+    /// launcher.
+    pub max_nodes: usize,
+    pub max_publishers: usize,
+    pub max_subscribers: usize,
+    /// Transitions a subscriber may hold unread.
+    pub transition_buffer: usize,
+}
+
+impl ServiceLimits {
+    pub fn for_fleet(actors: usize, envs_per_actor: usize, round_steps: usize) -> ServiceLimits {
+        let ports = 2 * actors + 2;
+        ServiceLimits {
+            max_nodes: ports + 1,
+            max_publishers: ports,
+            max_subscribers: ports,
+            // The learner drains continuously; a deep buffer would only cost shared memory
+            // (every publisher preallocates buffer × subscribers samples).
+            transition_buffer: (envs_per_actor * round_steps).clamp(64, 256),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn record() -> Transition {
+        Transition {
+            header: RecordHeader::new(7, 1),
+            goal: [1.0, 2.0],
+            depth: [1.5; DEPTH_PIXELS],
+            chunk: [[0.5, -0.25]; CHUNK_LEN],
+            reward: -1.0,
+            terms: RewardTerms::default(),
+            steps: 30,
+        }
+    }
+
+    const EXPECT: Expect = Expect {
+        run_id: 7,
+        actors: 2,
+        envs: 4,
+    };
+
+    #[test]
+    fn a_good_record_passes_and_each_defect_is_named() {
+        validate_transition(&record(), &EXPECT).unwrap();
+        type Spoil = fn(&mut Transition);
+        let cases: Vec<(Spoil, &str)> = vec![
+            (|t| t.header.magic = 0, "magic"),
+            (|t| t.header.version = 2, "version"),
+            (|t| t.header.run_id = 8, "run"),
+            (|t| t.header.actor_id = 2, "actor"),
+            (|t| t.header.env_id = 4, "env"),
+            (|t| t.header.embodiment = 3, "embodiment"),
+            (|t| t.header.flags = 64, "flag"),
+            (|t| t.goal[1] = f32::NAN, "goal"),
+            (|t| t.depth[100] = f32::INFINITY, "depth"),
+            (|t| t.depth[0] = -1.0, "depth"),
+            (|t| t.chunk[3][0] = 2.0, "chunk"),
+            (|t| t.reward = 1e9, "reward"),
+            (|t| t.terms.progress = f32::NAN, "terms"),
+        ];
+        for (spoil, word) in cases {
+            let mut t = record();
+            spoil(&mut t);
+            let e = validate_transition(&t, &EXPECT).unwrap_err();
+            assert!(e.to_string().contains(word), "{word}: {e}");
+        }
+    }
+
+    #[test]
+    fn weight_blobs_are_checked_for_length_and_checksum() {
+        let payload: Vec<u8> = (0..1001u32).map(|i| (i * 7) as u8).collect();
+        let header = WeightHeader {
+            magic: MAGIC,
+            version: PROTOCOL_VERSION,
+            run_id: 3,
+            policy_version: 1,
+            updates: 8,
+            byte_len: payload.len() as u64,
+            checksum: checksum(&payload),
+            actor_updates: 0,
+            _pad: 0,
+        };
+        validate_weights(&header, &payload, 3, 1001).unwrap();
+        assert!(matches!(
+            validate_weights(&header, &payload[..1000], 3, 1001),
+            Err(RecordError::Length { .. })
+        ));
+        let mut torn = payload.clone();
+        torn[500] ^= 1;
+        assert!(matches!(
+            validate_weights(&header, &torn, 3, 1001),
+            Err(RecordError::Checksum { .. })
+        ));
+        assert!(matches!(
+            validate_weights(&header, &payload, 4, 1001),
+            Err(RecordError::ForeignRun { .. })
+        ));
+    }
+
+    #[test]
+    fn runs_have_disjoint_service_names_and_limits_follow_the_fleet() {
+        let (a, b) = (ServiceNames::new(1), ServiceNames::new(2));
+        assert_ne!(a.transitions, b.transitions);
+        assert!(a.weights.starts_with("xnavdp/0000000000000001/"));
+        let small = ServiceLimits::for_fleet(2, 2, 5);
+        let big = ServiceLimits::for_fleet(16, 8, 75);
+        assert!(big.max_publishers > small.max_publishers);
+        assert!(big.transition_buffer >= small.transition_buffer && big.transition_buffer <= 256);
+    }
+}

@@ -1,0 +1,328 @@
+//! The critics' TD update (REFERENCE §3), DDP-style across replay shards: every update
+//! draws one minibatch per shard, computes that shard's gradients (shards in parallel),
+//! averages them (the all-reduce mean), clips the global norm and takes one Adam step; the
+//! Polyak targets follow every `polyak_every` updates.
+//!
+//!   y = r + gamma * (1 - terminal) * min(Q1', Q2')(s', a'),   a' ~ pi(. | s') unperturbed
+//!   L = MSE(Q1(s, a), y) + MSE(Q2(s, a), y)
+
+use candle_core::backprop::GradStore;
+use candle_core::{Device, Tensor};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use xnavdp_policy::config::PolicyError;
+use xnavdp_policy::critic::TwinCritic;
+use xnavdp_policy::diffusion::waypoints_to_network;
+use xnavdp_policy::model::Policy;
+use xnavdp_policy::sample::sample;
+use xnavdp_shm_protocol::{CHUNK_LEN, DEPTH_HEIGHT, DEPTH_PIXELS, DEPTH_WIDTH, Transition};
+
+use crate::optim::{Adam, clip_grad_norm};
+use crate::replay::{Sampled, Shard};
+
+/// Hyperparameters of the critic update (REFERENCE §3 values as defaults).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CriticConfig {
+    /// Discount per macro step.
+    pub gamma: f64,
+    /// Polyak coefficient and how often (in updates) the targets move.
+    pub tau: f64,
+    pub polyak_every: u64,
+    /// Adam learning rate, linear from `lr` to `lr_final` over `lr_decay_updates`.
+    pub lr: f64,
+    pub lr_final: f64,
+    pub lr_decay_updates: u64,
+    pub grad_clip: f64,
+    /// Transitions per shard per update (24).
+    pub minibatch: usize,
+}
+
+impl Default for CriticConfig {
+    fn default() -> Self {
+        CriticConfig {
+            gamma: 0.99,
+            tau: 0.005,
+            polyak_every: 2,
+            lr: 2e-5,
+            lr_final: 1e-5,
+            lr_decay_updates: 10_000,
+            grad_clip: 5.0,
+            minibatch: 24,
+        }
+    }
+}
+
+impl CriticConfig {
+    pub fn lr_at(&self, update: u64) -> f64 {
+        let t = (update as f64 / self.lr_decay_updates.max(1) as f64).min(1.0);
+        self.lr + (self.lr_final - self.lr) * t
+    }
+}
+
+/// What one update measured (means over shards).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct TdStats {
+    pub loss: f64,
+    pub q: f64,
+    pub target: f64,
+    pub grad_norm: f64,
+}
+
+/// One shard's minibatch as tensors.
+struct TdBatch {
+    depth: Tensor,
+    goal: Tensor,
+    chunk: Tensor,
+    reward: Tensor,
+    /// Rows of the non-terminal transitions and their successors' observations.
+    bootstrap: Vec<usize>,
+    next_depth: Option<Tensor>,
+    next_goal: Option<Tensor>,
+    next_embodiment: Vec<u32>,
+}
+
+fn observation(ts: &[&Transition], device: &Device) -> candle_core::Result<(Tensor, Tensor)> {
+    let mut depth = Vec::with_capacity(ts.len() * DEPTH_PIXELS);
+    let mut goal = Vec::with_capacity(ts.len() * 2);
+    for t in ts {
+        depth.extend_from_slice(&t.depth);
+        goal.extend_from_slice(&t.goal);
+    }
+    Ok((
+        Tensor::from_vec(depth, (ts.len(), 1, DEPTH_HEIGHT, DEPTH_WIDTH), device)?,
+        Tensor::from_vec(goal, (ts.len(), 2), device)?,
+    ))
+}
+
+fn td_batch(samples: &[Sampled<'_>], device: &Device) -> candle_core::Result<TdBatch> {
+    let ts: Vec<&Transition> = samples.iter().map(|s| s.transition).collect();
+    let (depth, goal) = observation(&ts, device)?;
+    let chunk: Vec<f32> = ts
+        .iter()
+        .flat_map(|t| t.chunk.iter().flatten())
+        .copied()
+        .collect();
+    let reward: Vec<f32> = ts.iter().map(|t| t.reward).collect();
+    let bootstrap: Vec<usize> = (0..samples.len())
+        .filter(|&i| samples[i].next.is_some())
+        .collect();
+    let next: Vec<&Transition> = samples.iter().filter_map(|s| s.next).collect();
+    let (next_depth, next_goal) = if next.is_empty() {
+        (None, None)
+    } else {
+        let (d, g) = observation(&next, device)?;
+        (Some(d), Some(g))
+    };
+    Ok(TdBatch {
+        depth,
+        goal,
+        chunk: Tensor::from_vec(chunk, (ts.len(), CHUNK_LEN, 2), device)?,
+        reward: Tensor::from_vec(reward, ts.len(), device)?,
+        bootstrap,
+        next_depth,
+        next_goal,
+        next_embodiment: next.iter().map(|t| t.header.embodiment).collect(),
+    })
+}
+
+/// TD target y for every row of `b`.
+fn td_target(
+    policy: &Policy,
+    critic: &TwinCritic,
+    b: &TdBatch,
+    gamma: f64,
+    seed: u64,
+) -> Result<Tensor, PolicyError> {
+    let (Some(depth), Some(goal)) = (&b.next_depth, &b.next_goal) else {
+        return Ok(b.reward.clone());
+    };
+    let c = policy.config();
+    let a_next = sample(policy, depth, goal, &b.next_embodiment, 1, 0, seed)?
+        .goal
+        .squeeze(1)?;
+    let a_next = waypoints_to_network(&a_next, c.action_scale)?.clamp(-1f32, 1f32)?;
+    let memory = policy.encode_observation(depth, Some(goal))?.detach();
+    let q_next = critic.target_min(&memory, &a_next)?.to_vec1::<f32>()?;
+    let mut bootstrap = vec![0f32; b.reward.dims()[0]];
+    for (&row, q) in b.bootstrap.iter().zip(q_next) {
+        bootstrap[row] = (gamma * f64::from(q)) as f32;
+    }
+    let bootstrap = Tensor::from_vec(bootstrap, b.reward.dims()[0], b.reward.device())?;
+    Ok((&b.reward + bootstrap)?)
+}
+
+/// One shard's gradients of L and its statistics.
+fn shard_gradients(
+    policy: &Policy,
+    critic: &TwinCritic,
+    samples: &[Sampled<'_>],
+    config: &CriticConfig,
+    seed: u64,
+) -> Result<(GradStore, TdStats), PolicyError> {
+    let device = policy.device();
+    let b = td_batch(samples, device)?;
+    let y = td_target(policy, critic, &b, config.gamma, seed)?.detach();
+    let memory = policy.encode_observation(&b.depth, Some(&b.goal))?.detach();
+    let (q1, q2) = critic.q(&memory, &b.chunk)?;
+    let loss = ((&q1 - &y)?.sqr()?.mean_all()? + (&q2 - &y)?.sqr()?.mean_all()?)?;
+    let stats = TdStats {
+        loss: f64::from(loss.to_scalar::<f32>()?),
+        q: f64::from(q1.mean_all()?.to_scalar::<f32>()?),
+        target: f64::from(y.mean_all()?.to_scalar::<f32>()?),
+        grad_norm: 0.0,
+    };
+    Ok((loss.backward()?, stats))
+}
+
+/// `updates` critic updates over `shards` (those with usable transitions). Returns the
+/// mean statistics, or `None` when no shard can be sampled yet.
+pub fn critic_updates(
+    policy: &Policy,
+    critic: &TwinCritic,
+    opt: &mut Adam,
+    shards: &[&Shard],
+    updates: usize,
+    config: &CriticConfig,
+    rng: &mut ChaCha8Rng,
+) -> Result<Option<TdStats>, PolicyError> {
+    let vars = critic.trainable_vars()?;
+    let live: Vec<&Shard> = shards
+        .iter()
+        .copied()
+        .filter(|s| s.usable_len() > 0)
+        .collect();
+    if live.is_empty() || updates == 0 {
+        return Ok(None);
+    }
+    let mut total = TdStats::default();
+    for _ in 0..updates {
+        let draws: Vec<(Vec<Sampled<'_>>, u64)> = live
+            .iter()
+            .map(|s| (s.sample(config.minibatch, rng), rng.random()))
+            .collect();
+        let per_shard: Vec<(GradStore, TdStats)> = draws
+            .par_iter()
+            .map(|(samples, seed)| shard_gradients(policy, critic, samples, config, *seed))
+            .collect::<Result<_, _>>()?;
+        // All-reduce mean of the shards' gradients.
+        let n = per_shard.len() as f64;
+        let mut stats = TdStats::default();
+        let mut parts = per_shard.into_iter();
+        let (mut grads, first) = parts.next().expect("at least one live shard");
+        let mut sums: Vec<Option<Tensor>> =
+            vars.iter().map(|v| grads.remove(v.as_tensor())).collect();
+        stats.loss += first.loss;
+        stats.q += first.q;
+        stats.target += first.target;
+        for (mut g, s) in parts {
+            stats.loss += s.loss;
+            stats.q += s.q;
+            stats.target += s.target;
+            for (sum, v) in sums.iter_mut().zip(&vars) {
+                if let Some(x) = g.remove(v.as_tensor()) {
+                    *sum = Some(match sum.take() {
+                        Some(acc) => (acc + x)?,
+                        None => x,
+                    });
+                }
+            }
+        }
+        for (sum, v) in sums.into_iter().zip(&vars) {
+            if let Some(sum) = sum {
+                grads.insert(v.as_tensor(), (sum / n)?);
+            }
+        }
+        stats.grad_norm = clip_grad_norm(&mut grads, &vars, config.grad_clip)?;
+        opt.step(&grads, config.lr_at(opt.steps()))?;
+        if opt.steps().is_multiple_of(config.polyak_every.max(1)) {
+            critic.polyak(config.tau)?;
+        }
+        total.loss += stats.loss / n;
+        total.q += stats.q / n;
+        total.target += stats.target / n;
+        total.grad_norm += stats.grad_norm;
+    }
+    let u = updates as f64;
+    Ok(Some(TdStats {
+        loss: total.loss / u,
+        q: total.q / u,
+        target: total.target / u,
+        grad_norm: total.grad_norm / u,
+    }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use xnavdp_policy::config::PolicyConfig;
+    use xnavdp_shm_protocol::{RecordHeader, RewardTerms, flags};
+
+    fn record(env: u32, seq: u64, reward: f32, flags: u32) -> Transition {
+        let mut header = RecordHeader::new(1, 0);
+        header.env_id = env;
+        header.sequence = seq;
+        header.flags = flags;
+        Transition {
+            header,
+            goal: [2.0, (seq % 3) as f32],
+            depth: [1.0 + (seq % 4) as f32; DEPTH_PIXELS],
+            chunk: [[0.2, 0.05 * (seq % 5) as f32]; CHUNK_LEN],
+            reward,
+            terms: RewardTerms::default(),
+            steps: 30,
+        }
+    }
+
+    #[test]
+    fn td_updates_fit_terminal_rewards_and_bootstrap_through_successors() {
+        let config = PolicyConfig {
+            d_model: 32,
+            decoder_layers: 1,
+            ff: 64,
+            ..PolicyConfig::default()
+        };
+        let policy = Policy::new(config.clone(), &Device::Cpu).unwrap();
+        let critic = TwinCritic::new(&config, 5, &Device::Cpu).unwrap();
+        let mut opt = Adam::new(critic.trainable_vars().unwrap(), Default::default()).unwrap();
+        // Shard A: terminal rewards of 2; shard B: a chain whose last step is terminal.
+        let mut a = Shard::new(1, 50);
+        for seq in 0..20 {
+            a.push(&record(0, seq, 2.0, flags::TERMINAL));
+        }
+        let mut b = Shard::new(1, 50);
+        for seq in 0..20 {
+            let f = if seq % 4 == 3 { flags::TERMINAL } else { 0 };
+            b.push(&record(0, seq, 1.0, f));
+        }
+        let td = CriticConfig {
+            lr: 3e-3,
+            lr_final: 3e-3,
+            minibatch: 8,
+            ..CriticConfig::default()
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let first = critic_updates(&policy, &critic, &mut opt, &[&a, &b], 5, &td, &mut rng)
+            .unwrap()
+            .unwrap();
+        let mut last = first;
+        for _ in 0..30 {
+            last = critic_updates(&policy, &critic, &mut opt, &[&a, &b], 5, &td, &mut rng)
+                .unwrap()
+                .unwrap();
+        }
+        assert!(last.loss < first.loss / 5.0, "{first:?} -> {last:?}");
+        // Bootstrapped targets exceed the bare reward of 1 once Q is positive.
+        assert!(last.target > 1.4, "{last:?}");
+        assert_eq!(opt.steps(), 155);
+        let empty = Shard::new(1, 4);
+        assert!(
+            critic_updates(&policy, &critic, &mut opt, &[&empty], 3, &td, &mut rng)
+                .unwrap()
+                .is_none()
+        );
+    }
+}

@@ -1,0 +1,605 @@
+//! The learner process (DESIGN "Processes and data flow"): receives and validates
+//! transitions into one replay shard per actor, runs a round of critic updates after every
+//! `round_steps` vectorised steps of each live actor (the paper's synchronous mode; actors
+//! may run `max_policy_lag` rounds ahead), broadcasts the versioned weights, and writes
+//! metrics and atomic checkpoints (weights, Adam moments, RNG state, counters).
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use candle_core::Tensor;
+use iceoryx2::prelude::*;
+use iceoryx2::service::ipc::Service as Ipc;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use xnavdp_policy::checkpoint::{self, CheckpointError};
+use xnavdp_policy::config::PolicyError;
+use xnavdp_policy::critic::TwinCritic;
+use xnavdp_policy::load::{LoadError, load_policy};
+use xnavdp_policy::model::{Mode, Part, Policy};
+use xnavdp_policy::weights;
+use xnavdp_shm_protocol::services::{self, IpcError, ipc};
+use xnavdp_shm_protocol::{
+    CONTROL_SHUTDOWN, Control, DEPTH_PIXELS, Expect, Heartbeat, MAGIC, PROTOCOL_VERSION,
+    ServiceLimits, ServiceNames, WeightHeader, checksum, validate_heartbeat, validate_transition,
+};
+
+use crate::critic_update::{CriticConfig, TdStats, critic_updates};
+use crate::optim::{Adam, AdamConfig};
+use crate::replay::Shard;
+
+/// What the learner does (REFERENCE §2–3 values as defaults).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LearnerConfig {
+    pub critic: CriticConfig,
+    /// Transitions kept per env ring (250).
+    pub replay_capacity: usize,
+    /// Usable transitions a shard needs before it joins the updates.
+    pub replay_warmup: usize,
+    /// Updates per round (8 minibatches of 24 = 192 transitions per shard).
+    pub updates_per_round: usize,
+    /// A numbered checkpoint every this many rounds (`latest` is rewritten every round).
+    pub checkpoint_every: u64,
+    /// An actor silent this long is left out of the round's quorum (dead or restarting).
+    pub stale_actor_s: f64,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        LearnerConfig {
+            critic: CriticConfig::default(),
+            replay_capacity: 250,
+            replay_warmup: 192,
+            updates_per_round: 8,
+            checkpoint_every: 50,
+            stale_actor_s: 10.0,
+        }
+    }
+}
+
+/// Everything one learner process needs.
+pub struct LearnerRun<'a> {
+    pub run_id: u64,
+    pub actors: u32,
+    pub envs_per_actor: u32,
+    /// Vectorised steps per round of each actor.
+    pub round_steps: u64,
+    pub pretrained: &'a Path,
+    pub critic_seed: u64,
+    pub seed: u64,
+    /// metrics.jsonl, checkpoints/ and learner.json go here.
+    pub run_dir: &'a Path,
+    /// Stop after this many updates, rounds or seconds (whichever comes first).
+    pub max_updates: Option<u64>,
+    pub max_rounds: Option<u64>,
+    pub max_seconds: Option<f64>,
+    /// Continue from `run_dir/checkpoints/latest.safetensors`.
+    pub resume: bool,
+    pub config: LearnerConfig,
+}
+
+/// Per-actor counters.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ShardSummary {
+    pub received: u64,
+    pub dropped: u64,
+    pub held: usize,
+}
+
+/// What the learner did.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct LearnerSummary {
+    pub rounds: u64,
+    pub updates: u64,
+    pub version: u64,
+    pub rejected: u64,
+    pub shards: Vec<ShardSummary>,
+    pub stop: String,
+}
+
+/// One line of metrics.jsonl.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct RoundMetrics {
+    pub round: u64,
+    pub version: u64,
+    pub updates: u64,
+    pub seconds: f64,
+    pub received: u64,
+    pub rejected: u64,
+    pub dropped: u64,
+    pub replay: usize,
+    pub env_steps: u64,
+    pub env_steps_per_s: f64,
+    pub episodes: u64,
+    pub successes: u64,
+    pub eval_episodes: u64,
+    pub eval_successes: u64,
+    pub critic: Option<TdStats>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum LearnerError {
+    #[error(transparent)]
+    Ipc(#[from] IpcError),
+    #[error(transparent)]
+    Policy(#[from] PolicyError),
+    #[error(transparent)]
+    Load(#[from] LoadError),
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+    #[error("candle: {0}")]
+    Candle(#[from] candle_core::Error),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("cannot resume: {0}")]
+    Resume(String),
+    #[error("{0}")]
+    Config(String),
+}
+
+/// Counters that a checkpoint carries across a resume.
+#[derive(Clone, Copy, Debug, Default)]
+struct Counters {
+    rounds: u64,
+    version: u64,
+}
+
+struct State {
+    policy: Policy,
+    critic: TwinCritic,
+    opt: Adam,
+    rng: ChaCha8Rng,
+    counters: Counters,
+}
+
+const OPT_PREFIX: &str = "optim.critic.";
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> LearnerError + '_ {
+    move |source| LearnerError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+fn save_checkpoint(state: &State, path: &Path, run_id: u64) -> Result<(), LearnerError> {
+    let mut tensors: Vec<(String, Tensor)> = Vec::new();
+    for varmap in [state.policy.varmap(), state.critic.varmap()] {
+        let data = varmap
+            .data()
+            .lock()
+            .map_err(|_| LearnerError::Config("variable map lock poisoned".into()))?;
+        tensors.extend(data.iter().map(|(n, v)| (n.clone(), v.as_tensor().clone())));
+    }
+    let (moments, t) = state.opt.state(OPT_PREFIX);
+    tensors.extend(moments);
+    let extra = BTreeMap::from([
+        ("run_id".to_string(), run_id.to_string()),
+        ("rounds".to_string(), state.counters.rounds.to_string()),
+        (
+            "policy_version".to_string(),
+            state.counters.version.to_string(),
+        ),
+        ("optimizer_steps".to_string(), t.to_string()),
+        ("rng_seed".to_string(), hex(&state.rng.get_seed())),
+        ("rng_stream".to_string(), state.rng.get_stream().to_string()),
+        (
+            "rng_word_pos".to_string(),
+            state.rng.get_word_pos().to_string(),
+        ),
+    ]);
+    let config = serde_json::to_string(state.policy.config())
+        .map_err(|e| LearnerError::Config(e.to_string()))?;
+    checkpoint::save(path, &tensors, &config, &extra)?;
+    Ok(())
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+fn unhex(s: &str) -> Option<[u8; 32]> {
+    let mut out = [0u8; 32];
+    if s.len() != 64 {
+        return None;
+    }
+    for (i, o) in out.iter_mut().enumerate() {
+        *o = u8::from_str_radix(s.get(2 * i..2 * i + 2)?, 16).ok()?;
+    }
+    Some(out)
+}
+
+fn resume_state(path: &Path, run_id: u64, state: &mut State) -> Result<(), LearnerError> {
+    let meta = checkpoint::read_meta(path)?;
+    let get = |k: &str| {
+        meta.extra
+            .get(k)
+            .ok_or_else(|| LearnerError::Resume(format!("{} has no `{k}` entry", path.display())))
+    };
+    let num = |k: &str| -> Result<u64, LearnerError> {
+        get(k)?
+            .parse()
+            .map_err(|_| LearnerError::Resume(format!("{}: `{k}` is not a number", path.display())))
+    };
+    if num("run_id")? != run_id {
+        return Err(LearnerError::Resume(format!(
+            "{} belongs to another run",
+            path.display()
+        )));
+    }
+    let parts: Vec<&str> = Part::ALL
+        .iter()
+        .map(|p| p.prefix().trim_end_matches('.'))
+        .collect();
+    checkpoint::load_parts_into(path, state.policy.varmap(), &parts)?;
+    checkpoint::load_parts_into(path, state.critic.varmap(), &["critic"])?;
+    let (_, tensors) = checkpoint::load(path, state.policy.device())?;
+    let moments: Vec<(String, Tensor)> = tensors
+        .into_iter()
+        .filter(|(n, _)| n.starts_with(OPT_PREFIX))
+        .collect();
+    state
+        .opt
+        .load_state(&moments, OPT_PREFIX, num("optimizer_steps")?)
+        .map_err(LearnerError::Resume)?;
+    let seed = unhex(get("rng_seed")?)
+        .ok_or_else(|| LearnerError::Resume("rng_seed is not 32 hex bytes".into()))?;
+    let word_pos: u128 = get("rng_word_pos")?
+        .parse()
+        .map_err(|_| LearnerError::Resume("rng_word_pos is not a number".into()))?;
+    state.rng = ChaCha8Rng::from_seed(seed);
+    state.rng.set_stream(num("rng_stream")?);
+    state.rng.set_word_pos(word_pos);
+    state.counters = Counters {
+        rounds: num("rounds")?,
+        version: num("policy_version")?,
+    };
+    Ok(())
+}
+
+struct Ports {
+    node: Node<Ipc>,
+    transitions: iceoryx2::port::subscriber::Subscriber<Ipc, xnavdp_shm_protocol::Transition, ()>,
+    weights: iceoryx2::port::publisher::Publisher<Ipc, [u8], WeightHeader>,
+    control: iceoryx2::port::publisher::Publisher<Ipc, Control, ()>,
+    heartbeat: iceoryx2::port::subscriber::Subscriber<Ipc, Heartbeat, ()>,
+}
+
+fn open_ports(run: &LearnerRun<'_>, blob_len: usize) -> Result<Ports, LearnerError> {
+    let names = ServiceNames::new(run.run_id);
+    let limits = ServiceLimits::for_fleet(
+        run.actors as usize,
+        run.envs_per_actor as usize,
+        run.round_steps as usize,
+    );
+    let node = NodeBuilder::new()
+        .name(&NodeName::new("xnavdp-learner").map_err(ipc("name the learner node"))?)
+        .create::<Ipc>()
+        .map_err(ipc("create the learner node"))?;
+    let transitions = services::transitions(&node, &names, &limits)?
+        .subscriber_builder()
+        .buffer_size(limits.transition_buffer)
+        .create()
+        .map_err(ipc("create the transition subscriber"))?;
+    let weights = services::weights(&node, &names, &limits)?
+        .publisher_builder()
+        .initial_max_slice_len(blob_len)
+        .max_loaned_samples(1)
+        .create()
+        .map_err(ipc("create the weight publisher"))?;
+    let control = services::control(&node, &names, &limits)?
+        .publisher_builder()
+        .create()
+        .map_err(ipc("create the control publisher"))?;
+    let heartbeat = services::heartbeat(&node, &names, &limits)?
+        .subscriber_builder()
+        .create()
+        .map_err(ipc("create the heartbeat subscriber"))?;
+    Ok(Ports {
+        node,
+        transitions,
+        weights,
+        control,
+        heartbeat,
+    })
+}
+
+fn broadcast(
+    ports: &Ports,
+    vars: &[candle_core::Var],
+    run_id: u64,
+    version: u64,
+    updates: u64,
+) -> Result<(), LearnerError> {
+    let len = weights::byte_len(vars);
+    let sample = ports
+        .weights
+        .loan_slice_uninit(len)
+        .map_err(ipc("loan the weight blob"))?;
+    let mut sample = sample.write_from_fn(|_| 0u8);
+    weights::write(vars, sample.payload_mut())?;
+    let sum = checksum(sample.payload());
+    *sample.user_header_mut() = WeightHeader {
+        magic: MAGIC,
+        version: PROTOCOL_VERSION,
+        run_id,
+        policy_version: version,
+        updates,
+        byte_len: len as u64,
+        checksum: sum,
+        actor_updates: 0,
+        _pad: 0,
+    };
+    sample.send().map_err(ipc("send the weight blob"))?;
+    Ok(())
+}
+
+/// Runs the learner until a budget is spent or SIGINT/SIGTERM; then tells the actors to
+/// stop, writes the last checkpoint and returns its counters.
+pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> {
+    let c = &run.config;
+    if run.actors == 0 || run.envs_per_actor == 0 || run.round_steps == 0 {
+        return Err(LearnerError::Config(
+            "actors, envs per actor and round steps must be positive".into(),
+        ));
+    }
+    let policy = load_policy(run.pretrained)?;
+    let pc = policy.config().clone();
+    if pc.depth_width * pc.depth_height != DEPTH_PIXELS {
+        return Err(LearnerError::Config(format!(
+            "the policy's camera is {}x{}, transition records carry {DEPTH_PIXELS} pixels",
+            pc.depth_width, pc.depth_height
+        )));
+    }
+    let critic = TwinCritic::new(&pc, run.critic_seed, policy.device())?;
+    let opt = Adam::new(critic.trainable_vars()?, AdamConfig::default())?;
+    let mut state = State {
+        policy,
+        critic,
+        opt,
+        rng: ChaCha8Rng::seed_from_u64(run.seed ^ 0x1ea7_0000),
+        counters: Counters::default(),
+    };
+    let ckpt_dir = run.run_dir.join("checkpoints");
+    std::fs::create_dir_all(&ckpt_dir).map_err(io_err(&ckpt_dir))?;
+    let latest = ckpt_dir.join("latest.safetensors");
+    if run.resume {
+        resume_state(&latest, run.run_id, &mut state)?;
+        eprintln!(
+            "learner: resumed from {} at round {}, version {}",
+            latest.display(),
+            state.counters.rounds,
+            state.counters.version
+        );
+    }
+    let mut vars = state.policy.trainable_vars(Mode::Rl)?;
+    vars.extend(state.critic.trainable_vars()?);
+    let ports = open_ports(&run, weights::byte_len(&vars))?;
+    if state.counters.version > 0 {
+        broadcast(
+            &ports,
+            &vars,
+            run.run_id,
+            state.counters.version,
+            state.opt.steps(),
+        )?;
+    }
+
+    let expect = Expect {
+        run_id: run.run_id,
+        actors: run.actors,
+        envs: run.envs_per_actor,
+    };
+    let n = run.actors as usize;
+    let mut shards: Vec<Shard> = (0..n)
+        .map(|_| Shard::new(run.envs_per_actor as usize, c.replay_capacity))
+        .collect();
+    let mut new_since_round = vec![0u64; n];
+    let mut last_seen: Vec<Option<Instant>> = vec![None; n];
+    let mut beats: Vec<Option<Heartbeat>> = vec![None; n];
+    let mut rejected = 0u64;
+    let quota = run.round_steps * u64::from(run.envs_per_actor);
+    let stale = Duration::from_secs_f64(c.stale_actor_s);
+    let metrics_path = run.run_dir.join("metrics.jsonl");
+    let mut metrics = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&metrics_path)
+        .map_err(io_err(&metrics_path))?;
+    let start = Instant::now();
+    let mut round_started = Instant::now();
+    let mut rounds_this_run = 0u64;
+
+    let stop = loop {
+        if ports.node.wait(Duration::from_millis(1)).is_err() {
+            break "signal";
+        }
+        while let Some(sample) = ports
+            .transitions
+            .receive()
+            .map_err(ipc("receive transitions"))?
+        {
+            let t = sample.payload();
+            match validate_transition(t, &expect) {
+                Ok(()) => {
+                    let a = t.header.actor_id as usize;
+                    shards[a].push(t);
+                    new_since_round[a] += 1;
+                    last_seen[a] = Some(Instant::now());
+                }
+                Err(e) => {
+                    rejected += 1;
+                    if rejected <= 10 {
+                        eprintln!("learner: rejected a transition: {e}");
+                    }
+                }
+            }
+        }
+        while let Some(sample) = ports
+            .heartbeat
+            .receive()
+            .map_err(ipc("receive heartbeats"))?
+        {
+            let b = *sample.payload();
+            if validate_heartbeat(&b, &expect).is_ok() {
+                let a = b.header.actor_id as usize;
+                last_seen[a] = Some(Instant::now());
+                beats[a] = Some(b);
+            } else {
+                rejected += 1;
+            }
+        }
+        let live: Vec<usize> = (0..n)
+            .filter(|&a| last_seen[a].is_some_and(|t| t.elapsed() < stale))
+            .collect();
+        let ready = live
+            .iter()
+            .filter(|&&a| new_since_round[a] >= quota)
+            .count();
+        let due = ready > 0 && (ready == live.len() || round_started.elapsed() > stale);
+        if !due {
+            if run
+                .max_seconds
+                .is_some_and(|s| start.elapsed().as_secs_f64() >= s)
+            {
+                break "max-seconds";
+            }
+            continue;
+        }
+
+        // One round: critic updates on the shards past their warm-up, then the broadcast.
+        let warm: Vec<&Shard> = shards
+            .iter()
+            .filter(|s| s.usable_len() >= c.replay_warmup.max(1))
+            .collect();
+        let stats = critic_updates(
+            &state.policy,
+            &state.critic,
+            &mut state.opt,
+            &warm,
+            if warm.is_empty() {
+                0
+            } else {
+                c.updates_per_round
+            },
+            &c.critic,
+            &mut state.rng,
+        )?;
+        state.counters.rounds += 1;
+        state.counters.version += 1;
+        rounds_this_run += 1;
+        for count in &mut new_since_round {
+            *count = count.saturating_sub(quota);
+        }
+        round_started = Instant::now();
+        broadcast(
+            &ports,
+            &vars,
+            run.run_id,
+            state.counters.version,
+            state.opt.steps(),
+        )?;
+
+        let sum = |f: fn(&Heartbeat) -> u64| beats.iter().flatten().map(f).sum::<u64>();
+        let seconds = start.elapsed().as_secs_f64();
+        let line = RoundMetrics {
+            round: state.counters.rounds,
+            version: state.counters.version,
+            updates: state.opt.steps(),
+            seconds,
+            received: shards.iter().map(|s| s.received).sum(),
+            rejected,
+            dropped: shards.iter().map(|s| s.dropped).sum(),
+            replay: shards.iter().map(Shard::len).sum(),
+            env_steps: sum(|b| b.env_steps),
+            env_steps_per_s: sum(|b| b.env_steps) as f64 / seconds.max(1e-9),
+            episodes: sum(|b| b.episodes),
+            successes: sum(|b| b.successes),
+            eval_episodes: sum(|b| b.eval_episodes),
+            eval_successes: sum(|b| b.eval_successes),
+            critic: stats,
+        };
+        let json = serde_json::to_string(&line).map_err(|e| LearnerError::Config(e.to_string()))?;
+        writeln!(metrics, "{json}").map_err(io_err(&metrics_path))?;
+        save_checkpoint(&state, &latest, run.run_id)?;
+        if c.checkpoint_every > 0 && state.counters.rounds.is_multiple_of(c.checkpoint_every) {
+            let numbered = ckpt_dir.join(format!("round-{:06}.safetensors", state.counters.rounds));
+            save_checkpoint(&state, &numbered, run.run_id)?;
+        }
+        if run.max_updates.is_some_and(|u| state.opt.steps() >= u) {
+            break "max-updates";
+        }
+        if run.max_rounds.is_some_and(|r| rounds_this_run >= r) {
+            break "max-rounds";
+        }
+        if run
+            .max_seconds
+            .is_some_and(|s| start.elapsed().as_secs_f64() >= s)
+        {
+            break "max-seconds";
+        }
+    };
+
+    ports
+        .control
+        .send_copy(Control::new(run.run_id, CONTROL_SHUTDOWN))
+        .map_err(ipc("send shutdown"))?;
+    // Drain: every live actor finishes its step, sends its last heartbeat, and everything it
+    // sent before is received here (or counted as dropped).
+    let drain_until = Instant::now() + Duration::from_secs_f64(c.stale_actor_s);
+    let mut finished = vec![false; n];
+    while Instant::now() < drain_until {
+        while let Some(sample) = ports
+            .transitions
+            .receive()
+            .map_err(ipc("receive transitions"))?
+        {
+            let t = sample.payload();
+            match validate_transition(t, &expect) {
+                Ok(()) => shards[t.header.actor_id as usize].push(t),
+                Err(_) => rejected += 1,
+            }
+        }
+        while let Some(sample) = ports
+            .heartbeat
+            .receive()
+            .map_err(ipc("receive heartbeats"))?
+        {
+            let b = *sample.payload();
+            if validate_heartbeat(&b, &expect).is_ok() && b.last == 1 {
+                let a = b.header.actor_id as usize;
+                let behind = b.header.sequence.saturating_sub(shards[a].next_sequence());
+                shards[a].dropped += behind;
+                finished[a] = true;
+            }
+        }
+        let pending =
+            (0..n).any(|a| !finished[a] && last_seen[a].is_some_and(|t| t.elapsed() < stale));
+        if !pending {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    save_checkpoint(&state, &latest, run.run_id)?;
+    Ok(LearnerSummary {
+        rounds: state.counters.rounds,
+        updates: state.opt.steps(),
+        version: state.counters.version,
+        rejected,
+        shards: shards
+            .iter()
+            .map(|s| ShardSummary {
+                received: s.received,
+                dropped: s.dropped,
+                held: s.len(),
+            })
+            .collect(),
+        stop: stop.to_string(),
+    })
+}

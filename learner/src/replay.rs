@@ -1,0 +1,180 @@
+//! Replay shards (REFERENCE §2): one per actor, a ring of the newest `capacity` transitions
+//! per env. The next observation of a transition is the next record of the same env's ring,
+//! so a transition can be sampled for TD once its successor has arrived, or when it is
+//! terminal (no bootstrap). Time-outs are terminal in the record but carry TRUNCATED: the
+//! env resets right after them and the next record starts a new episode, so no honest
+//! successor exists and they are not sampled.
+
+use std::collections::VecDeque;
+
+use rand::Rng;
+use xnavdp_shm_protocol::{Transition, flags};
+
+/// One actor's replay.
+pub struct Shard {
+    rings: Vec<VecDeque<Box<Transition>>>,
+    capacity: usize,
+    /// Highest sequence number seen, for the dropped count.
+    last_sequence: Option<u64>,
+    pub received: u64,
+    /// Sequence numbers skipped: sent by the actor but never received.
+    pub dropped: u64,
+}
+
+/// A sampled transition and, unless it is terminal, its successor's observation.
+pub struct Sampled<'a> {
+    pub transition: &'a Transition,
+    pub next: Option<&'a Transition>,
+}
+
+impl Shard {
+    pub fn new(envs: usize, capacity: usize) -> Shard {
+        Shard {
+            rings: (0..envs)
+                .map(|_| VecDeque::with_capacity(capacity))
+                .collect(),
+            capacity,
+            last_sequence: None,
+            received: 0,
+            dropped: 0,
+        }
+    }
+
+    /// Stores a validated transition (its env id is in range), evicting the env's oldest.
+    pub fn push(&mut self, t: &Transition) {
+        let seq = t.header.sequence;
+        match self.last_sequence {
+            Some(last) if seq > last + 1 => self.dropped += seq - last - 1,
+            _ => {}
+        }
+        self.last_sequence = Some(self.last_sequence.map_or(seq, |l| l.max(seq)));
+        self.received += 1;
+        let ring = &mut self.rings[t.header.env_id as usize];
+        if ring.len() == self.capacity {
+            ring.pop_front();
+        }
+        ring.push_back(Box::new(*t));
+    }
+
+    /// One past the highest sequence number received.
+    pub fn next_sequence(&self) -> u64 {
+        self.last_sequence.map_or(0, |s| s + 1)
+    }
+
+    /// Transitions held.
+    pub fn len(&self) -> usize {
+        self.rings.iter().map(VecDeque::len).sum()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Every held transition, env by env, oldest first (for dumps).
+    pub fn iter(&self) -> impl Iterator<Item = &Transition> {
+        self.rings.iter().flat_map(|r| r.iter().map(|b| &**b))
+    }
+
+    fn usable(ring: &VecDeque<Box<Transition>>, i: usize) -> bool {
+        let f = ring[i].header.flags;
+        if f & flags::TRUNCATED != 0 {
+            return false;
+        }
+        f & flags::TERMINAL != 0 || i + 1 < ring.len()
+    }
+
+    /// Transitions that can be sampled now.
+    pub fn usable_len(&self) -> usize {
+        self.rings
+            .iter()
+            .map(|r| (0..r.len()).filter(|&i| Self::usable(r, i)).count())
+            .sum()
+    }
+
+    /// `n` usable transitions drawn uniformly with replacement; empty when none is usable.
+    pub fn sample<R: Rng>(&self, n: usize, rng: &mut R) -> Vec<Sampled<'_>> {
+        let index: Vec<(usize, usize)> = self
+            .rings
+            .iter()
+            .enumerate()
+            .flat_map(|(e, r)| {
+                (0..r.len())
+                    .filter(move |&i| Self::usable(r, i))
+                    .map(move |i| (e, i))
+            })
+            .collect();
+        if index.is_empty() {
+            return Vec::new();
+        }
+        (0..n)
+            .map(|_| {
+                let (e, i) = index[rng.random_range(0..index.len())];
+                let ring = &self.rings[e];
+                let transition = &*ring[i];
+                let terminal = transition.header.flags & flags::TERMINAL != 0;
+                Sampled {
+                    transition,
+                    next: (!terminal).then(|| &*ring[i + 1]),
+                }
+            })
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use xnavdp_shm_protocol::{CHUNK_LEN, DEPTH_PIXELS, RecordHeader, RewardTerms};
+
+    fn record(env: u32, seq: u64, flags: u32) -> Transition {
+        let mut header = RecordHeader::new(1, 0);
+        header.env_id = env;
+        header.sequence = seq;
+        header.flags = flags;
+        Transition {
+            header,
+            goal: [seq as f32, 0.0],
+            depth: [1.0; DEPTH_PIXELS],
+            chunk: [[0.0; 2]; CHUNK_LEN],
+            reward: 0.0,
+            terms: RewardTerms::default(),
+            steps: 1,
+        }
+    }
+
+    #[test]
+    fn rings_evict_the_oldest_and_successors_come_from_the_same_env() {
+        let mut shard = Shard::new(2, 3);
+        for seq in 0..10u64 {
+            shard.push(&record((seq % 2) as u32, seq, 0));
+        }
+        assert_eq!(shard.len(), 6);
+        // The newest of each env has no successor yet.
+        assert_eq!(shard.usable_len(), 4);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        for s in shard.sample(50, &mut rng) {
+            let next = s.next.expect("non-terminal");
+            assert_eq!(next.header.env_id, s.transition.header.env_id);
+            assert_eq!(next.header.sequence, s.transition.header.sequence + 2);
+        }
+        assert_eq!(shard.dropped, 0);
+    }
+
+    #[test]
+    fn terminal_records_need_no_successor_truncated_ones_are_not_sampled_gaps_count() {
+        let mut shard = Shard::new(1, 10);
+        shard.push(&record(0, 0, flags::TERMINAL));
+        shard.push(&record(0, 1, flags::TERMINAL | flags::TRUNCATED));
+        shard.push(&record(0, 5, 0));
+        assert_eq!(shard.dropped, 3);
+        assert_eq!(shard.usable_len(), 1);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let s = shard.sample(4, &mut rng);
+        assert!(
+            s.iter()
+                .all(|s| s.transition.header.sequence == 0 && s.next.is_none())
+        );
+        assert!(Shard::new(1, 4).sample(3, &mut rng).is_empty());
+    }
+}

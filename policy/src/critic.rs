@@ -1,0 +1,305 @@
+//! Chunk critics (REFERENCE §3): a network that scores an action chunk in a state, used
+//! twice over.
+//!
+//! - [`ChunkCritic`]: attention over the observation memory and the chunk's tokens
+//!   (non-causal), mean-pooled, MLP, one scalar. The policy owns one under `score.`: the
+//!   NavDP-style filtering score, trained in pretraining on clearance labels, with which the
+//!   pretrained baseline picks among its own samples.
+//! - [`TwinCritic`]: two independent Q(s, a) critics, each with its own Polyak target copy
+//!   (TD3-style; the reference shares a trunk, REFERENCE §3 "we"). Tensor names
+//!   `critic.q{1,2}.…` and `critic.target{1,2}.…`, in their own [`VarMap`] so that the
+//!   policy's optimiser never sees them; a checkpoint stores them as part `critic`.
+//!
+//! Chunks enter as the policy's network units ([N, H, 2] scaled per-step deltas, as the
+//! replay stores them), memory as [`Memory`] rows, one per chunk.
+
+use candle_core::{D, Device, Module, Tensor, Var};
+use candle_nn::{Init, Linear, VarBuilder, VarMap};
+
+use crate::config::{PolicyConfig, PolicyError};
+use crate::model::{DecoderLayer, Kernels, Memory, Norm, copy_prefix, seeded_builder};
+
+/// Attention layers of every critic.
+pub const CRITIC_LAYERS: usize = 1;
+
+/// Q(s, a) or the filtering score: chunk tokens attend to each other and to the memory.
+#[derive(Debug, Clone)]
+pub struct ChunkCritic {
+    input: Linear,
+    /// [H, d_model].
+    pos: Tensor,
+    layers: Vec<DecoderLayer>,
+    norm: Norm,
+    fc1: Linear,
+    fc2: Linear,
+    /// [H, H] zeros: every chunk token sees every other (non-causal).
+    open: Tensor,
+}
+
+impl ChunkCritic {
+    pub(crate) fn new(c: &PolicyConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+        let d = c.d_model;
+        let pos = vb.get_with_hints(
+            (c.horizon, d),
+            "pos",
+            Init::Randn {
+                mean: 0.0,
+                stdev: 0.02,
+            },
+        )?;
+        let layers = (0..CRITIC_LAYERS)
+            .map(|i| DecoderLayer::new(c, vb.pp("layers").pp(i)))
+            .collect::<candle_core::Result<_>>()?;
+        Ok(Self {
+            input: candle_nn::linear(c.action_dim, d, vb.pp("input"))?,
+            pos,
+            layers,
+            norm: Norm::new(d, vb.pp("norm"))?,
+            fc1: candle_nn::linear(d, d, vb.pp("fc1"))?,
+            fc2: candle_nn::linear(d, 1, vb.pp("fc2"))?,
+            open: Tensor::zeros((c.horizon, c.horizon), candle_core::DType::F32, vb.device())?,
+        })
+    }
+
+    /// chunk [N, H, 2] (network units) with memory rows [N] → values [N]. Differentiable.
+    pub fn forward(&self, memory: &Memory, chunk: &Tensor) -> Result<Tensor, PolicyError> {
+        let n = memory.len();
+        let (h, a) = self
+            .open
+            .dims2()
+            .map(|(h, _)| (h, self.input.weight().dims()[1]))?;
+        if chunk.dims() != [n, h, a] {
+            return Err(PolicyError::Shape {
+                what: "critic chunk",
+                expected: format!("[{n}, {h}, {a}]"),
+                got: chunk.dims().to_vec(),
+            });
+        }
+        let mem = memory.tokens()?;
+        let mut x = self.input.forward(chunk)?.broadcast_add(&self.pos)?;
+        for layer in &self.layers {
+            x = layer.forward(&x, &mem, &self.open, Kernels::Differentiable)?;
+        }
+        let pooled = self.norm.forward(&x, Kernels::Differentiable)?.mean(1)?;
+        let q = self.fc2.forward(&self.fc1.forward(&pooled)?.silu()?)?;
+        Ok(q.squeeze(D::Minus1)?)
+    }
+}
+
+/// Twin critics with Polyak targets (REFERENCE §3).
+pub struct TwinCritic {
+    varmap: VarMap,
+    q: [ChunkCritic; 2],
+    target: [ChunkCritic; 2],
+}
+
+impl std::fmt::Debug for TwinCritic {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TwinCritic").finish_non_exhaustive()
+    }
+}
+
+const ONLINE: [&str; 2] = ["critic.q1.", "critic.q2."];
+const TARGET: [&str; 2] = ["critic.target1.", "critic.target2."];
+
+impl TwinCritic {
+    /// Two independently initialised critics sized like `config` (seeded by `seed`), each
+    /// target an exact copy of its critic.
+    pub fn new(config: &PolicyConfig, seed: u64, device: &Device) -> Result<Self, PolicyError> {
+        config.validate()?;
+        let varmap = VarMap::new();
+        let vb = seeded_builder(&varmap, seed, device);
+        let q = [
+            ChunkCritic::new(config, vb.pp("critic").pp("q1"))?,
+            ChunkCritic::new(config, vb.pp("critic").pp("q2"))?,
+        ];
+        for (from, to) in ONLINE.iter().zip(TARGET) {
+            copy_prefix(&varmap, from, to)?;
+        }
+        let target = [
+            ChunkCritic::new(config, vb.pp("critic").pp("target1"))?,
+            ChunkCritic::new(config, vb.pp("critic").pp("target2"))?,
+        ];
+        Ok(Self { varmap, q, target })
+    }
+
+    /// Every variable (online and target), for checkpoints.
+    pub fn varmap(&self) -> &VarMap {
+        &self.varmap
+    }
+
+    /// (Q1, Q2)(s, a), each [N]. Differentiable in the online critics.
+    pub fn q(&self, memory: &Memory, chunk: &Tensor) -> Result<(Tensor, Tensor), PolicyError> {
+        Ok((
+            self.q[0].forward(memory, chunk)?,
+            self.q[1].forward(memory, chunk)?,
+        ))
+    }
+
+    /// min(Q1, Q2)(s, a) of the online critics, no gradient: candidate selection.
+    pub fn q_min(&self, memory: &Memory, chunk: &Tensor) -> Result<Tensor, PolicyError> {
+        let (q1, q2) = self.q(memory, chunk)?;
+        Ok(q1.minimum(&q2)?.detach())
+    }
+
+    /// min(Q1', Q2')(s', a') of the targets, no gradient: the TD bootstrap.
+    pub fn target_min(&self, memory: &Memory, chunk: &Tensor) -> Result<Tensor, PolicyError> {
+        let q1 = self.target[0].forward(memory, chunk)?;
+        let q2 = self.target[1].forward(memory, chunk)?;
+        Ok(q1.minimum(&q2)?.detach())
+    }
+
+    /// The online critics' variables, sorted by name: what the optimiser updates.
+    pub fn trainable_vars(&self) -> Result<Vec<Var>, PolicyError> {
+        self.vars_under(&ONLINE)
+    }
+
+    fn vars_under(&self, prefixes: &[&str]) -> Result<Vec<Var>, PolicyError> {
+        let data =
+            self.varmap.data().lock().map_err(|_| {
+                PolicyError::InvalidRequest("critic variable map lock poisoned".into())
+            })?;
+        let mut named: Vec<(&String, &Var)> = data
+            .iter()
+            .filter(|(name, _)| prefixes.iter().any(|p| name.starts_with(p)))
+            .collect();
+        named.sort_by(|a, b| a.0.cmp(b.0));
+        Ok(named.into_iter().map(|(_, v)| v.clone()).collect())
+    }
+
+    /// theta' <- tau * theta + (1 - tau) * theta' for both targets (REFERENCE §3).
+    pub fn polyak(&self, tau: f64) -> Result<(), PolicyError> {
+        let data =
+            self.varmap.data().lock().map_err(|_| {
+                PolicyError::InvalidRequest("critic variable map lock poisoned".into())
+            })?;
+        for (online, target) in ONLINE.iter().zip(TARGET) {
+            for (name, var) in data.iter().filter(|(n, _)| n.starts_with(online)) {
+                let tname = format!("{target}{}", &name[online.len()..]);
+                let tvar = data.get(&tname).ok_or_else(|| {
+                    PolicyError::InvalidRequest(format!("critic target {tname} is missing"))
+                })?;
+                let mixed = ((var.as_tensor() * tau)? + (tvar.as_tensor() * (1.0 - tau))?)?;
+                tvar.set(&mixed.detach())?;
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::Policy;
+    use crate::model::tests::max_abs_diff;
+
+    fn small() -> PolicyConfig {
+        PolicyConfig {
+            d_model: 32,
+            decoder_layers: 1,
+            ff: 64,
+            ..PolicyConfig::default()
+        }
+    }
+
+    fn memory(policy: &Policy, n: usize) -> Memory {
+        let c = policy.config();
+        let depth = Tensor::rand(
+            0f32,
+            5.0,
+            (n, 1, c.depth_height, c.depth_width),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let goal = Tensor::rand(-5f32, 5.0, (n, 2), &Device::Cpu).unwrap();
+        policy.encode_observation(&depth, Some(&goal)).unwrap()
+    }
+
+    #[test]
+    fn twin_critics_are_independent_with_exact_targets_and_polyak_mixes() {
+        let config = small();
+        let policy = Policy::new(config.clone(), &Device::Cpu).unwrap();
+        let critic = TwinCritic::new(&config, 1, &Device::Cpu).unwrap();
+        let m = memory(&policy, 5);
+        let chunk = Tensor::rand(-1f32, 1.0, (5, config.horizon, 2), &Device::Cpu).unwrap();
+        let (q1, q2) = critic.q(&m, &chunk).unwrap();
+        assert_eq!(q1.dims(), [5]);
+        assert!(max_abs_diff(&q1, &q2) > 1e-4, "the two critics differ");
+        let online_min = critic.q_min(&m, &chunk).unwrap();
+        assert_eq!(
+            max_abs_diff(&critic.target_min(&m, &chunk).unwrap(), &online_min),
+            0.0
+        );
+
+        // Move the online critics, then mix half way: the target lands exactly in between.
+        let vars = critic.trainable_vars().unwrap();
+        assert!(!vars.is_empty());
+        let before: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().copy().unwrap()).collect();
+        for v in &vars {
+            v.set(&(v.as_tensor() + 0.5).unwrap()).unwrap();
+        }
+        critic.polyak(0.5).unwrap();
+        let data = critic.varmap().data().lock().unwrap();
+        let name = "critic.q1.fc2.bias";
+        let online = data[name].as_tensor().to_vec1::<f32>().unwrap()[0];
+        let target = data["critic.target1.fc2.bias"]
+            .as_tensor()
+            .to_vec1::<f32>()
+            .unwrap()[0];
+        let old = before[vars
+            .iter()
+            .position(|v| v.as_tensor().id() == data[name].as_tensor().id())
+            .unwrap()]
+        .to_vec1::<f32>()
+        .unwrap()[0];
+        assert!((online - old - 0.5).abs() < 1e-6);
+        assert!((target - (old + 0.25)).abs() < 1e-6, "{target} vs {old}");
+    }
+
+    #[test]
+    fn gradients_of_the_td_loss_reach_only_the_online_critics() {
+        let config = small();
+        let policy = Policy::new(config.clone(), &Device::Cpu).unwrap();
+        let critic = TwinCritic::new(&config, 2, &Device::Cpu).unwrap();
+        let m = memory(&policy, 4).detach();
+        let chunk = Tensor::rand(-1f32, 1.0, (4, config.horizon, 2), &Device::Cpu).unwrap();
+        let y = critic.target_min(&m, &chunk).unwrap();
+        let (q1, q2) = critic.q(&m, &chunk).unwrap();
+        let loss = ((q1 - (&y + 1.0))
+            .unwrap()
+            .sqr()
+            .unwrap()
+            .mean_all()
+            .unwrap()
+            + (q2 - (&y + 1.0))
+                .unwrap()
+                .sqr()
+                .unwrap()
+                .mean_all()
+                .unwrap())
+        .unwrap();
+        let grads = loss.backward().unwrap();
+        let data = critic.varmap().data().lock().unwrap();
+        for (name, var) in data.iter() {
+            let has = grads.get(var.as_tensor()).is_some();
+            assert_eq!(has, !name.contains("target"), "{name}");
+        }
+        for var in policy.varmap().all_vars() {
+            assert!(
+                grads.get(var.as_tensor()).is_none(),
+                "the policy got a gradient"
+            );
+        }
+    }
+
+    #[test]
+    fn a_wrong_chunk_shape_is_an_error() {
+        let config = small();
+        let policy = Policy::new(config.clone(), &Device::Cpu).unwrap();
+        let critic = TwinCritic::new(&config, 3, &Device::Cpu).unwrap();
+        let m = memory(&policy, 2);
+        let chunk = Tensor::zeros((2, 12, 2), candle_core::DType::F32, &Device::Cpu).unwrap();
+        let e = critic.q(&m, &chunk).unwrap_err();
+        assert!(e.to_string().contains("critic chunk"), "{e}");
+    }
+}

@@ -1,0 +1,111 @@
+//! Opening a run's four services with the same quality of service in every process (a
+//! service only opens when the opener's settings fit the creator's).
+
+use iceoryx2::node::Node;
+use iceoryx2::prelude::ServiceName;
+use iceoryx2::service::ipc::Service as Ipc;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
+
+use crate::{Control, Heartbeat, ServiceLimits, ServiceNames, Transition, WeightHeader};
+
+/// An iceoryx2 failure, with what was being done.
+#[derive(Debug, thiserror::Error)]
+#[error("iceoryx2: cannot {what}: {detail}")]
+pub struct IpcError {
+    pub what: String,
+    pub detail: String,
+}
+
+/// Wraps any iceoryx2 error with a description of the step.
+pub fn ipc<E: std::fmt::Debug>(what: impl Into<String>) -> impl FnOnce(E) -> IpcError {
+    let what = what.into();
+    move |e| IpcError {
+        what,
+        detail: format!("{e:?}"),
+    }
+}
+
+fn name(s: &str) -> Result<ServiceName, IpcError> {
+    ServiceName::new(s).map_err(ipc(format!("use the service name {s}")))
+}
+
+pub type TransitionService = PortFactory<Ipc, Transition, ()>;
+pub type WeightService = PortFactory<Ipc, [u8], WeightHeader>;
+pub type ControlService = PortFactory<Ipc, Control, ()>;
+pub type HeartbeatService = PortFactory<Ipc, Heartbeat, ()>;
+
+/// Transitions: many actors publish, the learner subscribes; a full buffer overwrites the
+/// oldest record, which the learner then counts as dropped from the sequence numbers.
+pub fn transitions(
+    node: &Node<Ipc>,
+    names: &ServiceNames,
+    l: &ServiceLimits,
+) -> Result<TransitionService, IpcError> {
+    node.service_builder(&name(&names.transitions)?)
+        .publish_subscribe::<Transition>()
+        .max_publishers(l.max_publishers)
+        .max_subscribers(l.max_subscribers)
+        .max_nodes(l.max_nodes)
+        .subscriber_max_buffer_size(l.transition_buffer)
+        .history_size(0)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(ipc("open the transition service"))
+}
+
+/// Weights: latest-only (buffer and history of one), so a new or restarted actor gets the
+/// newest blob at once.
+pub fn weights(
+    node: &Node<Ipc>,
+    names: &ServiceNames,
+    l: &ServiceLimits,
+) -> Result<WeightService, IpcError> {
+    node.service_builder(&name(&names.weights)?)
+        .publish_subscribe::<[u8]>()
+        .user_header::<WeightHeader>()
+        .max_publishers(2)
+        .max_subscribers(l.max_subscribers)
+        .max_nodes(l.max_nodes)
+        .subscriber_max_buffer_size(1)
+        .history_size(1)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(ipc("open the weight service"))
+}
+
+/// Control: the learner and the launcher tell the actors to stop; history keeps the last
+/// word for actors that connect late.
+pub fn control(
+    node: &Node<Ipc>,
+    names: &ServiceNames,
+    l: &ServiceLimits,
+) -> Result<ControlService, IpcError> {
+    node.service_builder(&name(&names.control)?)
+        .publish_subscribe::<Control>()
+        .max_publishers(4)
+        .max_subscribers(l.max_subscribers)
+        .max_nodes(l.max_nodes)
+        .subscriber_max_buffer_size(4)
+        .history_size(1)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(ipc("open the control service"))
+}
+
+/// Heartbeats: actors to the learner, newest wins.
+pub fn heartbeat(
+    node: &Node<Ipc>,
+    names: &ServiceNames,
+    l: &ServiceLimits,
+) -> Result<HeartbeatService, IpcError> {
+    node.service_builder(&name(&names.heartbeat)?)
+        .publish_subscribe::<Heartbeat>()
+        .max_publishers(l.max_publishers)
+        .max_subscribers(l.max_subscribers)
+        .max_nodes(l.max_nodes)
+        .subscriber_max_buffer_size(64)
+        .history_size(0)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(ipc("open the heartbeat service"))
+}

@@ -1,0 +1,528 @@
+//! `xnavdp train` (the launcher), `xnavdp actor` and `xnavdp learner`: one run folder,
+//! one learner process and N actor processes talking over iceoryx2.
+//!
+//! Run folder `runs/NAME/`: `config.toml` (everything, editable before `--resume`),
+//! `run.json` (the run id), `metrics.jsonl` (one line per round), `checkpoints/`, `logs/`
+//! (one file per process), `actors/actor-I.jsonl` (each incarnation's summary) and
+//! `learner.json`.
+
+use std::io::{BufRead, IsTerminal, Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use iceoryx2::prelude::*;
+use iceoryx2::service::ipc::Service as Ipc;
+use serde::{Deserialize, Serialize};
+use xnavdp_actor::env::EnvConfig;
+use xnavdp_actor::process::{ActorConfig, ActorRun, run_actor};
+use xnavdp_learner::critic_update::CriticConfig;
+use xnavdp_learner::process::{LearnerConfig, LearnerRun, run_learner};
+use xnavdp_scenes::split::{self, Split};
+
+use crate::scenes_cmd::write_file;
+
+/// Everything a run is, as `config.toml`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    pub preset: String,
+    pub actors: u32,
+    pub seed: u64,
+    /// The pretrained policy every process starts from.
+    pub pretrained: PathBuf,
+    /// Stop after this many critic updates / minutes (the first reached).
+    pub max_updates: Option<u64>,
+    pub max_minutes: Option<f64>,
+    /// Restarts of one actor before the launcher gives up on the run.
+    pub max_restarts: u32,
+    pub actor: ActorConfig,
+    pub learner: LearnerConfig,
+}
+
+/// The shipped pretrained checkpoint, relative to the repository.
+pub const SHIPPED_CHECKPOINT: &str = "checkpoints/navdp-tiny.safetensors";
+
+impl TrainConfig {
+    /// `paper`: REFERENCE §2–3 values. `quick`: the same algorithm scaled for a 2-core
+    /// machine (paper values in the comments).
+    pub fn preset(name: &str) -> Result<TrainConfig> {
+        let paper = TrainConfig {
+            preset: name.into(),
+            actors: 8,
+            seed: 0,
+            pretrained: SHIPPED_CHECKPOINT.into(),
+            max_updates: Some(10_000),
+            max_minutes: None,
+            max_restarts: 10,
+            actor: ActorConfig::default(),
+            learner: LearnerConfig::default(),
+        };
+        match name {
+            "paper" => Ok(paper),
+            "quick" => Ok(TrainConfig {
+                actors: 2,
+                max_updates: Some(200),
+                actor: ActorConfig {
+                    env: EnvConfig {
+                        envs: 2,          // 8
+                        episode_pool: 16, // 64
+                        ..EnvConfig::default()
+                    },
+                    goal_candidates: 4,      // 8
+                    perturbed_candidates: 4, // 8
+                    warmup_steps: 8,         // 3000
+                    first_switch: 40,        // 30,000
+                    switch_every: 30,        // 24,000
+                    round_steps: 4,          // 75
+                    weight_timeout_s: 60.0,
+                    ..ActorConfig::default()
+                },
+                learner: LearnerConfig {
+                    critic: CriticConfig {
+                        lr: 3e-4,               // 2e-5
+                        lr_final: 1e-4,         // 1e-5
+                        lr_decay_updates: 1000, // 10,000
+                        minibatch: 8,           // 24
+                        ..CriticConfig::default()
+                    },
+                    replay_warmup: 8,     // 192
+                    updates_per_round: 4, // 8
+                    checkpoint_every: 25, // 50
+                    ..LearnerConfig::default()
+                },
+                ..paper
+            }),
+            other => bail!("unknown preset `{other}` (expected quick or paper)"),
+        }
+    }
+
+    fn read(dir: &Path) -> Result<TrainConfig> {
+        let path = dir.join("config.toml");
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        toml::from_str(&text)
+            .with_context(|| format!("{} is not a valid run config", path.display()))
+    }
+}
+
+#[derive(Serialize, Deserialize)]
+struct RunInfo {
+    run_id: u64,
+}
+
+fn read_run_id(dir: &Path) -> Result<u64> {
+    let path = dir.join("run.json");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("cannot read {}", path.display()))?;
+    let info: RunInfo = serde_json::from_str(&text)
+        .with_context(|| format!("{} is not a valid run file", path.display()))?;
+    Ok(info.run_id)
+}
+
+#[derive(Args)]
+pub struct TrainArgs {
+    /// Built-in preset: quick (minutes on a laptop) or paper.
+    #[arg(long, default_value = "quick")]
+    preset: String,
+    /// Actor processes (default: the preset's).
+    #[arg(long)]
+    actors: Option<u32>,
+    /// The run folder to create.
+    #[arg(long, required_unless_present = "resume", conflicts_with = "resume")]
+    out: Option<PathBuf>,
+    /// Continue the run in this folder from its last checkpoint.
+    #[arg(long)]
+    resume: Option<PathBuf>,
+    /// The pretrained checkpoint (default: the shipped one).
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// Stop after this many minutes.
+    #[arg(long)]
+    minutes: Option<f64>,
+    /// Stop after this many critic updates.
+    #[arg(long)]
+    updates: Option<u64>,
+    #[arg(long)]
+    seed: Option<u64>,
+}
+
+#[derive(Args)]
+pub struct ActorArgs {
+    #[arg(long)]
+    run_dir: PathBuf,
+    #[arg(long)]
+    actor_id: u32,
+    /// How many times the launcher has started this actor (sequence numbers stay unique).
+    #[arg(long, default_value_t = 0)]
+    incarnation: u64,
+    /// Stop after this many vectorised steps.
+    #[arg(long)]
+    max_steps: Option<u64>,
+}
+
+#[derive(Args)]
+pub struct LearnerArgs {
+    #[arg(long)]
+    run_dir: PathBuf,
+    #[arg(long)]
+    resume: bool,
+}
+
+fn critic_seed(c: &TrainConfig) -> u64 {
+    c.seed.wrapping_add(0xc217)
+}
+
+pub fn actor(args: ActorArgs) -> Result<()> {
+    let config = TrainConfig::read(&args.run_dir)?;
+    let run_id = read_run_id(&args.run_dir)?;
+    if args.actor_id >= config.actors {
+        bail!(
+            "actor id {} out of range: the run has {} actors",
+            args.actor_id,
+            config.actors
+        );
+    }
+    let scenes = split::entries(Split::Train);
+    let entry = &scenes[(config.seed as usize + args.actor_id as usize) % scenes.len()];
+    eprintln!(
+        "actor {} (incarnation {}): scene {}, {} envs",
+        args.actor_id, args.incarnation, entry.id, config.actor.env.envs
+    );
+    // The pid lets operators (and the crash test) find this incarnation.
+    let actors_dir = args.run_dir.join("actors");
+    std::fs::create_dir_all(&actors_dir)?;
+    write_file(
+        &actors_dir.join(format!("actor-{}.pid", args.actor_id)),
+        &std::process::id().to_string(),
+    )?;
+    let summary = run_actor(ActorRun {
+        run_id,
+        actor_id: args.actor_id,
+        actors: config.actors,
+        scene: entry.generate(),
+        checkpoint: &config.pretrained,
+        critic_seed: critic_seed(&config),
+        seed: config
+            .seed
+            .wrapping_mul(1_000_003)
+            .wrapping_add(u64::from(args.actor_id) << 16 | args.incarnation),
+        sequence_start: args.incarnation << 40,
+        max_steps: args.max_steps,
+        config: config.actor.clone(),
+    })?;
+    let path = actors_dir.join(format!("actor-{}.jsonl", args.actor_id));
+    let mut file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&path)?;
+    writeln!(file, "{}", serde_json::to_string(&summary)?)?;
+    eprintln!(
+        "actor {}: {} steps, {} transitions sent, stopped ({})",
+        args.actor_id, summary.steps, summary.sent, summary.stop
+    );
+    Ok(())
+}
+
+pub fn learner(args: LearnerArgs) -> Result<()> {
+    let config = TrainConfig::read(&args.run_dir)?;
+    let run_id = read_run_id(&args.run_dir)?;
+    let summary = run_learner(LearnerRun {
+        run_id,
+        actors: config.actors,
+        envs_per_actor: config.actor.env.envs as u32,
+        round_steps: config.actor.round_steps,
+        pretrained: &config.pretrained,
+        critic_seed: critic_seed(&config),
+        seed: config.seed,
+        run_dir: &args.run_dir,
+        max_updates: config.max_updates,
+        max_rounds: None,
+        max_seconds: config.max_minutes.map(|m| m * 60.0),
+        resume: args.resume,
+        config: config.learner.clone(),
+    })?;
+    write_file(
+        &args.run_dir.join("learner.json"),
+        &serde_json::to_string_pretty(&summary)?,
+    )?;
+    eprintln!(
+        "learner: {} rounds, {} updates, stopped ({})",
+        summary.rounds, summary.updates, summary.stop
+    );
+    Ok(())
+}
+
+/// One child process the launcher owns.
+struct Proc {
+    child: Child,
+    log: PathBuf,
+}
+
+fn spawn(args: Vec<String>, log: PathBuf) -> Result<Proc> {
+    let exe = std::env::current_exe().context("cannot find the xnavdp executable")?;
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log)
+        .with_context(|| format!("cannot open {}", log.display()))?;
+    let child = Command::new(exe)
+        .args(&args)
+        .stdin(Stdio::null())
+        .stdout(file.try_clone()?)
+        .stderr(file)
+        .spawn()
+        .context("cannot start a child process")?;
+    Ok(Proc { child, log })
+}
+
+/// Asks a child to stop (SIGTERM: iceoryx2 nodes see it as a termination request).
+fn terminate(child: &Child) {
+    // SAFETY: kill(2) with a pid we own and a valid signal number has no memory effects.
+    unsafe {
+        libc::kill(child.id() as libc::pid_t, libc::SIGTERM);
+    }
+}
+
+/// Removes the iceoryx2 resources of dead processes (a killed earlier run, a crashed actor).
+fn clean_stale(node: &Node<Ipc>) {
+    let state = node.try_cleanup_dead_nodes();
+    if state.cleanups > 0 || state.failed_cleanups > 0 {
+        eprintln!(
+            "cleaned the iceoryx2 resources of {} dead processes ({} failed)",
+            state.cleanups, state.failed_cleanups
+        );
+    }
+}
+
+/// The newest complete line of metrics.jsonl since `offset`.
+fn newest_metrics(path: &Path, offset: &mut u64) -> Option<serde_json::Value> {
+    let mut file = std::fs::File::open(path).ok()?;
+    file.seek(SeekFrom::Start(*offset)).ok()?;
+    let mut reader = std::io::BufReader::new(file);
+    let mut newest = None;
+    let mut line = String::new();
+    while reader.read_line(&mut line).ok()? > 0 {
+        if !line.ends_with('\n') {
+            break;
+        }
+        *offset += line.len() as u64;
+        newest = serde_json::from_str(&line).ok().or(newest);
+        line.clear();
+    }
+    newest
+}
+
+fn status_line(m: &serde_json::Value) -> String {
+    let f = |k: &str| m[k].as_f64().unwrap_or(0.0);
+    let eval = if f("eval_episodes") > 0.0 {
+        format!(
+            "{:.0}% of {}",
+            100.0 * f("eval_successes") / f("eval_episodes"),
+            f("eval_episodes")
+        )
+    } else {
+        "-".into()
+    };
+    let loss = m["critic"]["loss"]
+        .as_f64()
+        .map_or("-".into(), |l| format!("{l:.3}"));
+    format!(
+        "round {:>4}  v{:<4} updates {:>5}  env steps/s {:>6.0}  replay {:>5}  critic loss {loss}  q {:.2}  eval SR {eval}  ({:.0} s)",
+        f("round"),
+        f("version"),
+        f("updates"),
+        f("env_steps_per_s"),
+        f("replay"),
+        m["critic"]["q"].as_f64().unwrap_or(0.0),
+        f("seconds"),
+    )
+}
+
+pub fn train(args: TrainArgs) -> Result<()> {
+    let (dir, config, run_id, resume) = match (&args.out, &args.resume) {
+        (_, Some(dir)) => {
+            let mut config = TrainConfig::read(dir)?;
+            let run_id = read_run_id(dir)?;
+            if !dir.join("checkpoints/latest.safetensors").exists() {
+                bail!("{} has no checkpoint to resume from", dir.display());
+            }
+            // A new budget for the continued run (counted from the run's start).
+            if args.updates.is_some() || args.minutes.is_some() {
+                config.max_updates = args.updates;
+                config.max_minutes = args.minutes;
+                write_file(&dir.join("config.toml"), &toml::to_string(&config)?)?;
+            }
+            (dir.clone(), config, run_id, true)
+        }
+        (Some(dir), None) => {
+            if dir.join("config.toml").exists() {
+                bail!(
+                    "{} already holds a run: continue it with --resume {0} or choose another --out",
+                    dir.display()
+                );
+            }
+            let mut config = TrainConfig::preset(&args.preset)?;
+            if let Some(n) = args.actors {
+                config.actors = n;
+            }
+            if let Some(p) = &args.checkpoint {
+                config.pretrained = p.clone();
+            }
+            if let Some(s) = args.seed {
+                config.seed = s;
+            }
+            if args.updates.is_some() || args.minutes.is_some() {
+                config.max_updates = args.updates;
+                config.max_minutes = args.minutes;
+            }
+            if config.actors == 0 {
+                bail!("--actors must be at least 1");
+            }
+            if !config.pretrained.exists() {
+                bail!(
+                    "the pretrained checkpoint {} does not exist (run from the repository root, or pass --checkpoint)",
+                    config.pretrained.display()
+                );
+            }
+            config.pretrained = config.pretrained.canonicalize()?;
+            std::fs::create_dir_all(dir.join("logs"))?;
+            write_file(&dir.join("config.toml"), &toml::to_string(&config)?)?;
+            let run_id = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)?
+                .as_nanos() as u64
+                ^ u64::from(std::process::id()) << 32;
+            write_file(
+                &dir.join("run.json"),
+                &serde_json::to_string(&RunInfo { run_id })?,
+            )?;
+            (dir.clone(), config, run_id, false)
+        }
+        (None, None) => bail!("give --out DIR for a new run or --resume DIR"),
+    };
+    let dir_s = dir.to_string_lossy().into_owned();
+    let node = NodeBuilder::new()
+        .name(&NodeName::new("xnavdp-train").map_err(|e| anyhow::anyhow!("{e:?}"))?)
+        .create::<Ipc>()
+        .map_err(|e| anyhow::anyhow!("cannot create the launcher's iceoryx2 node: {e:?}"))?;
+    clean_stale(&node);
+    std::fs::create_dir_all(dir.join("logs"))?;
+    eprintln!(
+        "run {run_id:016x} in {}: {} actors x {} envs, preset {}, {}",
+        dir.display(),
+        config.actors,
+        config.actor.env.envs,
+        config.preset,
+        if resume { "resumed" } else { "new" }
+    );
+
+    let mut learner_args = vec!["learner".to_string(), "--run-dir".into(), dir_s.clone()];
+    if resume {
+        learner_args.push("--resume".into());
+    }
+    let mut learner = spawn(learner_args, dir.join("logs/learner.log"))?;
+    let actor_args = |i: u32, incarnation: u64| {
+        vec![
+            "actor".to_string(),
+            "--run-dir".into(),
+            dir_s.clone(),
+            "--actor-id".into(),
+            i.to_string(),
+            "--incarnation".into(),
+            incarnation.to_string(),
+        ]
+    };
+    let mut incarnation: Vec<u64> = vec![0; config.actors as usize];
+    let mut restarts = vec![0u32; config.actors as usize];
+    let mut actors: Vec<Option<Proc>> = (0..config.actors)
+        .map(|i| spawn(actor_args(i, 0), dir.join(format!("logs/actor-{i}.log"))).map(Some))
+        .collect::<Result<_>>()?;
+
+    let tty = std::io::stderr().is_terminal();
+    let metrics = dir.join("metrics.jsonl");
+    let mut offset = std::fs::metadata(&metrics).map_or(0, |m| m.len());
+    let started = Instant::now();
+    let mut interrupted = false;
+    let learner_status = loop {
+        if node.wait(Duration::from_millis(200)).is_err() && !interrupted {
+            interrupted = true;
+            eprintln!("\nstopping: asking the learner and actors to finish…");
+            terminate(&learner.child);
+            for p in actors.iter().flatten() {
+                terminate(&p.child);
+            }
+        }
+        if let Some(status) = learner.child.try_wait()? {
+            break status;
+        }
+        for i in 0..actors.len() {
+            let Some(p) = actors[i].as_mut() else {
+                continue;
+            };
+            let Some(status) = p.child.try_wait()? else {
+                continue;
+            };
+            if interrupted || status.success() {
+                actors[i] = None;
+                continue;
+            }
+            clean_stale(&node);
+            restarts[i] += 1;
+            if restarts[i] > config.max_restarts {
+                terminate(&learner.child);
+                bail!(
+                    "actor {i} died {} times (last: {status}); see {}",
+                    restarts[i],
+                    p.log.display()
+                );
+            }
+            incarnation[i] += 1;
+            eprintln!(
+                "\nactor {i} died ({status}); restarting it (restart {})",
+                restarts[i]
+            );
+            let args = actor_args(i as u32, incarnation[i]);
+            let log = p.log.clone();
+            actors[i] = Some(spawn(args, log)?);
+        }
+        if let Some(m) = newest_metrics(&metrics, &mut offset) {
+            let line = status_line(&m);
+            if tty {
+                eprint!("\r{line}\x1b[K");
+            } else {
+                eprintln!("{line}");
+            }
+        }
+    };
+    // The learner sent the actors their shutdown; give them a moment, then insist.
+    let deadline = Instant::now() + Duration::from_secs(20);
+    for p in actors.iter_mut().flatten() {
+        while p.child.try_wait()?.is_none() {
+            if Instant::now() > deadline {
+                let _ = p.child.kill();
+                let _ = p.child.wait();
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+    clean_stale(&node);
+    if tty {
+        eprintln!();
+    }
+    if !learner_status.success() {
+        bail!(
+            "the learner failed ({learner_status}); see {}",
+            learner.log.display()
+        );
+    }
+    println!(
+        "run finished in {:.0} s: metrics in {}, checkpoints in {}",
+        started.elapsed().as_secs_f64(),
+        metrics.display(),
+        dir.join("checkpoints").display()
+    );
+    Ok(())
+}

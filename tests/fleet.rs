@@ -1,0 +1,315 @@
+//! The actor–learner fleet as a user runs it: real processes, real iceoryx2 shared memory,
+//! real files. Every test uses its own run (a fresh run id, so its own service names).
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+fn exe() -> &'static str {
+    env!("CARGO_BIN_EXE_xnavdp")
+}
+
+fn shipped() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("checkpoints/navdp-tiny.safetensors")
+}
+
+fn train(args: &[&str]) -> Output {
+    Command::new(exe())
+        .arg("train")
+        .args(["--checkpoint", shipped().to_str().unwrap()])
+        .args(args)
+        .output()
+        .expect("xnavdp runs")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap()
+}
+
+fn jsonl(path: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(path)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+/// Every transition an actor sent was received or counted as dropped, none was rejected,
+/// and every actor adopted strictly increasing weight versions.
+fn check_run(dir: &Path, actors: usize) -> serde_json::Value {
+    let learner = json(&dir.join("learner.json"));
+    assert_eq!(learner["rejected"], 0, "{learner}");
+    let shards = learner["shards"].as_array().unwrap();
+    assert_eq!(shards.len(), actors);
+    for (i, shard) in shards.iter().enumerate() {
+        let lives = jsonl(&dir.join(format!("actors/actor-{i}.jsonl")));
+        let sent: u64 = lives.iter().map(|l| l["sent"].as_u64().unwrap()).sum();
+        let got = shard["received"].as_u64().unwrap() + shard["dropped"].as_u64().unwrap();
+        assert_eq!(got, sent, "actor {i}: {shard} vs {lives:?}");
+        assert!(sent > 0);
+        for life in &lives {
+            let v: Vec<u64> = life["versions"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_u64().unwrap())
+                .collect();
+            assert!(!v.is_empty(), "actor {i} adopted no weights");
+            assert!(v.windows(2).all(|w| w[0] < w[1]), "actor {i}: {v:?}");
+        }
+    }
+    let metrics = jsonl(&dir.join("metrics.jsonl"));
+    let rounds: Vec<u64> = metrics
+        .iter()
+        .map(|m| m["round"].as_u64().unwrap())
+        .collect();
+    assert!(rounds.windows(2).all(|w| w[1] == w[0] + 1), "{rounds:?}");
+    assert!(dir.join("checkpoints/latest.safetensors").exists());
+    learner
+}
+
+#[test]
+fn two_runs_at_once_each_deliver_every_transition_and_advance_the_weights() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
+    let spawn = |dir: &Path, seed: &str| {
+        Command::new(exe())
+            .arg("train")
+            .args(["--checkpoint", shipped().to_str().unwrap()])
+            .args([
+                "--out",
+                dir.to_str().unwrap(),
+                "--updates",
+                "12",
+                "--seed",
+                seed,
+            ])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let (pa, pb) = (spawn(&a, "1"), spawn(&b, "2"));
+    for (p, dir) in [(pa, &a), (pb, &b)] {
+        let o = p.wait_with_output().unwrap();
+        assert!(o.status.success(), "{}", stderr(&o));
+        let learner = check_run(dir, 2);
+        assert!(learner["updates"].as_u64().unwrap() >= 12, "{learner}");
+        let m = jsonl(&dir.join("metrics.jsonl"));
+        assert!(m.iter().any(|l| l["critic"]["loss"].as_f64().is_some()));
+    }
+    let (ra, rb) = (json(&a.join("run.json")), json(&b.join("run.json")));
+    assert_ne!(ra["run_id"], rb["run_id"]);
+}
+
+#[test]
+fn a_killed_actor_is_restarted_and_the_run_finishes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("crash");
+    let child = Command::new(exe())
+        .arg("train")
+        .args(["--checkpoint", shipped().to_str().unwrap()])
+        .args(["--out", dir.to_str().unwrap(), "--updates", "40"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Wait until the run has done a round, then SIGKILL actor 0.
+    let start = Instant::now();
+    let metrics = dir.join("metrics.jsonl");
+    while std::fs::read_to_string(&metrics).map_or(0, |t| t.lines().count()) < 2 {
+        assert!(start.elapsed() < Duration::from_secs(120), "no rounds");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let pid: i32 = std::fs::read_to_string(dir.join("actors/actor-0.pid"))
+        .unwrap()
+        .trim()
+        .parse()
+        .unwrap();
+    let killed = Command::new("kill")
+        .args(["-9", &pid.to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    let o = child.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("actor 0 died"), "{}", stderr(&o));
+    let log = std::fs::read_to_string(dir.join("logs/actor-0.log")).unwrap();
+    assert!(log.contains("incarnation 1"), "{log}");
+    let learner = json(&dir.join("learner.json"));
+    assert!(learner["updates"].as_u64().unwrap() >= 40, "{learner}");
+    // The killed incarnation wrote no summary; the restarted one finished cleanly.
+    let lives = jsonl(&dir.join("actors/actor-0.jsonl"));
+    assert_eq!(lives.len(), 1);
+    assert_eq!(lives[0]["stop"], "shutdown");
+}
+
+#[test]
+fn a_resumed_run_continues_its_counters_and_bad_input_is_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("resume");
+    let o = train(&["--out", dir.to_str().unwrap(), "--updates", "8"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let first = check_run(&dir, 2);
+    let rounds = first["rounds"].as_u64().unwrap();
+    let o = train(&["--out", dir.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("--resume"), "{}", stderr(&o));
+
+    let o = Command::new(exe())
+        .args([
+            "train",
+            "--resume",
+            dir.to_str().unwrap(),
+            "--updates",
+            "16",
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let second = json(&dir.join("learner.json"));
+    assert!(second["updates"].as_u64().unwrap() >= 16, "{second}");
+    assert!(second["rounds"].as_u64().unwrap() > rounds);
+    let metrics = jsonl(&dir.join("metrics.jsonl"));
+    let numbers: Vec<u64> = metrics
+        .iter()
+        .map(|m| m["round"].as_u64().unwrap())
+        .collect();
+    assert!(numbers.windows(2).all(|w| w[1] == w[0] + 1), "{numbers:?}");
+
+    let log = std::fs::read_to_string(dir.join("logs/learner.log")).unwrap();
+    assert!(log.contains("resumed from"), "{log}");
+    std::fs::write(dir.join("config.toml"), "actors = \"many\"").unwrap();
+    let o = Command::new(exe())
+        .args(["train", "--resume", dir.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("not a valid run config"),
+        "{}",
+        stderr(&o)
+    );
+    let o = train(&[
+        "--out",
+        tmp.path().join("x").to_str().unwrap(),
+        "--preset",
+        "huge",
+    ]);
+    assert!(stderr(&o).contains("unknown preset"), "{}", stderr(&o));
+}
+
+#[test]
+fn malformed_records_are_rejected_and_counted_and_the_learner_carries_on() {
+    use iceoryx2::prelude::*;
+    use xnavdp_shm_protocol::{
+        DEPTH_PIXELS, Heartbeat, RecordHeader, RewardTerms, ServiceLimits, ServiceNames,
+        Transition, services,
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("rogue");
+    // A finished run gives the folder (config, run id, checkpoint); its learner is restarted
+    // alone and fed by hand.
+    let o = train(&[
+        "--out",
+        dir.to_str().unwrap(),
+        "--updates",
+        "4",
+        "--actors",
+        "1",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let run_id = json(&dir.join("run.json"))["run_id"].as_u64().unwrap();
+    let mut learner = Command::new(exe())
+        .args(["learner", "--run-dir", dir.to_str().unwrap()])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+
+    let node = NodeBuilder::new().create::<ipc::Service>().unwrap();
+    let names = ServiceNames::new(run_id);
+    let limits = ServiceLimits::for_fleet(1, 2, 4);
+    let transitions = services::transitions(&node, &names, &limits).unwrap();
+    let publisher = transitions.publisher_builder().create().unwrap();
+    let beats = services::heartbeat(&node, &names, &limits)
+        .unwrap()
+        .publisher_builder()
+        .create()
+        .unwrap();
+    let good = |seq: u64| {
+        let mut header = RecordHeader::new(run_id, 0);
+        header.sequence = seq;
+        Transition {
+            header,
+            goal: [1.0, 0.5],
+            depth: [2.0; DEPTH_PIXELS],
+            chunk: [[0.1, 0.0]; 24],
+            reward: -0.5,
+            terms: RewardTerms::default(),
+            steps: 30,
+        }
+    };
+    // Wait for the learner's subscriber before sending.
+    let start = Instant::now();
+    while transitions.dynamic_config().number_of_subscribers() == 0 {
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "the learner never subscribed"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let spoiled: Vec<fn(&mut Transition)> = vec![
+        |t| t.header.magic = 0xdead_beef,
+        |t| t.header.version = 99,
+        |t| t.depth[7] = f32::NAN,
+        |t| t.header.run_id ^= 1,
+        |t| t.header.env_id = 9,
+    ];
+    let mut seq = 0;
+    for spoil in &spoiled {
+        let mut t = good(seq);
+        spoil(&mut t);
+        publisher.send_copy(t).unwrap();
+    }
+    for _ in 0..3 {
+        publisher.send_copy(good(seq)).unwrap();
+        seq += 1;
+    }
+    let mut header = RecordHeader::new(run_id, 0);
+    header.sequence = seq;
+    let last = Heartbeat {
+        header,
+        env_steps: 0,
+        episodes: 0,
+        successes: 0,
+        eval_episodes: 0,
+        eval_successes: 0,
+        last: 1,
+        _pad: 0,
+    };
+    std::thread::sleep(Duration::from_millis(300));
+    beats.send_copy(last).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(
+        learner.try_wait().unwrap().is_none(),
+        "the learner must survive bad records"
+    );
+    let term = Command::new("kill")
+        .args(["-TERM", &learner.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(term.success());
+    let status = learner.wait().unwrap();
+    assert!(status.success(), "learner exit {status}");
+    let summary = json(&dir.join("learner.json"));
+    assert_eq!(summary["rejected"], 5, "{summary}");
+    assert_eq!(summary["shards"][0]["received"], 3, "{summary}");
+    assert_eq!(summary["shards"][0]["dropped"], 0, "{summary}");
+    assert_eq!(summary["stop"], "signal");
+}
