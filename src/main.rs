@@ -5,6 +5,7 @@ mod env_cmd;
 mod eval_cmd;
 mod plot;
 mod pretrain_cmd;
+mod replay_cmd;
 mod scenes_cmd;
 mod train_cmd;
 
@@ -44,7 +45,8 @@ enum Command {
     /// Closed-loop SR/SPL on held-out scenes for all three robots.
     Eval(eval_cmd::EvalArgs),
     /// Inspect MCAP replay dumps.
-    Replay(Pending),
+    #[command(subcommand)]
+    Replay(replay_cmd::ReplayCommand),
     /// A NavDP-compatible HTTP inference server.
     Serve(Pending),
     /// Performance figures as JSON and a table.
@@ -79,7 +81,7 @@ fn main() -> ExitCode {
         Command::Actor(args) => train_cmd::actor(args),
         Command::Learner(args) => train_cmd::learner(args),
         Command::Eval(args) => eval_cmd::run(args),
-        Command::Replay(_) => return pending("replay"),
+        Command::Replay(cmd) => replay_cmd::run(cmd),
         Command::Serve(_) => return pending("serve"),
     };
     match result {

@@ -91,6 +91,7 @@ impl TrainConfig {
                     replay_warmup: 8,     // 192
                     updates_per_round: 4, // 8
                     checkpoint_every: 25, // 50
+                    dump_every: 10,       // 50
                     ..LearnerConfig::default()
                 },
                 ..paper
@@ -171,6 +172,13 @@ pub struct LearnerArgs {
     resume: bool,
 }
 
+/// Actor `a` owns train scene (seed + a) mod 56.
+fn scene_of(c: &TrainConfig, a: u32) -> split::SceneEntry {
+    let scenes = split::entries(Split::Train);
+    let k = (c.seed as usize + a as usize) % scenes.len();
+    scenes[k].clone()
+}
+
 fn critic_seed(c: &TrainConfig) -> u64 {
     c.seed.wrapping_add(0xc217)
 }
@@ -185,8 +193,7 @@ pub fn actor(args: ActorArgs) -> Result<()> {
             config.actors
         );
     }
-    let scenes = split::entries(Split::Train);
-    let entry = &scenes[(config.seed as usize + args.actor_id as usize) % scenes.len()];
+    let entry = scene_of(&config, args.actor_id);
     eprintln!(
         "actor {} (incarnation {}): scene {}, {} envs",
         args.actor_id, args.incarnation, entry.id, config.actor.env.envs
@@ -229,6 +236,9 @@ pub fn actor(args: ActorArgs) -> Result<()> {
 pub fn learner(args: LearnerArgs) -> Result<()> {
     let config = TrainConfig::read(&args.run_dir)?;
     let run_id = read_run_id(&args.run_dir)?;
+    let scenes: Vec<_> = (0..config.actors)
+        .map(|a| scene_of(&config, a).generate())
+        .collect();
     let summary = run_learner(LearnerRun {
         run_id,
         actors: config.actors,
@@ -242,6 +252,8 @@ pub fn learner(args: LearnerArgs) -> Result<()> {
         max_rounds: None,
         max_seconds: config.max_minutes.map(|m| m * 60.0),
         resume: args.resume,
+        scenes,
+        config_text: toml::to_string(&config)?,
         config: config.learner.clone(),
     })?;
     write_file(

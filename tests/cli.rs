@@ -295,15 +295,9 @@ fn show_export_and_import_round_trip_through_files() {
 
 #[test]
 fn commands_of_later_issues_say_not_implemented_with_exit_2() {
-    for cmd in ["replay", "serve"] {
-        let o = xnavdp(&[cmd, "--preset", "quick"]);
-        assert_eq!(o.status.code(), Some(2), "{cmd}");
-        assert!(
-            stderr(&o).contains("not implemented yet"),
-            "{cmd}: {}",
-            stderr(&o)
-        );
-    }
+    let o = xnavdp(&["serve", "--preset", "quick"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("not implemented yet"), "{}", stderr(&o));
 }
 
 #[test]

@@ -39,15 +39,19 @@ fn jsonl(path: &Path) -> Vec<serde_json::Value> {
         .collect()
 }
 
-/// Every transition an actor sent was received or counted as dropped, none was rejected,
-/// and every actor adopted strictly increasing weight versions.
-fn check_run(dir: &Path, actors: usize) -> serde_json::Value {
+/// Every transition an actor sent (in its incarnations after the first `skip` ones) was
+/// received or counted as dropped, none was rejected, every actor adopted strictly
+/// increasing weight versions, and each shard's dump holds what the learner held.
+fn check_run(dir: &Path, actors: usize, skip: usize) -> serde_json::Value {
     let learner = json(&dir.join("learner.json"));
     assert_eq!(learner["rejected"], 0, "{learner}");
     let shards = learner["shards"].as_array().unwrap();
     assert_eq!(shards.len(), actors);
     for (i, shard) in shards.iter().enumerate() {
-        let lives = jsonl(&dir.join(format!("actors/actor-{i}.jsonl")));
+        let lives: Vec<_> = jsonl(&dir.join(format!("actors/actor-{i}.jsonl")))
+            .into_iter()
+            .skip(skip)
+            .collect();
         let sent: u64 = lives.iter().map(|l| l["sent"].as_u64().unwrap()).sum();
         let got = shard["received"].as_u64().unwrap() + shard["dropped"].as_u64().unwrap();
         assert_eq!(got, sent, "actor {i}: {shard} vs {lives:?}");
@@ -62,6 +66,24 @@ fn check_run(dir: &Path, actors: usize) -> serde_json::Value {
             assert!(!v.is_empty(), "actor {i} adopted no weights");
             assert!(v.windows(2).all(|w| w[0] < w[1]), "actor {i}: {v:?}");
         }
+    }
+    for (i, shard) in shards.iter().enumerate() {
+        let dump = dir.join(format!("replay/shard-{i}.mcap"));
+        let o = Command::new(exe())
+            .args(["replay", "inspect", "--json", dump.to_str().unwrap()])
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", stderr(&o));
+        let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!(r["transitions"], shard["held"], "{r}");
+        assert_eq!(r["channels"]["/camera/depth"], shard["held"], "{r}");
+        assert_eq!(r["channels"]["/map"], 1);
+        assert!(
+            r["metadata"]["xnavdp.run"]["config"]
+                .as_str()
+                .unwrap()
+                .contains("preset")
+        );
     }
     let metrics = jsonl(&dir.join("metrics.jsonl"));
     let rounds: Vec<u64> = metrics
@@ -98,7 +120,7 @@ fn two_runs_at_once_each_deliver_every_transition_and_advance_the_weights() {
     for (p, dir) in [(pa, &a), (pb, &b)] {
         let o = p.wait_with_output().unwrap();
         assert!(o.status.success(), "{}", stderr(&o));
-        let learner = check_run(dir, 2);
+        let learner = check_run(dir, 2, 0);
         assert!(learner["updates"].as_u64().unwrap() >= 12, "{learner}");
         let m = jsonl(&dir.join("metrics.jsonl"));
         assert!(m.iter().any(|l| l["critic"]["loss"].as_f64().is_some()));
@@ -155,8 +177,25 @@ fn a_resumed_run_continues_its_counters_and_bad_input_is_refused() {
     let dir = tmp.path().join("resume");
     let o = train(&["--out", dir.to_str().unwrap(), "--updates", "8"]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let first = check_run(&dir, 2);
+    let first = check_run(&dir, 2, 0);
     let rounds = first["rounds"].as_u64().unwrap();
+    let o = Command::new(exe())
+        .args([
+            "replay",
+            "cat",
+            "--limit",
+            "3",
+            dir.join("replay/shard-1.mcap").to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let lines: Vec<serde_json::Value> = String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 3);
+    assert!(lines.iter().all(|l| l["actor"] == 1));
     let o = train(&["--out", dir.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("--resume"), "{}", stderr(&o));
@@ -172,8 +211,19 @@ fn a_resumed_run_continues_its_counters_and_bad_input_is_refused() {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
-    let second = json(&dir.join("learner.json"));
+    let second = check_run(&dir, 2, 1);
     assert!(second["updates"].as_u64().unwrap() >= 16, "{second}");
+    for (a, b) in first["shards"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(second["shards"].as_array().unwrap())
+    {
+        assert_eq!(
+            b["refilled"], a["held"],
+            "the resumed learner refills its shards from the dumps"
+        );
+    }
     assert!(second["rounds"].as_u64().unwrap() > rounds);
     let metrics = jsonl(&dir.join("metrics.jsonl"));
     let numbers: Vec<u64> = metrics
@@ -232,6 +282,7 @@ fn malformed_records_are_rejected_and_counted_and_the_learner_carries_on() {
         .spawn()
         .unwrap();
 
+    set_log_level(LogLevel::Error);
     let node = NodeBuilder::new().create::<ipc::Service>().unwrap();
     let names = ServiceNames::new(run_id);
     let limits = ServiceLimits::for_fleet(1, 2, 4);
@@ -248,6 +299,7 @@ fn malformed_records_are_rejected_and_counted_and_the_learner_carries_on() {
         Transition {
             header,
             goal: [1.0, 0.5],
+            pose: [0.0; 3],
             depth: [2.0; DEPTH_PIXELS],
             chunk: [[0.1, 0.0]; 24],
             reward: -0.5,

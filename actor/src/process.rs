@@ -374,6 +374,7 @@ pub fn run_actor(run: ActorRun<'_>) -> Result<ActorSummary, ActorError> {
         }
 
         let chunks = decide(&brain, &env, &c, &episode_index, summary.steps, &mut rng)?;
+        let poses: Vec<([f64; 2], f64)> = (0..m).map(|i| env.pose(i)).collect();
         let results = env.step(&chunks)?;
         summary.steps += 1;
         for (i, r) in results.iter().enumerate() {
@@ -384,7 +385,7 @@ pub fn run_actor(run: ActorRun<'_>) -> Result<ActorSummary, ActorError> {
             header.embodiment = r.observation.embodiment.index() as u32;
             header.actor_steps = summary.steps;
             header.flags = record_flags(r, eval);
-            match send(&ports, &header, r, scale) {
+            match send(&ports, &header, r, poses[i], scale) {
                 Ok(()) => summary.sent += 1,
                 Err(e) => {
                     summary.send_failures += 1;
@@ -486,7 +487,13 @@ fn beat(
 }
 
 /// Writes one transition in place into loaned shared memory and sends it.
-fn send(ports: &Ports, header: &RecordHeader, r: &StepResult, scale: f64) -> Result<(), IpcError> {
+fn send(
+    ports: &Ports,
+    header: &RecordHeader,
+    r: &StepResult,
+    (p, yaw): ([f64; 2], f64),
+    scale: f64,
+) -> Result<(), IpcError> {
     let mut sample = ports
         .transitions
         .loan_uninit()
@@ -500,6 +507,7 @@ fn send(ports: &Ports, header: &RecordHeader, r: &StepResult, scale: f64) -> Res
     let t = sample.payload_mut();
     t.header = *header;
     t.goal = r.observation.goal;
+    t.pose = [p[0] as f32, p[1] as f32, yaw as f32];
     let n = r.observation.depth.len().min(DEPTH_PIXELS);
     t.depth[..n].copy_from_slice(&r.observation.depth[..n]);
     t.chunk = network_units(&r.chunk, scale);

@@ -269,6 +269,7 @@ mod tests {
         Transition {
             header,
             goal: [2.0, (seq % 3) as f32],
+            pose: [0.0; 3],
             depth: [1.0 + (seq % 4) as f32; DEPTH_PIXELS],
             chunk: [[0.2, 0.05 * (seq % 5) as f32]; CHUNK_LEN],
             reward,

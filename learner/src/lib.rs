@@ -4,6 +4,7 @@
 
 pub mod bench;
 pub mod critic_update;
+pub mod dump;
 pub mod optim;
 pub mod pretrain;
 pub mod process;

@@ -28,6 +28,7 @@ use xnavdp_shm_protocol::{
 };
 
 use crate::critic_update::{CriticConfig, TdStats, critic_updates};
+use crate::dump::{DumpError, read_transitions, write_shard};
 use crate::optim::{Adam, AdamConfig};
 use crate::replay::Shard;
 
@@ -46,6 +47,8 @@ pub struct LearnerConfig {
     pub checkpoint_every: u64,
     /// An actor silent this long is left out of the round's quorum (dead or restarting).
     pub stale_actor_s: f64,
+    /// Every shard is dumped to `replay/shard-I.mcap` every this many rounds and at exit.
+    pub dump_every: u64,
 }
 
 impl Default for LearnerConfig {
@@ -57,6 +60,7 @@ impl Default for LearnerConfig {
             updates_per_round: 8,
             checkpoint_every: 50,
             stale_actor_s: 10.0,
+            dump_every: 50,
         }
     }
 }
@@ -77,8 +81,13 @@ pub struct LearnerRun<'a> {
     pub max_updates: Option<u64>,
     pub max_rounds: Option<u64>,
     pub max_seconds: Option<f64>,
-    /// Continue from `run_dir/checkpoints/latest.safetensors`.
+    /// Continue from `run_dir/checkpoints/latest.safetensors`, refilling the shards from
+    /// `run_dir/replay/`.
     pub resume: bool,
+    /// Each actor's scene, for the occupancy grid of the dumps.
+    pub scenes: Vec<xnavdp_scenes::SceneSpec>,
+    /// The run's config as TOML, stored in every dump.
+    pub config_text: String,
     pub config: LearnerConfig,
 }
 
@@ -86,6 +95,8 @@ pub struct LearnerRun<'a> {
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct ShardSummary {
     pub received: u64,
+    /// Transitions refilled from an earlier learner's dump on resume.
+    pub refilled: u64,
     pub dropped: u64,
     pub held: usize,
 }
@@ -138,6 +149,8 @@ pub enum LearnerError {
         path: PathBuf,
         source: std::io::Error,
     },
+    #[error(transparent)]
+    Dump(#[from] DumpError),
     #[error("cannot resume: {0}")]
     Resume(String),
     #[error("{0}")]
@@ -400,6 +413,38 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
     let mut shards: Vec<Shard> = (0..n)
         .map(|_| Shard::new(run.envs_per_actor as usize, c.replay_capacity))
         .collect();
+    let dump_path = |a: usize| run.run_dir.join(format!("replay/shard-{a}.mcap"));
+    let mut refilled = vec![0u64; n];
+    if run.resume {
+        for (a, shard) in shards.iter_mut().enumerate() {
+            let path = dump_path(a);
+            if !path.exists() {
+                continue;
+            }
+            for t in read_transitions(&path)? {
+                if validate_transition(&t, &expect).is_ok() && t.header.actor_id as usize == a {
+                    shard.refill(&t);
+                    refilled[a] += 1;
+                }
+            }
+        }
+        eprintln!(
+            "learner: refilled {} transitions from the replay dumps",
+            refilled.iter().sum::<u64>()
+        );
+    }
+    let dump = |shards: &[Shard]| -> Result<(), LearnerError> {
+        for (a, shard) in shards.iter().enumerate() {
+            write_shard(
+                &dump_path(a),
+                shard,
+                run.scenes.get(a),
+                &run.config_text,
+                pc.action_scale,
+            )?;
+        }
+        Ok(())
+    };
     let mut new_since_round = vec![0u64; n];
     let mut last_seen: Vec<Option<Instant>> = vec![None; n];
     let mut beats: Vec<Option<Heartbeat>> = vec![None; n];
@@ -532,6 +577,9 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
             let numbered = ckpt_dir.join(format!("round-{:06}.safetensors", state.counters.rounds));
             save_checkpoint(&state, &numbered, run.run_id)?;
         }
+        if c.dump_every > 0 && state.counters.rounds.is_multiple_of(c.dump_every) {
+            dump(&shards)?;
+        }
         if run.max_updates.is_some_and(|u| state.opt.steps() >= u) {
             break "max-updates";
         }
@@ -587,6 +635,7 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
         std::thread::sleep(Duration::from_millis(2));
     }
     save_checkpoint(&state, &latest, run.run_id)?;
+    dump(&shards)?;
     Ok(LearnerSummary {
         rounds: state.counters.rounds,
         updates: state.opt.steps(),
@@ -594,8 +643,10 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
         rejected,
         shards: shards
             .iter()
-            .map(|s| ShardSummary {
+            .zip(&refilled)
+            .map(|(s, &refilled)| ShardSummary {
                 received: s.received,
+                refilled,
                 dropped: s.dropped,
                 held: s.len(),
             })

@@ -40,6 +40,16 @@ impl Shard {
         }
     }
 
+    /// Stores a transition from an earlier learner's dump (validated, env id in range)
+    /// without counting it as received.
+    pub fn refill(&mut self, t: &Transition) {
+        let ring = &mut self.rings[t.header.env_id as usize];
+        if ring.len() == self.capacity {
+            ring.pop_front();
+        }
+        ring.push_back(Box::new(*t));
+    }
+
     /// Stores a validated transition (its env id is in range), evicting the env's oldest.
     pub fn push(&mut self, t: &Transition) {
         let seq = t.header.sequence;
@@ -49,11 +59,7 @@ impl Shard {
         }
         self.last_sequence = Some(self.last_sequence.map_or(seq, |l| l.max(seq)));
         self.received += 1;
-        let ring = &mut self.rings[t.header.env_id as usize];
-        if ring.len() == self.capacity {
-            ring.pop_front();
-        }
-        ring.push_back(Box::new(*t));
+        self.refill(t);
     }
 
     /// One past the highest sequence number received.
@@ -135,6 +141,7 @@ mod tests {
         Transition {
             header,
             goal: [seq as f32, 0.0],
+            pose: [0.0; 3],
             depth: [1.0; DEPTH_PIXELS],
             chunk: [[0.0; 2]; CHUNK_LEN],
             reward: 0.0,

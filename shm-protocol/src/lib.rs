@@ -118,6 +118,9 @@ pub struct Transition {
     pub header: RecordHeader,
     /// The goal in the robot frame (m).
     pub goal: [f32; 2],
+    /// The robot's planar pose (x, y in m, yaw in rad) in the scene when it planned: not an
+    /// input of the policy, it places the record in replay viewers.
+    pub pose: [f32; 3],
     /// Planar depth (m), row-major, 0 = no reading.
     pub depth: [f32; DEPTH_PIXELS],
     /// The executed chunk in the policy's network units (scaled per-step deltas).
@@ -127,6 +130,128 @@ pub struct Transition {
     pub terms: RewardTerms,
     /// Control steps executed (L).
     pub steps: u32,
+}
+
+/// Little-endian field-by-field encoding of a [`Transition`] for files (replay dumps):
+/// independent of the in-memory layout, and decoding checks the length.
+pub mod file_format {
+    use super::*;
+
+    /// Encoded size of one transition.
+    pub const TRANSITION_BYTES: usize = 4
+        + 4
+        + 8
+        + 4
+        + 4
+        + 8
+        + 8
+        + 4
+        + 4
+        + 8
+        + 4 * (2 + 3 + DEPTH_PIXELS + 2 * CHUNK_LEN + 1 + 6 + 1);
+
+    pub fn encode(t: &Transition) -> Vec<u8> {
+        let mut out = Vec::with_capacity(TRANSITION_BYTES);
+        let h = &t.header;
+        for v in [h.magic, h.version] {
+            out.extend(v.to_le_bytes());
+        }
+        out.extend(h.run_id.to_le_bytes());
+        for v in [h.actor_id, h.env_id] {
+            out.extend(v.to_le_bytes());
+        }
+        for v in [h.sequence, h.policy_version] {
+            out.extend(v.to_le_bytes());
+        }
+        for v in [h.embodiment, h.flags] {
+            out.extend(v.to_le_bytes());
+        }
+        out.extend(h.actor_steps.to_le_bytes());
+        let terms = t.terms.values();
+        let floats = t
+            .goal
+            .iter()
+            .chain(&t.pose)
+            .chain(&t.depth)
+            .chain(t.chunk.iter().flatten())
+            .chain(std::iter::once(&t.reward))
+            .chain(&terms);
+        for v in floats {
+            out.extend(v.to_le_bytes());
+        }
+        out.extend(t.steps.to_le_bytes());
+        out
+    }
+
+    struct Reader<'a> {
+        bytes: &'a [u8],
+        at: usize,
+    }
+
+    impl Reader<'_> {
+        fn take<const N: usize>(&mut self) -> [u8; N] {
+            let mut a = [0u8; N];
+            a.copy_from_slice(&self.bytes[self.at..self.at + N]);
+            self.at += N;
+            a
+        }
+        fn u32(&mut self) -> u32 {
+            u32::from_le_bytes(self.take())
+        }
+        fn u64(&mut self) -> u64 {
+            u64::from_le_bytes(self.take())
+        }
+    }
+
+    /// Decodes [`encode`]'s bytes; the caller validates the values.
+    pub fn decode(bytes: &[u8]) -> Result<Transition, RecordError> {
+        if bytes.len() != TRANSITION_BYTES {
+            return Err(RecordError::Length {
+                found: bytes.len() as u64,
+                expected: TRANSITION_BYTES as u64,
+            });
+        }
+        let mut r = Reader { bytes, at: 0 };
+        let header = RecordHeader {
+            magic: r.u32(),
+            version: r.u32(),
+            run_id: r.u64(),
+            actor_id: r.u32(),
+            env_id: r.u32(),
+            sequence: r.u64(),
+            policy_version: r.u64(),
+            embodiment: r.u32(),
+            flags: r.u32(),
+            actor_steps: r.u64(),
+        };
+        let mut f = || f32::from_bits(r.u32());
+        let goal = [f(), f()];
+        let pose = [f(), f(), f()];
+        let mut depth = [0f32; DEPTH_PIXELS];
+        depth.iter_mut().for_each(|d| *d = f());
+        let mut chunk = [[0f32; 2]; CHUNK_LEN];
+        chunk.iter_mut().flatten().for_each(|d| *d = f());
+        let reward = f();
+        let terms = RewardTerms {
+            living: f(),
+            arrival: f(),
+            collision: f(),
+            immobility: f(),
+            stability: f(),
+            progress: f(),
+        };
+        let steps = r.u32();
+        Ok(Transition {
+            header,
+            goal,
+            pose,
+            depth,
+            chunk,
+            reward,
+            terms,
+            steps,
+        })
+    }
 }
 
 /// The user header of a weight blob; the payload is the tensors' f32 little-endian bytes in
@@ -271,6 +396,9 @@ pub fn validate_transition(t: &Transition, e: &Expect) -> Result<(), RecordError
     if !t.goal.iter().all(|v| v.is_finite()) {
         return Err(RecordError::Number("goal"));
     }
+    if !t.pose.iter().all(|v| v.is_finite()) {
+        return Err(RecordError::Number("pose"));
+    }
     if !t.depth.iter().all(|v| v.is_finite() && *v >= 0.0) {
         return Err(RecordError::Number("depth"));
     }
@@ -405,6 +533,7 @@ mod tests {
         Transition {
             header: RecordHeader::new(7, 1),
             goal: [1.0, 2.0],
+            pose: [3.0, 4.0, 0.5],
             depth: [1.5; DEPTH_PIXELS],
             chunk: [[0.5, -0.25]; CHUNK_LEN],
             reward: -1.0,
@@ -432,6 +561,7 @@ mod tests {
             (|t| t.header.embodiment = 3, "embodiment"),
             (|t| t.header.flags = 64, "flag"),
             (|t| t.goal[1] = f32::NAN, "goal"),
+            (|t| t.pose[2] = f32::INFINITY, "pose"),
             (|t| t.depth[100] = f32::INFINITY, "depth"),
             (|t| t.depth[0] = -1.0, "depth"),
             (|t| t.chunk[3][0] = 2.0, "chunk"),
@@ -444,6 +574,21 @@ mod tests {
             let e = validate_transition(&t, &EXPECT).unwrap_err();
             assert!(e.to_string().contains(word), "{word}: {e}");
         }
+    }
+
+    #[test]
+    fn the_file_encoding_round_trips_and_checks_its_length() {
+        let mut t = record();
+        t.header.sequence = 77;
+        t.depth[5] = 0.25;
+        t.terms.progress = -0.5;
+        let bytes = file_format::encode(&t);
+        assert_eq!(bytes.len(), file_format::TRANSITION_BYTES);
+        assert_eq!(file_format::decode(&bytes).unwrap(), t);
+        assert!(matches!(
+            file_format::decode(&bytes[1..]),
+            Err(RecordError::Length { .. })
+        ));
     }
 
     #[test]

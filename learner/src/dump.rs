@@ -1,0 +1,396 @@
+//! MCAP replay dumps: one file per shard, readable by `xnavdp replay` and by Foxglove.
+//!
+//! | topic                  | schema (JSON encoding)  | what                                     |
+//! |------------------------|-------------------------|------------------------------------------|
+//! | `/xnavdp/transition`   | none, `xnavdp-transition-v1` | the full record, [`file_format`] bytes |
+//! | `/camera/depth`        | `foxglove.RawImage`     | the depth image (32FC1, metres)          |
+//! | `/robot/pose`          | `foxglove.PosesInFrame` | the robot's pose in `map`                |
+//! | `/robot/chunk`         | `foxglove.PosesInFrame` | the executed chunk's waypoints in `map`  |
+//! | `/map`                 | `foxglove.Grid`         | the scene's occupancy (once, at time 0)  |
+//!
+//! Message times are a synthetic clock: the actor's vectorised step × the 3 s macro step.
+//! The run's config is the metadata record `xnavdp.run` (key `config`, the TOML).
+
+use std::collections::BTreeMap;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+use base64::Engine;
+use base64::engine::general_purpose::STANDARD as BASE64;
+use serde::Serialize;
+use serde_json::json;
+use xnavdp_scenes::{RobotId, RobotMap, SceneSpec};
+use xnavdp_shm_protocol::file_format::{self, TRANSITION_BYTES};
+use xnavdp_shm_protocol::{DEPTH_HEIGHT, DEPTH_WIDTH, Transition, flags};
+
+use crate::replay::Shard;
+
+pub const TRANSITION_TOPIC: &str = "/xnavdp/transition";
+pub const TRANSITION_ENCODING: &str = "xnavdp-transition-v1";
+const MACRO_STEP_NS: u64 = 3_000_000_000;
+
+#[derive(Debug, thiserror::Error)]
+pub enum DumpError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path} is not a readable MCAP file: {detail}")]
+    Mcap { path: PathBuf, detail: String },
+    #[error("{path}: transition message {index} is malformed: {detail}")]
+    Record {
+        path: PathBuf,
+        index: usize,
+        detail: String,
+    },
+}
+
+fn mcap_err(path: &Path) -> impl Fn(mcap::McapError) -> DumpError + '_ {
+    move |e| DumpError::Mcap {
+        path: path.to_path_buf(),
+        detail: e.to_string(),
+    }
+}
+
+/// Minimal JSON schemas of the Foxglove well-known types used here (field names and types
+/// as Foxglove defines them; bytes as base64 strings, as its JSON encoding requires).
+fn schema(name: &str) -> String {
+    let time = json!({"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}});
+    let vec3 = json!({"type": "object", "properties": {"x": {"type": "number"}, "y": {"type": "number"}, "z": {"type": "number"}}});
+    let quat = json!({"type": "object", "properties": {"x": {"type": "number"}, "y": {"type": "number"}, "z": {"type": "number"}, "w": {"type": "number"}}});
+    let pose = json!({"type": "object", "properties": {"position": vec3, "orientation": quat}});
+    let body = match name {
+        "foxglove.RawImage" => json!({
+            "timestamp": time, "frame_id": {"type": "string"}, "width": {"type": "integer"},
+            "height": {"type": "integer"}, "encoding": {"type": "string"},
+            "step": {"type": "integer"}, "data": {"type": "string", "contentEncoding": "base64"}
+        }),
+        "foxglove.PosesInFrame" => json!({
+            "timestamp": time, "frame_id": {"type": "string"},
+            "poses": {"type": "array", "items": pose}
+        }),
+        _ => json!({
+            "timestamp": time, "frame_id": {"type": "string"}, "pose": pose,
+            "column_count": {"type": "integer"},
+            "cell_size": {"type": "object", "properties": {"x": {"type": "number"}, "y": {"type": "number"}}},
+            "row_stride": {"type": "integer"}, "cell_stride": {"type": "integer"},
+            "fields": {"type": "array", "items": {"type": "object", "properties": {
+                "name": {"type": "string"}, "offset": {"type": "integer"}, "type": {"type": "integer"}}}},
+            "data": {"type": "string", "contentEncoding": "base64"}
+        }),
+    };
+    json!({"title": name, "type": "object", "properties": body}).to_string()
+}
+
+fn stamp(ns: u64) -> serde_json::Value {
+    json!({"sec": ns / 1_000_000_000, "nsec": ns % 1_000_000_000})
+}
+
+fn yaw_quat(yaw: f64) -> serde_json::Value {
+    json!({"x": 0.0, "y": 0.0, "z": (yaw / 2.0).sin(), "w": (yaw / 2.0).cos()})
+}
+
+/// The executed chunk (network units: scaled per-step deltas) as world points.
+fn chunk_in_map(t: &Transition, scale: f64) -> Vec<[f64; 2]> {
+    let [x, y, yaw] = t.pose.map(f64::from);
+    let (s, c) = yaw.sin_cos();
+    let mut local = [0.0f64, 0.0];
+    t.chunk
+        .iter()
+        .map(|d| {
+            local[0] += f64::from(d[0]) / scale;
+            local[1] += f64::from(d[1]) / scale;
+            [
+                x + c * local[0] - s * local[1],
+                y + s * local[0] + c * local[1],
+            ]
+        })
+        .collect()
+}
+
+/// Writes `shard` to `path` atomically (`path.tmp`, then renamed). `scene` adds the
+/// occupancy grid (for the nominal robot's height band); `config` is the run's TOML;
+/// `action_scale` turns chunks back into metres.
+pub fn write_shard(
+    path: &Path,
+    shard: &Shard,
+    scene: Option<&SceneSpec>,
+    config: &str,
+    action_scale: f64,
+) -> Result<usize, DumpError> {
+    let io = |p: &Path| {
+        let p = p.to_path_buf();
+        move |source| DumpError::Io { path: p, source }
+    };
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(io(dir))?;
+    }
+    let tmp = path.with_extension("mcap.tmp");
+    let file = std::fs::File::create(&tmp).map_err(io(&tmp))?;
+    let err = mcap_err(path);
+    let mut w = mcap::WriteOptions::new()
+        .profile("")
+        .library(concat!("xnavdp ", env!("CARGO_PKG_VERSION")))
+        .create(BufWriter::new(file))
+        .map_err(&err)?;
+    let none = BTreeMap::new();
+    let raw = w
+        .add_channel(0, TRANSITION_TOPIC, TRANSITION_ENCODING, &none)
+        .map_err(&err)?;
+    let channel = |w: &mut mcap::Writer<_>, topic: &str, name: &str| -> Result<u16, DumpError> {
+        let id = w
+            .add_schema(name, "jsonschema", schema(name).as_bytes())
+            .map_err(&err)?;
+        w.add_channel(id, topic, "json", &none).map_err(&err)
+    };
+    let depth = channel(&mut w, "/camera/depth", "foxglove.RawImage")?;
+    let pose = channel(&mut w, "/robot/pose", "foxglove.PosesInFrame")?;
+    let chunk = channel(&mut w, "/robot/chunk", "foxglove.PosesInFrame")?;
+    let grid = channel(&mut w, "/map", "foxglove.Grid")?;
+    w.write_metadata(&mcap::records::Metadata {
+        name: "xnavdp.run".into(),
+        metadata: BTreeMap::from([("config".to_string(), config.to_string())]),
+    })
+    .map_err(&err)?;
+    let mut seq = 0u32;
+    let mut put = |w: &mut mcap::Writer<_>, channel_id: u16, time: u64, data: &[u8]| {
+        seq = seq.wrapping_add(1);
+        w.write_to_known_channel(
+            &mcap::records::MessageHeader {
+                channel_id,
+                sequence: seq,
+                log_time: time,
+                publish_time: time,
+            },
+            data,
+        )
+        .map_err(&err)
+    };
+    if let Some(spec) = scene {
+        let map = RobotMap::build(spec, RobotId::Dingo.body());
+        let g = map.geometry();
+        let cells: Vec<u8> = map
+            .obstacles
+            .occupied
+            .iter()
+            .map(|&o| if o { 100 } else { 0 })
+            .collect();
+        let msg = json!({
+            "timestamp": stamp(0), "frame_id": "map",
+            "pose": {"position": {"x": g.origin[0], "y": g.origin[1], "z": 0.0}, "orientation": yaw_quat(0.0)},
+            "column_count": g.width, "cell_size": {"x": g.resolution, "y": g.resolution},
+            "row_stride": g.width, "cell_stride": 1,
+            "fields": [{"name": "occupied", "offset": 0, "type": 1}],
+            "data": BASE64.encode(&cells),
+        });
+        put(&mut w, grid, 0, msg.to_string().as_bytes())?;
+    }
+    let mut n = 0;
+    for t in shard.iter() {
+        let time = t.header.actor_steps * MACRO_STEP_NS;
+        put(&mut w, raw, time, &file_format::encode(t))?;
+        let bytes: Vec<u8> = t.depth.iter().flat_map(|d| d.to_le_bytes()).collect();
+        let image = json!({
+            "timestamp": stamp(time), "frame_id": format!("camera_env{}", t.header.env_id),
+            "width": DEPTH_WIDTH, "height": DEPTH_HEIGHT, "encoding": "32FC1",
+            "step": 4 * DEPTH_WIDTH, "data": BASE64.encode(&bytes),
+        });
+        put(&mut w, depth, time, image.to_string().as_bytes())?;
+        let [x, y, yaw] = t.pose.map(f64::from);
+        let robot = json!({
+            "timestamp": stamp(time), "frame_id": "map",
+            "poses": [{"position": {"x": x, "y": y, "z": 0.0}, "orientation": yaw_quat(yaw)}],
+        });
+        put(&mut w, pose, time, robot.to_string().as_bytes())?;
+        let points: Vec<serde_json::Value> = chunk_in_map(t, action_scale)
+            .iter()
+            .map(|p| json!({"position": {"x": p[0], "y": p[1], "z": 0.0}, "orientation": yaw_quat(0.0)}))
+            .collect();
+        let path_msg = json!({"timestamp": stamp(time), "frame_id": "map", "poses": points});
+        put(&mut w, chunk, time, path_msg.to_string().as_bytes())?;
+        n += 1;
+    }
+    w.finish().map_err(&err)?;
+    drop(w);
+    std::fs::rename(&tmp, path).map_err(io(path))?;
+    Ok(n)
+}
+
+/// Every transition record of a dump, in file order (decoded, not yet validated).
+pub fn read_transitions(path: &Path) -> Result<Vec<Transition>, DumpError> {
+    let bytes = std::fs::read(path).map_err(|source| DumpError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let mut out = Vec::new();
+    for (index, m) in mcap::MessageStream::new(&bytes)
+        .map_err(mcap_err(path))?
+        .enumerate()
+    {
+        let m = m.map_err(mcap_err(path))?;
+        if m.channel.topic != TRANSITION_TOPIC {
+            continue;
+        }
+        let t = file_format::decode(&m.data).map_err(|e| DumpError::Record {
+            path: path.to_path_buf(),
+            index,
+            detail: e.to_string(),
+        })?;
+        out.push(t);
+    }
+    Ok(out)
+}
+
+/// What `xnavdp replay inspect` reports.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct Inspection {
+    pub messages: u64,
+    pub channels: BTreeMap<String, u64>,
+    pub transitions: u64,
+    /// Transitions per robot.
+    pub embodiments: BTreeMap<String, u64>,
+    pub reward_min: f64,
+    pub reward_mean: f64,
+    pub reward_max: f64,
+    /// Terminal transitions (episode ends) and successes among them.
+    pub episodes: u64,
+    pub successes: u64,
+    pub eval_transitions: u64,
+    pub policy_versions: [u64; 2],
+    /// Message log times (ns).
+    pub time_range_ns: [u64; 2],
+    pub metadata: BTreeMap<String, BTreeMap<String, String>>,
+}
+
+/// Reads a dump and summarises it.
+pub fn inspect(path: &Path) -> Result<Inspection, DumpError> {
+    let bytes = std::fs::read(path).map_err(|source| DumpError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let err = mcap_err(path);
+    let mut r = Inspection {
+        reward_min: f64::INFINITY,
+        reward_max: f64::NEG_INFINITY,
+        policy_versions: [u64::MAX, 0],
+        time_range_ns: [u64::MAX, 0],
+        ..Inspection::default()
+    };
+    let mut reward_sum = 0.0;
+    for (index, m) in mcap::MessageStream::new(&bytes).map_err(&err)?.enumerate() {
+        let m = m.map_err(&err)?;
+        r.messages += 1;
+        *r.channels.entry(m.channel.topic.clone()).or_default() += 1;
+        r.time_range_ns = [
+            r.time_range_ns[0].min(m.log_time),
+            r.time_range_ns[1].max(m.log_time),
+        ];
+        if m.channel.topic != TRANSITION_TOPIC || m.data.len() != TRANSITION_BYTES {
+            continue;
+        }
+        let t = file_format::decode(&m.data).map_err(|e| DumpError::Record {
+            path: path.to_path_buf(),
+            index,
+            detail: e.to_string(),
+        })?;
+        r.transitions += 1;
+        let robot = RobotId::ALL
+            .get(t.header.embodiment as usize)
+            .map_or("unknown", |r| r.as_str());
+        *r.embodiments.entry(robot.to_string()).or_default() += 1;
+        let reward = f64::from(t.reward);
+        reward_sum += reward;
+        r.reward_min = r.reward_min.min(reward);
+        r.reward_max = r.reward_max.max(reward);
+        let f = t.header.flags;
+        r.episodes += u64::from(f & flags::TERMINAL != 0);
+        r.successes += u64::from(f & flags::SUCCESS != 0);
+        r.eval_transitions += u64::from(f & flags::EVAL != 0);
+        let v = t.header.policy_version;
+        r.policy_versions = [r.policy_versions[0].min(v), r.policy_versions[1].max(v)];
+    }
+    if r.transitions == 0 {
+        r.reward_min = 0.0;
+        r.reward_max = 0.0;
+        r.policy_versions = [0, 0];
+    } else {
+        r.reward_mean = reward_sum / r.transitions as f64;
+    }
+    if r.messages == 0 {
+        r.time_range_ns = [0, 0];
+    }
+    let summary = mcap::Summary::read(&bytes).map_err(&err)?;
+    if let Some(summary) = summary {
+        for index in &summary.metadata_indexes {
+            let meta = mcap::read::metadata(&bytes, index).map_err(&err)?;
+            r.metadata.insert(meta.name, meta.metadata);
+        }
+    }
+    Ok(r)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use xnavdp_shm_protocol::{CHUNK_LEN, DEPTH_PIXELS, RecordHeader, RewardTerms};
+
+    fn record(env: u32, seq: u64, robot: u32, flags: u32) -> Transition {
+        let mut header = RecordHeader::new(1, 0);
+        header.env_id = env;
+        header.sequence = seq;
+        header.embodiment = robot;
+        header.flags = flags;
+        header.policy_version = seq / 2;
+        header.actor_steps = seq;
+        Transition {
+            header,
+            goal: [1.0, 2.0],
+            pose: [3.0, 1.0, 0.5],
+            depth: [1.25; DEPTH_PIXELS],
+            chunk: [[0.4, 0.0]; CHUNK_LEN],
+            reward: seq as f32 - 2.0,
+            terms: RewardTerms::default(),
+            steps: 30,
+        }
+    }
+
+    #[test]
+    fn a_dump_reads_back_exactly_and_its_inspection_counts_match() {
+        let mut shard = Shard::new(2, 10);
+        for seq in 0..6 {
+            let f = if seq == 3 {
+                flags::TERMINAL | flags::SUCCESS
+            } else {
+                0
+            };
+            shard.push(&record((seq % 2) as u32, seq, (seq % 3) as u32, f));
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("replay/shard-0.mcap");
+        let scene = xnavdp_scenes::split::entries(xnavdp_scenes::split::Split::Train)[0].generate();
+        let n = write_shard(&path, &shard, Some(&scene), "preset = \"quick\"", 4.0).unwrap();
+        assert_eq!(n, 6);
+        let back = read_transitions(&path).unwrap();
+        let held: Vec<Transition> = shard.iter().copied().collect();
+        assert_eq!(back, held);
+        let r = inspect(&path).unwrap();
+        assert_eq!(r.transitions, 6);
+        assert_eq!(r.messages, 6 * 4 + 1);
+        assert_eq!(r.channels["/camera/depth"], 6);
+        assert_eq!(r.channels["/map"], 1);
+        assert_eq!(r.embodiments["dingo"], 2);
+        assert_eq!((r.episodes, r.successes), (1, 1));
+        assert_eq!(r.policy_versions, [0, 2]);
+        assert_eq!((r.reward_min, r.reward_max), (-2.0, 3.0));
+        assert_eq!(r.metadata["xnavdp.run"]["config"], "preset = \"quick\"");
+        // The chunk channel places the waypoints along the robot's heading.
+        let pts = chunk_in_map(&held[0], 4.0);
+        assert!((pts[23][0] - (3.0 + 2.4 * 0.5f64.cos())).abs() < 1e-4);
+
+        std::fs::write(&path, b"not an mcap file").unwrap();
+        assert!(matches!(inspect(&path), Err(DumpError::Mcap { .. })));
+        let full = std::fs::read(dir.path().join("replay/shard-0.mcap"));
+        assert!(full.is_ok());
+    }
+}
