@@ -11,6 +11,8 @@ use crate::scenes_cmd::write_file;
 
 #[derive(Args)]
 pub struct BenchArgs {
+    /// `ipc`: only the transport figures (iceoryx2 against memcpy and a Unix socket).
+    what: Option<String>,
     /// Also write the figures as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -22,6 +24,12 @@ pub struct BenchArgs {
 pub fn bench(args: BenchArgs) -> Result<()> {
     if !(args.seconds.is_finite() && args.seconds > 0.0) {
         bail!("--seconds must be positive, got {}", args.seconds);
+    }
+    if let Some(what) = &args.what {
+        if what != "ipc" {
+            bail!("unknown benchmark `{what}` (expected ipc, or nothing for all figures)");
+        }
+        return ipc(&args);
     }
     eprintln!("measuring, about {:.0} s per figure…", args.seconds);
     let mut figures = xnavdp_scenes::bench::run(args.seconds);
@@ -63,6 +71,61 @@ pub fn bench(args: BenchArgs) -> Result<()> {
     println!("{}", xnavdp_scenes::bench::table(&figures));
     if let Some(path) = args.json {
         write_file(&path, &serde_json::to_string_pretty(&figures)?)?;
+        println!("wrote {}", path.display());
+    }
+    Ok(())
+}
+
+/// The transport figures: `n` transitions and the real weight blob.
+fn ipc(args: &BenchArgs) -> Result<()> {
+    use xnavdp_policy::config::PolicyConfig;
+    use xnavdp_policy::critic::TwinCritic;
+    use xnavdp_policy::model::Policy;
+    let config = PolicyConfig::default();
+    let policy = Policy::new(config.clone(), &candle_core::Device::Cpu)?;
+    let critic = TwinCritic::new(&config, 0, &candle_core::Device::Cpu)?;
+    let vars = xnavdp_policy::weights::broadcast_vars(&policy, &critic)?;
+    let weight_bytes = xnavdp_policy::weights::byte_len(&vars);
+    let n = (20_000.0 * args.seconds) as usize;
+    let r =
+        xnavdp_learner::bench::ipc_rates(n.max(1000), weight_bytes).map_err(anyhow::Error::msg)?;
+    let gb = |rate: f64| rate * r.record_bytes as f64 / 1e9;
+    let figures = vec![
+        Figure::new(
+            &format!(
+                "transitions/s through iceoryx2 ({} B records, loan + write in place)",
+                r.record_bytes
+            ),
+            r.iceoryx2_transitions_per_s,
+            "transitions/s",
+            "memcpy of the same record",
+            r.memcpy_transitions_per_s,
+        ),
+        Figure::new(
+            "transitions/s through iceoryx2",
+            r.iceoryx2_transitions_per_s,
+            "transitions/s",
+            "a Unix socket copy between two threads",
+            r.unix_socket_transitions_per_s,
+        ),
+        Figure::new(
+            "GB/s through iceoryx2",
+            gb(r.iceoryx2_transitions_per_s),
+            "GB/s",
+            "Unix socket GB/s",
+            gb(r.unix_socket_transitions_per_s),
+        ),
+        Figure::new(
+            &format!("weight broadcast, {} B blob, ms", r.weight_bytes),
+            r.iceoryx2_weight_broadcast_s * 1e3,
+            "ms",
+            "memcpy of the blob, ms",
+            r.memcpy_weight_s * 1e3,
+        ),
+    ];
+    println!("{}", xnavdp_scenes::bench::table(&figures));
+    if let Some(path) = &args.json {
+        write_file(path, &serde_json::to_string_pretty(&figures)?)?;
         println!("wrote {}", path.display());
     }
     Ok(())

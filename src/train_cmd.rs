@@ -508,7 +508,12 @@ pub fn train(args: TrainArgs) -> Result<()> {
             }
         }
     };
-    // The learner sent the actors their shutdown; give them a moment, then insist.
+    // A learner that finished sent the actors their shutdown; one that died did not.
+    if !learner_status.success() {
+        for p in actors.iter().flatten() {
+            terminate(&p.child);
+        }
+    }
     let deadline = Instant::now() + Duration::from_secs(20);
     for p in actors.iter_mut().flatten() {
         while p.child.try_wait()?.is_none() {
@@ -526,8 +531,9 @@ pub fn train(args: TrainArgs) -> Result<()> {
     }
     if !learner_status.success() {
         bail!(
-            "the learner failed ({learner_status}); see {}",
-            learner.log.display()
+            "the learner failed ({learner_status}); see {}. Continue with --resume {}",
+            learner.log.display(),
+            dir.display()
         );
     }
     println!(

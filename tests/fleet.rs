@@ -365,3 +365,66 @@ fn malformed_records_are_rejected_and_counted_and_the_learner_carries_on() {
     assert_eq!(summary["shards"][0]["dropped"], 0, "{summary}");
     assert_eq!(summary["stop"], "signal");
 }
+
+#[test]
+fn a_killed_learner_stops_the_run_and_resume_continues_from_its_last_checkpoint() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("learner-crash");
+    let child = Command::new(exe())
+        .arg("train")
+        .args(["--checkpoint", shipped().to_str().unwrap()])
+        .args(["--out", dir.to_str().unwrap(), "--updates", "400"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let start = Instant::now();
+    let metrics = dir.join("metrics.jsonl");
+    while std::fs::read_to_string(&metrics).map_or(0, |t| t.lines().count()) < 3 {
+        assert!(start.elapsed() < Duration::from_secs(120), "no rounds");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    // The learner is the launcher's first child: find it by its command line.
+    let pid = std::fs::read_dir("/proc")
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .find_map(|e| {
+            let cmd = std::fs::read(e.path().join("cmdline")).ok()?;
+            let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
+            (cmd.contains(" learner ") && cmd.contains(dir.to_str().unwrap()))
+                .then(|| e.file_name().to_string_lossy().into_owned())
+        })
+        .expect("the learner process");
+    assert!(
+        Command::new("kill")
+            .args(["-9", &pid])
+            .status()
+            .unwrap()
+            .success()
+    );
+    let o = child.wait_with_output().unwrap();
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("--resume"), "{}", stderr(&o));
+    let before = jsonl(&metrics).last().unwrap()["round"].as_u64().unwrap();
+
+    let o = Command::new(exe())
+        .args([
+            "train",
+            "--resume",
+            dir.to_str().unwrap(),
+            "--updates",
+            "24",
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let after = json(&dir.join("learner.json"));
+    assert!(after["rounds"].as_u64().unwrap() > before, "{after}");
+    assert!(after["updates"].as_u64().unwrap() >= 24, "{after}");
+    let rounds: Vec<u64> = jsonl(&metrics)
+        .iter()
+        .map(|m| m["round"].as_u64().unwrap())
+        .collect();
+    // Rounds after the last checkpoint may repeat; they never go backwards past it.
+    assert!(rounds.last().unwrap() > &before, "{rounds:?}");
+}

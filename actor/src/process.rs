@@ -26,7 +26,7 @@ use serde::{Deserialize, Serialize};
 use xnavdp_policy::config::PolicyError;
 use xnavdp_policy::critic::TwinCritic;
 use xnavdp_policy::load::{LoadError, load_policy};
-use xnavdp_policy::model::{Mode, Policy};
+use xnavdp_policy::model::Policy;
 use xnavdp_policy::sample::sample;
 use xnavdp_policy::weights;
 use xnavdp_scenes::{RobotId, SceneSpec};
@@ -314,8 +314,7 @@ pub fn run_actor(run: ActorRun<'_>) -> Result<ActorSummary, ActorError> {
         )));
     }
     let critic = TwinCritic::new(&pc, run.critic_seed, policy.device())?;
-    let mut vars = policy.trainable_vars(Mode::Rl)?;
-    vars.extend(critic.trainable_vars()?);
+    let vars = weights::broadcast_vars(&policy, &critic)?;
     let blob_len = weights::byte_len(&vars) as u64;
     let mut brain = Brain {
         policy,

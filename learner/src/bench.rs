@@ -61,3 +61,142 @@ pub fn pretrain_rate(batch: usize, seconds: f64) -> Result<TrainingRate, Pretrai
         flops: rate * flops::pretrain_sample(&config, SCORE_CANDIDATES),
     })
 }
+
+/// Transport figures of `xnavdp bench ipc`: transitions through iceoryx2, a memcpy and a
+/// Unix socket, and one weight blob through iceoryx2 and a memcpy, all in one run.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct IpcRates {
+    pub record_bytes: usize,
+    pub iceoryx2_transitions_per_s: f64,
+    pub memcpy_transitions_per_s: f64,
+    pub unix_socket_transitions_per_s: f64,
+    pub weight_bytes: usize,
+    pub iceoryx2_weight_broadcast_s: f64,
+    pub memcpy_weight_s: f64,
+}
+
+/// Measures [`IpcRates`] with `n` transitions (publisher and subscriber in two threads of
+/// this process: the same shared-memory path two processes take).
+pub fn ipc_rates(n: usize, weight_bytes: usize) -> Result<IpcRates, String> {
+    use iceoryx2::prelude::*;
+    use std::io::{Read, Write};
+    use xnavdp_shm_protocol::{
+        DEPTH_PIXELS, RecordHeader, RewardTerms, ServiceLimits, ServiceNames, Transition, services,
+    };
+    let e = |e: &dyn std::fmt::Debug| format!("{e:?}");
+    let record = Transition {
+        header: RecordHeader::new(0, 0),
+        goal: [1.0, 2.0],
+        pose: [0.0; 3],
+        depth: [1.5; DEPTH_PIXELS],
+        chunk: [[0.1, 0.0]; CHUNK_LEN],
+        reward: 0.0,
+        terms: RewardTerms::default(),
+        steps: 30,
+    };
+    let bytes = std::mem::size_of::<Transition>();
+    let run_id = u64::from(std::process::id()) << 32 | 0xbe_c4;
+    let names = ServiceNames::new(run_id);
+    let limits = ServiceLimits::for_fleet(1, 8, 75);
+    let node = NodeBuilder::new()
+        .create::<ipc::Service>()
+        .map_err(|x| e(&x))?;
+
+    // iceoryx2: loan, write in place, send; the subscriber reads a field of each.
+    let service = services::transitions(&node, &names, &limits).map_err(|x| e(&x))?;
+    let publisher = service.publisher_builder().create().map_err(|x| e(&x))?;
+    let subscriber = service
+        .subscriber_builder()
+        .buffer_size(limits.transition_buffer)
+        .create()
+        .map_err(|x| e(&x))?;
+    let start = Instant::now();
+    let mut received = 0usize;
+    let mut sent = 0usize;
+    while received < n {
+        if sent < n && sent - received < limits.transition_buffer {
+            let sample = publisher.loan_uninit().map_err(|x| e(&x))?;
+            let mut sample = sample.write_payload(record);
+            sample.payload_mut().header.sequence = sent as u64;
+            sample.send().map_err(|x| e(&x))?;
+            sent += 1;
+        }
+        while let Some(s) = subscriber.receive().map_err(|x| e(&x))? {
+            received += usize::from(s.payload().header.sequence < n as u64);
+        }
+    }
+    let ice = n as f64 / start.elapsed().as_secs_f64();
+
+    // memcpy into a ring of records.
+    let mut ring = vec![record; 256];
+    let start = Instant::now();
+    for i in 0..n {
+        ring[i % 256] = std::hint::black_box(record);
+    }
+    std::hint::black_box(&ring);
+    let memcpy = n as f64 / start.elapsed().as_secs_f64();
+
+    // A Unix socket: the same bytes written by one thread, read by another.
+    let (mut a, mut b) = std::os::unix::net::UnixStream::pair().map_err(|x| e(&x))?;
+    let payload: Vec<u8> = xnavdp_shm_protocol::file_format::encode(&record);
+    let start = Instant::now();
+    let reader = std::thread::spawn(move || {
+        let mut buf = vec![0u8; payload.len()];
+        for _ in 0..n {
+            if b.read_exact(&mut buf).is_err() {
+                return false;
+            }
+        }
+        true
+    });
+    let out = xnavdp_shm_protocol::file_format::encode(&record);
+    for _ in 0..n {
+        a.write_all(&out).map_err(|x| e(&x))?;
+    }
+    if !reader
+        .join()
+        .map_err(|_| "socket reader panicked".to_string())?
+    {
+        return Err("socket reader failed".into());
+    }
+    let socket = n as f64 / start.elapsed().as_secs_f64();
+
+    // One weight blob through the latest-only weight service, against a memcpy.
+    let weights = services::weights(&node, &names, &limits).map_err(|x| e(&x))?;
+    let wpub = weights
+        .publisher_builder()
+        .initial_max_slice_len(weight_bytes)
+        .create()
+        .map_err(|x| e(&x))?;
+    let wsub = weights.subscriber_builder().create().map_err(|x| e(&x))?;
+    let blob = vec![7u8; weight_bytes];
+    let reps = 20;
+    let start = Instant::now();
+    for _ in 0..reps {
+        let sample = wpub.loan_slice_uninit(weight_bytes).map_err(|x| e(&x))?;
+        sample.write_from_slice(&blob).send().map_err(|x| e(&x))?;
+        loop {
+            if let Some(s) = wsub.receive().map_err(|x| e(&x))? {
+                std::hint::black_box(s.payload()[weight_bytes / 2]);
+                break;
+            }
+        }
+    }
+    let broadcast = start.elapsed().as_secs_f64() / f64::from(reps);
+    let mut copy = vec![0u8; weight_bytes];
+    let start = Instant::now();
+    for _ in 0..reps {
+        copy.copy_from_slice(std::hint::black_box(&blob));
+        std::hint::black_box(&copy);
+    }
+    let memcpy_weight = start.elapsed().as_secs_f64() / f64::from(reps);
+    Ok(IpcRates {
+        record_bytes: bytes,
+        iceoryx2_transitions_per_s: ice,
+        memcpy_transitions_per_s: memcpy,
+        unix_socket_transitions_per_s: socket,
+        weight_bytes,
+        iceoryx2_weight_broadcast_s: broadcast,
+        memcpy_weight_s: memcpy_weight,
+    })
+}

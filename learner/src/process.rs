@@ -19,7 +19,7 @@ use xnavdp_policy::checkpoint::{self, CheckpointError};
 use xnavdp_policy::config::PolicyError;
 use xnavdp_policy::critic::TwinCritic;
 use xnavdp_policy::load::{LoadError, load_policy};
-use xnavdp_policy::model::{Mode, Part, Policy};
+use xnavdp_policy::model::{Part, Policy};
 use xnavdp_policy::weights;
 use xnavdp_shm_protocol::services::{self, IpcError, ipc};
 use xnavdp_shm_protocol::{
@@ -353,6 +353,38 @@ fn broadcast(
     Ok(())
 }
 
+/// Drains the transition subscriber: valid records go to their actor's shard (the actor
+/// ids are returned, one per record), the others are counted in `rejected`.
+fn receive(
+    ports: &Ports,
+    expect: &Expect,
+    shards: &mut [Shard],
+    rejected: &mut u64,
+) -> Result<Vec<usize>, LearnerError> {
+    let mut from = Vec::new();
+    while let Some(sample) = ports
+        .transitions
+        .receive()
+        .map_err(ipc("receive transitions"))?
+    {
+        let t = sample.payload();
+        match validate_transition(t, expect) {
+            Ok(()) => {
+                let a = t.header.actor_id as usize;
+                shards[a].push(t);
+                from.push(a);
+            }
+            Err(e) => {
+                *rejected += 1;
+                if *rejected <= 10 {
+                    eprintln!("learner: rejected a transition: {e}");
+                }
+            }
+        }
+    }
+    Ok(from)
+}
+
 /// Runs the learner until a budget is spent or SIGINT/SIGTERM; then tells the actors to
 /// stop, writes the last checkpoint and returns its counters.
 pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> {
@@ -391,8 +423,7 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
             state.counters.version
         );
     }
-    let mut vars = state.policy.trainable_vars(Mode::Rl)?;
-    vars.extend(state.critic.trainable_vars()?);
+    let vars = weights::broadcast_vars(&state.policy, &state.critic)?;
     let ports = open_ports(&run, weights::byte_len(&vars))?;
     if state.counters.version > 0 {
         broadcast(
@@ -465,26 +496,9 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
         if ports.node.wait(Duration::from_millis(1)).is_err() {
             break "signal";
         }
-        while let Some(sample) = ports
-            .transitions
-            .receive()
-            .map_err(ipc("receive transitions"))?
-        {
-            let t = sample.payload();
-            match validate_transition(t, &expect) {
-                Ok(()) => {
-                    let a = t.header.actor_id as usize;
-                    shards[a].push(t);
-                    new_since_round[a] += 1;
-                    last_seen[a] = Some(Instant::now());
-                }
-                Err(e) => {
-                    rejected += 1;
-                    if rejected <= 10 {
-                        eprintln!("learner: rejected a transition: {e}");
-                    }
-                }
-            }
+        for a in receive(&ports, &expect, &mut shards, &mut rejected)? {
+            new_since_round[a] += 1;
+            last_seen[a] = Some(Instant::now());
         }
         while let Some(sample) = ports
             .heartbeat
@@ -603,17 +617,7 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
     let drain_until = Instant::now() + Duration::from_secs_f64(c.stale_actor_s);
     let mut finished = vec![false; n];
     while Instant::now() < drain_until {
-        while let Some(sample) = ports
-            .transitions
-            .receive()
-            .map_err(ipc("receive transitions"))?
-        {
-            let t = sample.payload();
-            match validate_transition(t, &expect) {
-                Ok(()) => shards[t.header.actor_id as usize].push(t),
-                Err(_) => rejected += 1,
-            }
-        }
+        receive(&ports, &expect, &mut shards, &mut rejected)?;
         while let Some(sample) = ports
             .heartbeat
             .receive()

@@ -85,10 +85,8 @@ pub struct PolicyConfig {
     pub embodiment_dim: usize,
     /// The point goal's norm is clipped to this many metres (25).
     pub goal_clip_m: f64,
-    /// The goal encoder's input unit (m): the clipped goal is divided by it. A config
-    /// without it (checkpoints written before it existed) means 25, what they were trained
-    /// with.
-    #[serde(default = "legacy_goal_scale")]
+    /// The goal encoder's input unit (m): the clipped goal is divided by it (25 = the clip:
+    /// the Linear sees the unit disc; the shipped checkpoint uses it).
     pub goal_scale_m: f64,
     /// Network units per metre of per-step delta (4: a delta of 1 is 0.25 m).
     pub action_scale: f64,
@@ -117,16 +115,12 @@ impl Default for PolicyConfig {
             embodiments: 3,
             embodiment_dim: 16,
             goal_clip_m: 25.0,
-            goal_scale_m: 5.0,
+            goal_scale_m: 25.0,
             action_scale: 4.0,
             soft_prompt_only: false,
             seed: 0,
         }
     }
-}
-
-fn legacy_goal_scale() -> f64 {
-    25.0
 }
 
 /// Output size of one 3×3, stride-2, padding-1 convolution of the depth encoder.
@@ -216,9 +210,6 @@ mod tests {
         let json = serde_json::to_string(&config).expect("serialise");
         let back: PolicyConfig = serde_json::from_str(&json).expect("deserialise");
         assert_eq!(back, config);
-        let legacy: PolicyConfig = serde_json::from_str(r#"{"d_model": 64}"#).expect("legacy");
-        assert_eq!(legacy.goal_scale_m, 25.0);
-        assert_eq!(config.goal_scale_m, 5.0);
         assert_eq!(config.encoder_positions(), 6 * 8);
     }
 

@@ -765,8 +765,7 @@ impl Policy {
                         got: g.dims().to_vec(),
                     });
                 }
-                // REFERENCE §1: norm clipped to goal_clip_m, then in units of goal_scale_m so
-                // that the usual goals (a few metres) reach the Linear at order one.
+                // REFERENCE §1: norm clipped to goal_clip_m, then in units of goal_scale_m.
                 let g = g.to_dtype(DType::F32)?;
                 let norm = g.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?;
                 let scale = (norm.clamp(c.goal_clip_m, f64::INFINITY)?.recip()?

@@ -5,6 +5,16 @@
 use candle_core::{DType, Tensor, Var};
 
 use crate::config::PolicyError;
+use crate::critic::TwinCritic;
+use crate::model::{Mode, Policy};
+
+/// What the learner broadcasts to the actors: the RL-trained policy parts (fine-tuned
+/// decoder, embodiment modules) and the online critics, in that order.
+pub fn broadcast_vars(policy: &Policy, critic: &TwinCritic) -> Result<Vec<Var>, PolicyError> {
+    let mut vars = policy.trainable_vars(Mode::Rl)?;
+    vars.extend(critic.trainable_vars()?);
+    Ok(vars)
+}
 
 /// Bytes a blob of `vars` takes.
 pub fn byte_len(vars: &[Var]) -> usize {
