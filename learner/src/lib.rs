@@ -9,3 +9,4 @@ pub mod optim;
 pub mod pretrain;
 pub mod process;
 pub mod replay;
+pub mod update;

@@ -27,10 +27,10 @@ use xnavdp_shm_protocol::{
     ServiceLimits, ServiceNames, WeightHeader, checksum, validate_heartbeat, validate_transition,
 };
 
-use crate::critic_update::{CriticConfig, TdStats, critic_updates};
+use crate::critic_update::{CriticConfig, TdStats};
 use crate::dump::{DumpError, read_transitions, write_shard};
-use crate::optim::{Adam, AdamConfig};
 use crate::replay::Shard;
+use crate::update::{CriticTd, UpdateRule};
 
 /// What the learner does (REFERENCE §2–3 values as defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -167,7 +167,7 @@ struct Counters {
 struct State {
     policy: Policy,
     critic: TwinCritic,
-    opt: Adam,
+    rule: Box<dyn UpdateRule>,
     rng: ChaCha8Rng,
     counters: Counters,
 }
@@ -190,8 +190,8 @@ fn save_checkpoint(state: &State, path: &Path, run_id: u64) -> Result<(), Learne
             .map_err(|_| LearnerError::Config("variable map lock poisoned".into()))?;
         tensors.extend(data.iter().map(|(n, v)| (n.clone(), v.as_tensor().clone())));
     }
-    let (moments, t) = state.opt.state(OPT_PREFIX);
-    tensors.extend(moments);
+    tensors.extend(state.rule.state(OPT_PREFIX));
+    let t = state.rule.updates();
     let extra = BTreeMap::from([
         ("run_id".to_string(), run_id.to_string()),
         ("rounds".to_string(), state.counters.rounds.to_string()),
@@ -200,6 +200,7 @@ fn save_checkpoint(state: &State, path: &Path, run_id: u64) -> Result<(), Learne
             state.counters.version.to_string(),
         ),
         ("optimizer_steps".to_string(), t.to_string()),
+        ("update_rule".to_string(), state.rule.name().to_string()),
         ("rng_seed".to_string(), hex(&state.rng.get_seed())),
         ("rng_stream".to_string(), state.rng.get_stream().to_string()),
         (
@@ -257,8 +258,16 @@ fn resume_state(path: &Path, run_id: u64, state: &mut State) -> Result<(), Learn
         .into_iter()
         .filter(|(n, _)| n.starts_with(OPT_PREFIX))
         .collect();
+    if get("update_rule")? != state.rule.name() {
+        return Err(LearnerError::Resume(format!(
+            "{} was written by the update rule {:?}, this learner runs {:?}",
+            path.display(),
+            get("update_rule")?,
+            state.rule.name()
+        )));
+    }
     state
-        .opt
+        .rule
         .load_state(&moments, OPT_PREFIX, num("optimizer_steps")?)
         .map_err(LearnerError::Resume)?;
     let seed = unhex(get("rng_seed")?)
@@ -403,11 +412,11 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
         )));
     }
     let critic = TwinCritic::new(&pc, run.critic_seed, policy.device())?;
-    let opt = Adam::new(critic.trainable_vars()?, AdamConfig::default())?;
+    let rule: Box<dyn UpdateRule> = Box::new(CriticTd::new(&critic, c.critic.clone())?);
     let mut state = State {
         policy,
         critic,
-        opt,
+        rule,
         rng: ChaCha8Rng::seed_from_u64(run.seed ^ 0x1ea7_0000),
         counters: Counters::default(),
     };
@@ -431,7 +440,7 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
             &vars,
             run.run_id,
             state.counters.version,
-            state.opt.steps(),
+            state.rule.updates(),
         )?;
     }
 
@@ -532,24 +541,20 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
             continue;
         }
 
-        // One round: critic updates on the shards past their warm-up, then the broadcast.
+        // One round: the update rule on the shards past their warm-up, then the broadcast.
         let warm: Vec<&Shard> = shards
             .iter()
             .filter(|s| s.usable_len() >= c.replay_warmup.max(1))
             .collect();
-        let stats = critic_updates(
-            &state.policy,
-            &state.critic,
-            &mut state.opt,
-            &warm,
-            if warm.is_empty() {
-                0
-            } else {
-                c.updates_per_round
-            },
-            &c.critic,
-            &mut state.rng,
-        )?;
+        let updates = if warm.is_empty() {
+            0
+        } else {
+            c.updates_per_round
+        };
+        let stats =
+            state
+                .rule
+                .round(&state.policy, &state.critic, &warm, updates, &mut state.rng)?;
         state.counters.rounds += 1;
         state.counters.version += 1;
         rounds_this_run += 1;
@@ -562,7 +567,7 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
             &vars,
             run.run_id,
             state.counters.version,
-            state.opt.steps(),
+            state.rule.updates(),
         )?;
 
         let sum = |f: fn(&Heartbeat) -> u64| beats.iter().flatten().map(f).sum::<u64>();
@@ -570,7 +575,7 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
         let line = RoundMetrics {
             round: state.counters.rounds,
             version: state.counters.version,
-            updates: state.opt.steps(),
+            updates: state.rule.updates(),
             seconds,
             received: shards.iter().map(|s| s.received).sum(),
             rejected,
@@ -594,7 +599,7 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
         if c.dump_every > 0 && state.counters.rounds.is_multiple_of(c.dump_every) {
             dump(&shards)?;
         }
-        if run.max_updates.is_some_and(|u| state.opt.steps() >= u) {
+        if run.max_updates.is_some_and(|u| state.rule.updates() >= u) {
             break "max-updates";
         }
         if run.max_rounds.is_some_and(|r| rounds_this_run >= r) {
@@ -642,7 +647,7 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
     dump(&shards)?;
     Ok(LearnerSummary {
         rounds: state.counters.rounds,
-        updates: state.opt.steps(),
+        updates: state.rule.updates(),
         version: state.counters.version,
         rejected,
         shards: shards
