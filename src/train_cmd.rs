@@ -148,6 +148,9 @@ pub struct TrainArgs {
     updates: Option<u64>,
     #[arg(long)]
     seed: Option<u64>,
+    /// Rounds an actor may run ahead of the newest weights (0 = synchronous, the paper's).
+    #[arg(long)]
+    max_policy_lag: Option<u64>,
 }
 
 #[derive(Args)]
@@ -385,6 +388,9 @@ pub fn train(args: TrainArgs) -> Result<()> {
             }
             if let Some(s) = args.seed {
                 config.seed = s;
+            }
+            if let Some(lag) = args.max_policy_lag {
+                config.actor.max_policy_lag = lag;
             }
             if args.updates.is_some() || args.minutes.is_some() {
                 config.max_updates = args.updates;

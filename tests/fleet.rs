@@ -99,7 +99,8 @@ fn check_run(dir: &Path, actors: usize, skip: usize) -> serde_json::Value {
 fn two_runs_at_once_each_deliver_every_transition_and_advance_the_weights() {
     let tmp = tempfile::tempdir().unwrap();
     let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
-    let spawn = |dir: &Path, seed: &str| {
+    // Run b is asynchronous: its actors may run two rounds ahead of the weights.
+    let spawn = |dir: &Path, seed: &str, lag: &str| {
         Command::new(exe())
             .arg("train")
             .args(["--checkpoint", shipped().to_str().unwrap()])
@@ -110,13 +111,15 @@ fn two_runs_at_once_each_deliver_every_transition_and_advance_the_weights() {
                 "12",
                 "--seed",
                 seed,
+                "--max-policy-lag",
+                lag,
             ])
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
             .spawn()
             .unwrap()
     };
-    let (pa, pb) = (spawn(&a, "1"), spawn(&b, "2"));
+    let (pa, pb) = (spawn(&a, "1", "0"), spawn(&b, "2", "2"));
     for (p, dir) in [(pa, &a), (pb, &b)] {
         let o = p.wait_with_output().unwrap();
         assert!(o.status.success(), "{}", stderr(&o));
@@ -125,6 +128,11 @@ fn two_runs_at_once_each_deliver_every_transition_and_advance_the_weights() {
         let m = jsonl(&dir.join("metrics.jsonl"));
         assert!(m.iter().any(|l| l["critic"]["loss"].as_f64().is_some()));
     }
+    let lag = |dir: &Path| {
+        let text = std::fs::read_to_string(dir.join("config.toml")).unwrap();
+        text.lines().any(|l| l.trim() == "max_policy_lag = 2")
+    };
+    assert!(!lag(&a) && lag(&b));
     let (ra, rb) = (json(&a.join("run.json")), json(&b.join("run.json")));
     assert_ne!(ra["run_id"], rb["run_id"]);
 }
