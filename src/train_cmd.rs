@@ -406,6 +406,13 @@ pub fn train(args: TrainArgs) -> Result<()> {
                 );
             }
             config.pretrained = config.pretrained.canonicalize()?;
+            // Every process loads it: refuse a bad file before starting any.
+            xnavdp_policy::load::load_policy(&config.pretrained).with_context(|| {
+                format!(
+                    "cannot use {} as the pretrained policy",
+                    config.pretrained.display()
+                )
+            })?;
             std::fs::create_dir_all(dir.join("logs"))?;
             write_file(&dir.join("config.toml"), &toml::to_string(&config)?)?;
             let run_id = std::time::SystemTime::now()

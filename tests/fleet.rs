@@ -253,6 +253,17 @@ fn a_resumed_run_continues_its_counters_and_bad_input_is_refused() {
         "{}",
         stderr(&o)
     );
+    let garbage = tmp.path().join("garbage.safetensors");
+    std::fs::write(&garbage, b"not a checkpoint").unwrap();
+    let never = tmp.path().join("never");
+    let o = Command::new(exe())
+        .args(["train", "--out", never.to_str().unwrap()])
+        .args(["--checkpoint", garbage.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("cannot use"), "{}", stderr(&o));
+    assert!(!never.exists(), "nothing is started for a bad checkpoint");
     let o = train(&[
         "--out",
         tmp.path().join("x").to_str().unwrap(),
