@@ -711,6 +711,11 @@ impl Policy {
         self.embodiment_token = on;
     }
 
+    /// Whether the ft path appends the embodiment memory token.
+    pub fn embodiment_token(&self) -> bool {
+        self.embodiment_token
+    }
+
     /// Whether step k of a branch uses the ft decoder: only goal-conditioned steps
     /// k < finetuned_steps (REFERENCE §1).
     pub fn uses_ft(&self, k: usize, goal_conditioned: bool) -> bool {
