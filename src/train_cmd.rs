@@ -252,7 +252,6 @@ pub fn learner(args: LearnerArgs) -> Result<()> {
         seed: config.seed,
         run_dir: &args.run_dir,
         max_updates: config.max_updates,
-        max_rounds: None,
         max_seconds: config.max_minutes.map(|m| m * 60.0),
         resume: args.resume,
         scenes,

@@ -22,6 +22,28 @@ fn train(args: &[&str]) -> Output {
         .expect("xnavdp runs")
 }
 
+/// Starts `xnavdp train` from the shipped checkpoint in the background.
+fn spawn_train(args: &[&str]) -> std::process::Child {
+    Command::new(exe())
+        .arg("train")
+        .args(["--checkpoint", shipped().to_str().unwrap()])
+        .args(args)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+/// Waits until the run in `dir` has logged `rounds` rounds.
+fn wait_for_rounds(dir: &Path, rounds: usize) {
+    let start = Instant::now();
+    let metrics = dir.join("metrics.jsonl");
+    while std::fs::read_to_string(&metrics).map_or(0, |t| t.lines().count()) < rounds {
+        assert!(start.elapsed() < Duration::from_secs(120), "no rounds");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
 fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
@@ -101,23 +123,17 @@ fn two_runs_at_once_each_deliver_every_transition_and_advance_the_weights() {
     let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
     // Run b is asynchronous: its actors may run two rounds ahead of the weights.
     let spawn = |dir: &Path, seed: &str, lag: &str| {
-        Command::new(exe())
-            .arg("train")
-            .args(["--checkpoint", shipped().to_str().unwrap()])
-            .args([
-                "--out",
-                dir.to_str().unwrap(),
-                "--updates",
-                "12",
-                "--seed",
-                seed,
-                "--max-policy-lag",
-                lag,
-            ])
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap()
+        let out = dir.to_str().unwrap();
+        spawn_train(&[
+            "--out",
+            out,
+            "--updates",
+            "12",
+            "--seed",
+            seed,
+            "--max-policy-lag",
+            lag,
+        ])
     };
     let (pa, pb) = (spawn(&a, "1", "0"), spawn(&b, "2", "2"));
     for (p, dir) in [(pa, &a), (pb, &b)] {
@@ -141,21 +157,9 @@ fn two_runs_at_once_each_deliver_every_transition_and_advance_the_weights() {
 fn a_killed_actor_is_restarted_and_the_run_finishes() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("crash");
-    let child = Command::new(exe())
-        .arg("train")
-        .args(["--checkpoint", shipped().to_str().unwrap()])
-        .args(["--out", dir.to_str().unwrap(), "--updates", "40"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let child = spawn_train(&["--out", dir.to_str().unwrap(), "--updates", "40"]);
     // Wait until the run has done a round, then SIGKILL actor 0.
-    let start = Instant::now();
-    let metrics = dir.join("metrics.jsonl");
-    while std::fs::read_to_string(&metrics).map_or(0, |t| t.lines().count()) < 2 {
-        assert!(start.elapsed() < Duration::from_secs(120), "no rounds");
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    wait_for_rounds(&dir, 2);
     let pid: i32 = std::fs::read_to_string(dir.join("actors/actor-0.pid"))
         .unwrap()
         .trim()
@@ -389,20 +393,9 @@ fn malformed_records_are_rejected_and_counted_and_the_learner_carries_on() {
 fn a_killed_learner_stops_the_run_and_resume_continues_from_its_last_checkpoint() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("learner-crash");
-    let child = Command::new(exe())
-        .arg("train")
-        .args(["--checkpoint", shipped().to_str().unwrap()])
-        .args(["--out", dir.to_str().unwrap(), "--updates", "400"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let start = Instant::now();
+    let child = spawn_train(&["--out", dir.to_str().unwrap(), "--updates", "400"]);
+    wait_for_rounds(&dir, 3);
     let metrics = dir.join("metrics.jsonl");
-    while std::fs::read_to_string(&metrics).map_or(0, |t| t.lines().count()) < 3 {
-        assert!(start.elapsed() < Duration::from_secs(120), "no rounds");
-        std::thread::sleep(Duration::from_millis(50));
-    }
     // The learner is the launcher's first child: find it by its command line.
     let pid = std::fs::read_dir("/proc")
         .unwrap()

@@ -77,9 +77,8 @@ pub struct LearnerRun<'a> {
     pub seed: u64,
     /// metrics.jsonl, checkpoints/ and learner.json go here.
     pub run_dir: &'a Path,
-    /// Stop after this many updates, rounds or seconds (whichever comes first).
+    /// Stop after this many updates or seconds (whichever comes first).
     pub max_updates: Option<u64>,
-    pub max_rounds: Option<u64>,
     pub max_seconds: Option<f64>,
     /// Continue from `run_dir/checkpoints/latest.safetensors`, refilling the shards from
     /// `run_dir/replay/`.
@@ -499,7 +498,6 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
         .map_err(io_err(&metrics_path))?;
     let start = Instant::now();
     let mut round_started = Instant::now();
-    let mut rounds_this_run = 0u64;
 
     let stop = loop {
         if ports.node.wait(Duration::from_millis(1)).is_err() {
@@ -557,7 +555,6 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
                 .round(&state.policy, &state.critic, &warm, updates, &mut state.rng)?;
         state.counters.rounds += 1;
         state.counters.version += 1;
-        rounds_this_run += 1;
         for count in &mut new_since_round {
             *count = count.saturating_sub(quota);
         }
@@ -601,9 +598,6 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
         }
         if run.max_updates.is_some_and(|u| state.rule.updates() >= u) {
             break "max-updates";
-        }
-        if run.max_rounds.is_some_and(|r| rounds_this_run >= r) {
-            break "max-rounds";
         }
         if run
             .max_seconds
