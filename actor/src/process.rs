@@ -208,7 +208,20 @@ impl Ports {
             .name(&node_name)
             .create::<Ipc>()
             .map_err(ipc("create the actor node"))?;
-        let transitions = services::transitions(&node, &names, &limits)?
+        let service = services::transitions(&node, &names, &limits)?;
+        // Records sent before the learner subscribes are lost without a trace (no history, no
+        // sequence gap the learner could count): wait for it first.
+        let waited = Instant::now();
+        while service.dynamic_config().number_of_subscribers() == 0 {
+            if node.wait(Duration::from_millis(10)).is_err()
+                || waited.elapsed().as_secs_f64() > run.config.weight_timeout_s
+            {
+                return Err(ActorError::Config(
+                    "no learner subscribed to the transitions".into(),
+                ));
+            }
+        }
+        let transitions = service
             .publisher_builder()
             .create()
             .map_err(ipc("create the transition publisher"))?;
