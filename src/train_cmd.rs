@@ -3,8 +3,8 @@
 //!
 //! Run folder `runs/NAME/`: `config.toml` (everything, editable before `--resume`),
 //! `run.json` (the run id), `metrics.jsonl` (one line per round), `checkpoints/`, `logs/`
-//! (one file per process), `actors/actor-I.jsonl` (each incarnation's summary) and
-//! `learner.json`.
+//! (one file per process), `actors/actor-I.jsonl` (each incarnation's summary),
+//! `learner.json` and `plots/` (training curves, written when the run ends).
 
 use std::io::{BufRead, IsTerminal, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
@@ -19,7 +19,9 @@ use serde::{Deserialize, Serialize};
 use xnavdp_actor::env::EnvConfig;
 use xnavdp_actor::process::{ActorConfig, ActorRun, run_actor};
 use xnavdp_learner::critic_update::CriticConfig;
+use xnavdp_learner::gqrm::{GqrmConfig, Method};
 use xnavdp_learner::process::{LearnerConfig, LearnerRun, run_learner};
+use xnavdp_policy::perturb::PerturbConfig;
 use xnavdp_scenes::split::{self, Split};
 
 use crate::scenes_cmd::write_file;
@@ -88,6 +90,16 @@ impl TrainConfig {
                         minibatch: 8,           // 24
                         ..CriticConfig::default()
                     },
+                    actor: GqrmConfig {
+                        candidates: 16,        // 64
+                        samples: 8,            // 64
+                        states: 8,             // 24
+                        top_k: 3,              // 5
+                        lr: 1e-4,              // 2e-5
+                        lr_final: 5e-5,        // 1e-5
+                        lr_decay_updates: 500, // 10,000
+                        ..GqrmConfig::default()
+                    },
                     replay_warmup: 8,     // 192
                     updates_per_round: 4, // 8
                     checkpoint_every: 25, // 50
@@ -98,6 +110,34 @@ impl TrainConfig {
             }),
             other => bail!("unknown preset `{other}` (expected quick or paper)"),
         }
+    }
+
+    /// The config with `PATH=VALUE` applied: VALUE parses as TOML (a bare word is a
+    /// string), PATH names a table entry; the result must still be a valid config.
+    pub fn with_override(&self, assignment: &str) -> Result<TrainConfig> {
+        let (path, value) = assignment
+            .split_once('=')
+            .with_context(|| format!("--set `{assignment}`: expected PATH=VALUE"))?;
+        let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
+            .ok()
+            .and_then(|mut t| t.remove("v"))
+            .unwrap_or_else(|| toml::Value::String(value.trim().to_string()));
+        let mut root = toml::Value::try_from(self)?;
+        let keys: Vec<&str> = path.trim().split('.').collect();
+        let (last, parents) = keys.split_last().context("--set: empty path")?;
+        let mut table = &mut root;
+        for k in parents {
+            table = table
+                .get_mut(*k)
+                .filter(|t| t.is_table())
+                .with_context(|| format!("--set `{path}`: the config has no table `{k}`"))?;
+        }
+        table
+            .as_table_mut()
+            .with_context(|| format!("--set `{path}`: not a table entry"))?
+            .insert((*last).to_string(), value);
+        root.try_into()
+            .with_context(|| format!("--set `{assignment}` does not give a valid config"))
     }
 
     fn read(dir: &Path) -> Result<TrainConfig> {
@@ -151,6 +191,18 @@ pub struct TrainArgs {
     /// Rounds an actor may run ahead of the newest weights (0 = synchronous, the paper's).
     #[arg(long)]
     max_policy_lag: Option<u64>,
+    /// The actor update: gqrm (the paper's), dpmd (DPMD-original: minibatch-wide
+    /// normalisation) or sft (uniform weights).
+    #[arg(long)]
+    method: Option<String>,
+    /// The exploration perturbation: paper, reference (with the reference code's extras),
+    /// none, reverse-only, nogoal-only or fixed-lambda (the paper's ablation).
+    #[arg(long)]
+    explore: Option<String>,
+    /// Overrides one config value of a new run by its dotted path in config.toml, e.g.
+    /// `--set learner.actor.top_k=3` (the value is TOML; repeatable; applied last).
+    #[arg(long = "set", value_name = "PATH=VALUE")]
+    overrides: Vec<String>,
 }
 
 #[derive(Args)]
@@ -257,6 +309,7 @@ pub fn learner(args: LearnerArgs) -> Result<()> {
         scenes,
         config_text: toml::to_string(&config)?,
         config: config.learner.clone(),
+        perturb: config.actor.perturb.clone(),
     })?;
     write_file(
         &args.run_dir.join("learner.json"),
@@ -340,17 +393,22 @@ fn status_line(m: &serde_json::Value) -> String {
     } else {
         "-".into()
     };
-    let loss = m["critic"]["loss"]
-        .as_f64()
-        .map_or("-".into(), |l| format!("{l:.3}"));
+    let num = |v: &serde_json::Value, digits: usize| {
+        v.as_f64().map_or("-".into(), |x| format!("{x:.digits$}"))
+    };
+    let actor = &m["actor"];
     format!(
-        "round {:>4}  v{:<4} updates {:>5}  env steps/s {:>6.0}  replay {:>5}  critic loss {loss}  q {:.2}  eval SR {eval}  ({:.0} s)",
+        "round {:>4}  v{:<4} updates {:>5}  env steps/s {:>6.0}  replay {:>5}  critic loss {}  q {}  actor loss {}  λ {}  q spread {}  eval SR {eval}  ({:.0} s)",
         f("round"),
         f("version"),
         f("updates"),
         f("env_steps_per_s"),
         f("replay"),
-        m["critic"]["q"].as_f64().unwrap_or(0.0),
+        num(&m["critic"]["loss"], 3),
+        num(&m["critic"]["q"], 2),
+        num(&actor["loss"], 4),
+        num(&actor["temperature"], 2),
+        num(&actor["q_spread"], 3),
         f("seconds"),
     )
 }
@@ -391,10 +449,36 @@ pub fn train(args: TrainArgs) -> Result<()> {
             if let Some(lag) = args.max_policy_lag {
                 config.actor.max_policy_lag = lag;
             }
+            if let Some(m) = &args.method {
+                config.learner.actor.method = Method::parse(m).with_context(|| {
+                    format!("unknown --method `{m}` (expected gqrm, dpmd or sft)")
+                })?;
+            }
+            if let Some(e) = &args.explore {
+                config.actor.perturb = PerturbConfig::named(e).with_context(|| {
+                    format!(
+                        "unknown --explore `{e}` (expected one of {})",
+                        PerturbConfig::NAMES.join(", ")
+                    )
+                })?;
+            }
             if args.updates.is_some() || args.minutes.is_some() {
                 config.max_updates = args.updates;
                 config.max_minutes = args.minutes;
             }
+            for o in &args.overrides {
+                config = config.with_override(o)?;
+            }
+            config
+                .learner
+                .actor
+                .validate()
+                .map_err(anyhow::Error::msg)?;
+            config
+                .actor
+                .perturb
+                .validate()
+                .map_err(anyhow::Error::msg)?;
             if config.actors == 0 {
                 bail!("--actors must be at least 1");
             }
@@ -548,11 +632,49 @@ pub fn train(args: TrainArgs) -> Result<()> {
             dir.display()
         );
     }
+    let plots = dir.join("plots");
+    crate::plot::write_training_plots(&metrics, &plots)?;
     println!(
-        "run finished in {:.0} s: metrics in {}, checkpoints in {}",
+        "run finished in {:.0} s: metrics in {}, curves in {}, checkpoints in {}",
         started.elapsed().as_secs_f64(),
         metrics.display(),
+        plots.display(),
         dir.join("checkpoints").display()
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn overrides_set_nested_values_and_refuse_unknown_paths_and_bad_values() {
+        let quick = TrainConfig::preset("quick").unwrap();
+        let c = quick
+            .with_override("learner.actor.critic_only_updates=4")
+            .unwrap()
+            .with_override("learner.actor.method = \"dpmd\"")
+            .unwrap()
+            .with_override("actor.perturb.flip_prob=0")
+            .unwrap()
+            .with_override("max_minutes=2.5")
+            .unwrap();
+        assert_eq!(c.learner.actor.critic_only_updates, 4);
+        assert_eq!(c.learner.actor.method, Method::Dpmd);
+        assert_eq!(c.actor.perturb.flip_prob, 0.0);
+        assert_eq!(c.max_minutes, Some(2.5));
+        // A bare word is a string.
+        let c = quick.with_override("learner.actor.method=sft").unwrap();
+        assert_eq!(c.learner.actor.method, Method::Sft);
+        for bad in [
+            "learner.actor.top_kk=3",
+            "learner.nothing.top_k=3",
+            "learner.actor.top_k=three",
+            "learner.actor.method=bogus",
+            "no-equals-sign",
+        ] {
+            assert!(quick.with_override(bad).is_err(), "{bad}");
+        }
+    }
 }

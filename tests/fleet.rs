@@ -121,8 +121,9 @@ fn check_run(dir: &Path, actors: usize, skip: usize) -> serde_json::Value {
 fn two_runs_at_once_each_deliver_every_transition_and_advance_the_weights() {
     let tmp = tempfile::tempdir().unwrap();
     let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
-    // Run b is asynchronous: its actors may run two rounds ahead of the weights.
-    let spawn = |dir: &Path, seed: &str, lag: &str| {
+    // Run b is asynchronous: its actors may run two rounds ahead of the weights, and it
+    // trains with DPMD-original. Both start the actor updates after 4 critic updates.
+    let spawn = |dir: &Path, seed: &str, lag: &str, method: &str| {
         let out = dir.to_str().unwrap();
         spawn_train(&[
             "--out",
@@ -133,9 +134,13 @@ fn two_runs_at_once_each_deliver_every_transition_and_advance_the_weights() {
             seed,
             "--max-policy-lag",
             lag,
+            "--method",
+            method,
+            "--set",
+            "learner.actor.critic_only_updates=4",
         ])
     };
-    let (pa, pb) = (spawn(&a, "1", "0"), spawn(&b, "2", "2"));
+    let (pa, pb) = (spawn(&a, "1", "0", "gqrm"), spawn(&b, "2", "2", "dpmd"));
     for (p, dir) in [(pa, &a), (pb, &b)] {
         let o = p.wait_with_output().unwrap();
         assert!(o.status.success(), "{}", stderr(&o));
@@ -143,6 +148,19 @@ fn two_runs_at_once_each_deliver_every_transition_and_advance_the_weights() {
         assert!(learner["updates"].as_u64().unwrap() >= 12, "{learner}");
         let m = jsonl(&dir.join("metrics.jsonl"));
         assert!(m.iter().any(|l| l["critic"]["loss"].as_f64().is_some()));
+        // Actor updates after update 4, every second one: updates 6, 8, 10, 12, ...
+        let actor_updates: u64 = m
+            .iter()
+            .filter_map(|l| l["actor"]["updates"].as_u64())
+            .sum();
+        assert!(actor_updates >= 4, "{actor_updates} actor updates");
+        let first = m.iter().find(|l| l["actor"].is_object()).unwrap();
+        assert!(first["updates"].as_u64().unwrap() > 4, "{first}");
+        let temperature = first["actor"]["temperature"].as_f64().unwrap();
+        assert!(temperature > 0.0 && temperature != 1.0, "{first}");
+        for plot in ["critic_loss", "actor_loss", "temperature", "success", "q"] {
+            assert!(dir.join(format!("plots/{plot}.png")).exists(), "{plot}");
+        }
     }
     let lag = |dir: &Path| {
         let text = std::fs::read_to_string(dir.join("config.toml")).unwrap();
@@ -275,6 +293,20 @@ fn a_resumed_run_continues_its_counters_and_bad_input_is_refused() {
         "huge",
     ]);
     assert!(stderr(&o).contains("unknown preset"), "{}", stderr(&o));
+    for (bad, says) in [
+        (["--method", "ppo"], "unknown --method"),
+        (["--explore", "wild"], "unknown --explore"),
+        (["--set", "learner.actor.top_k=0"], "top_k"),
+        (["--set", "learner.actor.tpo_k=3"], "valid config"),
+    ] {
+        let out = tmp.path().join("bad-flag");
+        let mut args = vec!["--out", out.to_str().unwrap()];
+        args.extend(bad);
+        let o = train(&args);
+        assert_eq!(o.status.code(), Some(1), "{bad:?}");
+        assert!(stderr(&o).contains(says), "{bad:?}: {}", stderr(&o));
+        assert!(!out.exists(), "{bad:?} created a run folder");
+    }
 }
 
 #[test]

@@ -94,6 +94,14 @@ pub struct Observation {
     pub embodiment: RobotId,
 }
 
+/// The state a time-out left the robot in.
+#[derive(Clone, Debug)]
+pub struct FinalState {
+    pub observation: Observation,
+    /// World position (m) and yaw (rad).
+    pub pose: ([f64; 2], f64),
+}
+
 /// The result of one macro step of one env.
 #[derive(Clone, Debug)]
 pub struct StepResult {
@@ -116,6 +124,9 @@ pub struct StepResult {
     pub terminal: bool,
     /// It ended by time-out: bootstrap through it (REFERENCE §2, "we").
     pub truncated: bool,
+    /// After a time-out: where the robot ended and what it saw there, taken before the
+    /// reset, for the bootstrap target. `None` otherwise.
+    pub final_state: Option<FinalState>,
     pub termination: Option<Termination>,
     pub success: bool,
     /// Path driven so far in this episode (m).
@@ -542,11 +553,27 @@ impl VecEnv {
                 steps: run.control_steps,
                 terminal: termination.is_some(),
                 truncated: termination.is_some_and(|t| t.is_truncation()),
+                final_state: None,
                 termination,
                 success: termination == Some(Termination::Arrived),
                 path_length: slot.path_length,
                 episode: slot.episode.clone(),
             });
+        }
+        if results.iter().any(|r| r.truncated) {
+            self.render_missing();
+            for (i, r) in results.iter_mut().enumerate() {
+                if r.truncated {
+                    r.final_state =
+                        self.slots[i]
+                            .observation
+                            .clone()
+                            .map(|observation| FinalState {
+                                observation,
+                                pose: self.pose(i),
+                            });
+                }
+            }
         }
         let ended: Vec<usize> = (0..results.len())
             .filter(|&i| results[i].terminal)

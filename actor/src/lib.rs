@@ -4,7 +4,6 @@
 //! terminations of REFERENCE §5 and an A*-following oracle.
 
 pub mod bench;
-pub mod candidates;
 pub mod chunk;
 pub mod dataset;
 pub mod embodiment;

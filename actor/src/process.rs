@@ -4,7 +4,7 @@
 //!
 //! One decision, all envs at once:
 //! 1. sample G goal-conditioned and P no-goal chunks per env (one call, shared encodings);
-//! 2. perturb: P candidates tau = s ⊙ (tau_goal + lambda · tau_nogoal) ([`perturb`]);
+//! 2. perturb: P candidates tau = s ⊙ (tau_goal + lambda · tau_nogoal) ([`xnavdp_policy::perturb::perturb`]);
 //! 3. choose: warm-up → the single perturbed candidate; evaluation episode → the best
 //!    unperturbed by min(Q1, Q2); otherwise with probability `greedy_prob` the best perturbed,
 //!    else a uniformly random perturbed one (the coin per env);
@@ -27,6 +27,9 @@ use xnavdp_policy::config::PolicyError;
 use xnavdp_policy::critic::TwinCritic;
 use xnavdp_policy::load::{LoadError, load_policy};
 use xnavdp_policy::model::Policy;
+use xnavdp_policy::perturb::{
+    Chunk, PerturbConfig, argmax, chunks_of, network_units, perturbed_candidates,
+};
 use xnavdp_policy::sample::sample;
 use xnavdp_policy::weights;
 use xnavdp_scenes::{RobotId, SceneSpec};
@@ -36,9 +39,8 @@ use xnavdp_shm_protocol::{
     ServiceNames, Transition, flags, validate_weights,
 };
 
-use crate::candidates::{Chunk, PerturbConfig, argmax, perturb};
 use crate::embodiment::Embodiment;
-use crate::env::{EnvConfig, EnvError, StepResult, VecEnv};
+use crate::env::{EnvConfig, EnvError, Observation, StepResult, VecEnv};
 
 /// What an actor does (REFERENCE §2 values as defaults; the quick preset scales them).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -151,40 +153,6 @@ pub enum ActorError {
     Candle(#[from] candle_core::Error),
     #[error("{0}")]
     Config(String),
-}
-
-/// The policy's chunk units: per-step deltas × scale, clipped to [-1, 1] (REFERENCE §1).
-fn network_units(chunk: &[[f64; 2]], scale: f64) -> [[f32; 2]; CHUNK_LEN] {
-    let mut out = [[0f32; 2]; CHUNK_LEN];
-    let mut last = [0.0, 0.0];
-    for (dst, p) in out.iter_mut().zip(chunk) {
-        *dst = [
-            ((p[0] - last[0]) * scale).clamp(-1.0, 1.0) as f32,
-            ((p[1] - last[1]) * scale).clamp(-1.0, 1.0) as f32,
-        ];
-        last = *p;
-    }
-    out
-}
-
-/// [B, N, H, 2] waypoints → B lists of N chunks.
-fn chunks_of(t: &Tensor) -> candle_core::Result<Vec<Vec<Chunk>>> {
-    let (b, n, h, a) = t.dims4()?;
-    let flat = t.flatten_all()?.to_vec1::<f32>()?;
-    Ok((0..b)
-        .map(|i| {
-            (0..n)
-                .map(|j| {
-                    (0..h)
-                        .map(|k| {
-                            let at = ((i * n + j) * h + k) * a;
-                            [f64::from(flat[at]), f64::from(flat[at + 1])]
-                        })
-                        .collect()
-                })
-                .collect()
-        })
-        .collect())
 }
 
 /// The actor's view of the fleet's services.
@@ -397,14 +365,19 @@ pub fn run_actor(run: ActorRun<'_>) -> Result<ActorSummary, ActorError> {
             header.embodiment = r.observation.embodiment.index() as u32;
             header.actor_steps = summary.steps;
             header.flags = record_flags(r, eval);
-            match send(&ports, &header, r, poses[i], scale) {
-                Ok(()) => summary.sent += 1,
-                Err(e) => {
-                    summary.send_failures += 1;
-                    eprintln!("actor {}: {e}", run.actor_id);
-                }
-            }
+            let sent = send(&ports, |t| write_transition(t, &header, r, poses[i], scale));
+            count_send(sent, &mut summary, run.actor_id);
             header.sequence += 1;
+            if let Some(fin) = &r.final_state {
+                let mut last = header;
+                last.flags = flags::FINAL | (header.flags & flags::EVAL);
+                let sent = send(&ports, |t| {
+                    t.header = last;
+                    write_observation(t, &fin.observation, fin.pose);
+                });
+                count_send(sent, &mut summary, run.actor_id);
+                header.sequence += 1;
+            }
             if r.terminal {
                 episode_index[i] += 1;
                 summary.episodes += 1;
@@ -442,6 +415,16 @@ pub fn run_actor(run: ActorRun<'_>) -> Result<ActorSummary, ActorError> {
     beat(&ports, &header, env_steps, &summary, true)?;
     summary.stop = stop.to_string();
     Ok(summary)
+}
+
+fn count_send(sent: Result<(), IpcError>, summary: &mut ActorSummary, actor: u32) {
+    match sent {
+        Ok(()) => summary.sent += 1,
+        Err(e) => {
+            summary.send_failures += 1;
+            eprintln!("actor {actor}: {e}");
+        }
+    }
 }
 
 fn record_flags(r: &StepResult, eval: bool) -> u32 {
@@ -498,30 +481,39 @@ fn beat(
     Ok(())
 }
 
-/// Writes one transition in place into loaned shared memory and sends it.
-fn send(
-    ports: &Ports,
-    header: &RecordHeader,
-    r: &StepResult,
-    (p, yaw): ([f64; 2], f64),
-    scale: f64,
-) -> Result<(), IpcError> {
+/// Loans a record, zeroes it, lets `fill` write it in place in shared memory, and sends it.
+fn send(ports: &Ports, fill: impl FnOnce(&mut Transition)) -> Result<(), IpcError> {
     let mut sample = ports
         .transitions
         .loan_uninit()
         .map_err(ipc("loan a transition sample"))?;
     // SAFETY: `Transition` is plain old data (integers and floats only), for which the
-    // all-zero bit pattern is a valid value; every field is then overwritten below.
+    // all-zero bit pattern is a valid value.
     let mut sample = unsafe {
         sample.payload_mut().as_mut_ptr().write_bytes(0, 1);
         sample.assume_init()
     };
-    let t = sample.payload_mut();
-    t.header = *header;
-    t.goal = r.observation.goal;
+    fill(sample.payload_mut());
+    sample.send().map_err(ipc("send a transition"))?;
+    Ok(())
+}
+
+fn write_observation(t: &mut Transition, o: &Observation, (p, yaw): ([f64; 2], f64)) {
+    t.goal = o.goal;
     t.pose = [p[0] as f32, p[1] as f32, yaw as f32];
-    let n = r.observation.depth.len().min(DEPTH_PIXELS);
-    t.depth[..n].copy_from_slice(&r.observation.depth[..n]);
+    let n = o.depth.len().min(DEPTH_PIXELS);
+    t.depth[..n].copy_from_slice(&o.depth[..n]);
+}
+
+fn write_transition(
+    t: &mut Transition,
+    header: &RecordHeader,
+    r: &StepResult,
+    pose: ([f64; 2], f64),
+    scale: f64,
+) {
+    t.header = *header;
+    write_observation(t, &r.observation, pose);
     t.chunk = network_units(&r.chunk, scale);
     t.reward = r.reward as f32;
     t.terms = RewardTerms {
@@ -533,8 +525,6 @@ fn send(
         progress: r.progress as f32,
     };
     t.steps = r.steps as u32;
-    sample.send().map_err(ipc("send a transition"))?;
-    Ok(())
 }
 
 /// The chunk every env executes this decision (module docs, steps 1–3).
@@ -573,13 +563,7 @@ fn decide(
     )?;
     let goal = chunks_of(&samples.goal)?;
     let nogoal = chunks_of(&samples.nogoal)?;
-    let perturbed: Vec<Vec<Chunk>> = (0..b)
-        .map(|i| {
-            (0..n_pert)
-                .map(|j| perturb(&goal[i][j % n_goal], &nogoal[i][j], &c.perturb, rng))
-                .collect()
-        })
-        .collect();
+    let perturbed = perturbed_candidates(&goal, &nogoal, n_pert, &c.perturb, rng);
     if warm {
         return Ok(perturbed
             .into_iter()
@@ -634,16 +618,5 @@ mod tests {
                 RobotId::Go2
             ]
         );
-    }
-
-    #[test]
-    fn network_units_are_clipped_scaled_deltas() {
-        let chunk: Vec<[f64; 2]> = (1..=24)
-            .map(|k| [0.1 * k as f64, if k == 3 { 1.0 } else { 0.0 }])
-            .collect();
-        let u = network_units(&chunk, 4.0);
-        assert!((u[0][0] - 0.4).abs() < 1e-6 && (u[5][0] - 0.4).abs() < 1e-6);
-        assert_eq!(u[2][1], 1.0);
-        assert_eq!(u[3][1], -1.0);
     }
 }

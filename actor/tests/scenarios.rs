@@ -33,8 +33,12 @@ fn episode(start: [f64; 2], yaw: f64, goal: [f64; 2]) -> Episode {
 }
 
 fn env_with(robot: RobotId, envs: usize, episodes: &[Episode]) -> VecEnv {
+    env_from(room_config(envs), robot, episodes)
+}
+
+fn room_config(envs: usize) -> EnvConfig {
     // The room is small: a short episode range for the pool the env draws from.
-    let config = EnvConfig {
+    EnvConfig {
         envs,
         episode_pool: 4,
         episode: EpisodeConfig {
@@ -43,7 +47,10 @@ fn env_with(robot: RobotId, envs: usize, episodes: &[Episode]) -> VecEnv {
             ..EpisodeConfig::default()
         },
         ..EnvConfig::default()
-    };
+    }
+}
+
+fn env_from(config: EnvConfig, robot: RobotId, episodes: &[Episode]) -> VecEnv {
     let mut env = VecEnv::new(room_with_wall(), config, &[Embodiment::builtin(robot)]).unwrap();
     for (i, e) in episodes.iter().enumerate() {
         env.reset_with(i, Some(e.clone())).unwrap();
@@ -114,6 +121,38 @@ fn standing_still_is_penalised_then_terminated_after_12_s() {
         "terminates at 12 s, the end of the 4th macro step"
     );
     assert!(!last.truncated && !last.success);
+    assert!(
+        last.final_state.is_none(),
+        "a true terminal has no final state"
+    );
+}
+
+#[test]
+fn a_time_out_is_truncated_and_carries_the_observation_before_the_reset() {
+    let mut config = room_config(1);
+    config.reward.episode_limit = 6.0;
+    let start = episode([1.0, 3.0], 0.0, [5.0, 3.0]);
+    let mut env = env_from(config, RobotId::Dingo, &[start]);
+    let first = step1(&mut env, straight(0.6));
+    assert!(!first.terminal && first.final_state.is_none());
+    let last = step1(&mut env, straight(0.6));
+    assert_eq!(last.termination, Some(Termination::TimeOut));
+    assert!(last.terminal && last.truncated);
+    let fin = last
+        .final_state
+        .expect("a time-out carries its final state");
+    assert!(fin.pose.0[0] > 1.2, "the robot drove: {:?}", fin.pose);
+    let fin = fin.observation;
+    // The robot drove towards the goal: the final goal is nearer than the planned-from one,
+    // and differs from the new episode's first observation.
+    assert!(
+        fin.goal[0] < last.observation.goal[0] - 0.2,
+        "{:?} vs {:?}",
+        fin.goal,
+        last.observation.goal
+    );
+    assert_eq!(fin.depth.len(), last.observation.depth.len());
+    assert_ne!(env.observations()[0].goal, fin.goal);
 }
 
 #[test]

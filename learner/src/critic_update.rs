@@ -19,7 +19,7 @@ use xnavdp_policy::model::Policy;
 use xnavdp_policy::sample::sample;
 use xnavdp_shm_protocol::{CHUNK_LEN, DEPTH_HEIGHT, DEPTH_PIXELS, DEPTH_WIDTH, Transition};
 
-use crate::optim::{Adam, clip_grad_norm};
+use crate::optim::{Adam, clip_grad_norm, mean_gradients};
 use crate::replay::{Sampled, Shard};
 
 /// Hyperparameters of the critic update (REFERENCE §3 values as defaults).
@@ -84,7 +84,10 @@ struct TdBatch {
     next_embodiment: Vec<u32>,
 }
 
-fn observation(ts: &[&Transition], device: &Device) -> candle_core::Result<(Tensor, Tensor)> {
+pub(crate) fn observation(
+    ts: &[&Transition],
+    device: &Device,
+) -> candle_core::Result<(Tensor, Tensor)> {
     let mut depth = Vec::with_capacity(ts.len() * DEPTH_PIXELS);
     let mut goal = Vec::with_capacity(ts.len() * 2);
     for t in ts {
@@ -207,34 +210,16 @@ pub fn critic_updates(
             .par_iter()
             .map(|(samples, seed)| shard_gradients(policy, critic, samples, config, *seed))
             .collect::<Result<_, _>>()?;
-        // All-reduce mean of the shards' gradients.
         let n = per_shard.len() as f64;
         let mut stats = TdStats::default();
-        let mut parts = per_shard.into_iter();
-        let (mut grads, first) = parts.next().expect("at least one live shard");
-        let mut sums: Vec<Option<Tensor>> =
-            vars.iter().map(|v| grads.remove(v.as_tensor())).collect();
-        stats.loss += first.loss;
-        stats.q += first.q;
-        stats.target += first.target;
-        for (mut g, s) in parts {
+        let mut parts = Vec::with_capacity(per_shard.len());
+        for (g, s) in per_shard {
             stats.loss += s.loss;
             stats.q += s.q;
             stats.target += s.target;
-            for (sum, v) in sums.iter_mut().zip(&vars) {
-                if let Some(x) = g.remove(v.as_tensor()) {
-                    *sum = Some(match sum.take() {
-                        Some(acc) => (acc + x)?,
-                        None => x,
-                    });
-                }
-            }
+            parts.push(g);
         }
-        for (sum, v) in sums.into_iter().zip(&vars) {
-            if let Some(sum) = sum {
-                grads.insert(v.as_tensor(), (sum / n)?);
-            }
-        }
+        let mut grads = mean_gradients(parts, &vars)?;
         stats.grad_norm = clip_grad_norm(&mut grads, &vars, config.grad_clip)?;
         opt.step(&grads, config.lr_at(opt.steps()))?;
         if opt.steps().is_multiple_of(config.polyak_every.max(1)) {
@@ -325,5 +310,48 @@ mod tests {
                 .unwrap()
                 .is_none()
         );
+    }
+
+    #[test]
+    fn time_outs_bootstrap_from_their_final_observation_true_terminals_do_not() {
+        let config = PolicyConfig {
+            d_model: 32,
+            decoder_layers: 1,
+            ff: 64,
+            ..PolicyConfig::default()
+        };
+        let policy = Policy::new(config.clone(), &Device::Cpu).unwrap();
+        let critic = TwinCritic::new(&config, 5, &Device::Cpu).unwrap();
+        let frozen = CriticConfig {
+            lr: 0.0,
+            lr_final: 0.0,
+            minibatch: 6,
+            ..CriticConfig::default()
+        };
+        let target_of = |shard: &Shard| {
+            let mut opt = Adam::new(critic.trainable_vars().unwrap(), Default::default()).unwrap();
+            let mut rng = ChaCha8Rng::seed_from_u64(3);
+            critic_updates(&policy, &critic, &mut opt, &[shard], 1, &frozen, &mut rng)
+                .unwrap()
+                .unwrap()
+                .target
+        };
+        let mut terminal = Shard::new(1, 10);
+        terminal.push(&record(0, 0, 1.5, flags::TERMINAL));
+        assert!((target_of(&terminal) - 1.5).abs() < 1e-6);
+        let mut time_out = Shard::new(1, 10);
+        time_out.push(&record(0, 0, 1.5, flags::TERMINAL | flags::TRUNCATED));
+        time_out.push(&record(0, 1, 0.0, flags::FINAL));
+        let y = target_of(&time_out);
+        // y = r + γ min Q'(s_final, a'): the untrained critic's Q' is not zero.
+        assert!(
+            (y - 1.5).abs() > 1e-4,
+            "no bootstrap through the time-out: {y}"
+        );
+        // Without its FINAL record a time-out cannot be sampled at all.
+        let mut lost = Shard::new(1, 10);
+        lost.push(&record(0, 0, 1.5, flags::TERMINAL | flags::TRUNCATED));
+        lost.push(&record(0, 2, 1.0, flags::TERMINAL));
+        assert!((target_of(&lost) - 1.0).abs() < 1e-6);
     }
 }

@@ -112,6 +112,33 @@ impl Adam {
     }
 }
 
+/// The all-reduce mean of DDP: the elementwise mean over `parts` of each variable's
+/// gradient (a variable missing from a part counts as a zero there).
+pub fn mean_gradients(parts: Vec<GradStore>, vars: &[Var]) -> candle_core::Result<GradStore> {
+    let n = parts.len().max(1) as f64;
+    let mut parts = parts.into_iter();
+    let Some(mut out) = parts.next() else {
+        return Err(candle_core::Error::Msg("no gradients to average".into()));
+    };
+    let mut sums: Vec<Option<Tensor>> = vars.iter().map(|v| out.remove(v.as_tensor())).collect();
+    for mut g in parts {
+        for (sum, v) in sums.iter_mut().zip(vars) {
+            if let Some(x) = g.remove(v.as_tensor()) {
+                *sum = Some(match sum.take() {
+                    Some(acc) => (acc + x)?,
+                    None => x,
+                });
+            }
+        }
+    }
+    for (sum, v) in sums.into_iter().zip(vars) {
+        if let Some(sum) = sum {
+            out.insert(v.as_tensor(), (sum / n)?);
+        }
+    }
+    Ok(out)
+}
+
 /// Scales every gradient of `vars` so that their global norm is at most `max_norm`; returns
 /// the norm before clipping.
 pub fn clip_grad_norm(

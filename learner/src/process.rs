@@ -18,25 +18,30 @@ use serde::{Deserialize, Serialize};
 use xnavdp_policy::checkpoint::{self, CheckpointError};
 use xnavdp_policy::config::PolicyError;
 use xnavdp_policy::critic::TwinCritic;
-use xnavdp_policy::load::{LoadError, load_policy};
+use xnavdp_policy::load::{EMBODIMENT_TOKEN_KEY, LoadError, load_policy};
 use xnavdp_policy::model::{Part, Policy};
+use xnavdp_policy::perturb::PerturbConfig;
 use xnavdp_policy::weights;
 use xnavdp_shm_protocol::services::{self, IpcError, ipc};
 use xnavdp_shm_protocol::{
     CONTROL_SHUTDOWN, Control, DEPTH_PIXELS, Expect, Heartbeat, MAGIC, PROTOCOL_VERSION,
-    ServiceLimits, ServiceNames, WeightHeader, checksum, validate_heartbeat, validate_transition,
+    ServiceLimits, ServiceNames, WeightHeader, checksum, flags, validate_heartbeat,
+    validate_transition,
 };
 
 use crate::critic_update::{CriticConfig, TdStats};
 use crate::dump::{DumpError, read_transitions, write_shard};
+use crate::gqrm::{ActorStats, GqrmConfig};
 use crate::replay::Shard;
-use crate::update::{CriticTd, UpdateRule};
+use crate::update::{Gqrm, UpdateRule};
 
 /// What the learner does (REFERENCE §2–3 values as defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LearnerConfig {
     pub critic: CriticConfig,
+    /// The actor update (method, candidates, weights, temperature, schedule).
+    pub actor: GqrmConfig,
     /// Transitions kept per env ring (250).
     pub replay_capacity: usize,
     /// Usable transitions a shard needs before it joins the updates.
@@ -55,6 +60,7 @@ impl Default for LearnerConfig {
     fn default() -> Self {
         LearnerConfig {
             critic: CriticConfig::default(),
+            actor: GqrmConfig::default(),
             replay_capacity: 250,
             replay_warmup: 192,
             updates_per_round: 8,
@@ -88,6 +94,8 @@ pub struct LearnerRun<'a> {
     /// The run's config as TOML, stored in every dump.
     pub config_text: String,
     pub config: LearnerConfig,
+    /// The actors' perturbation, which the actor update's candidates use too.
+    pub perturb: PerturbConfig,
 }
 
 /// Per-actor counters.
@@ -129,6 +137,8 @@ pub struct RoundMetrics {
     pub eval_episodes: u64,
     pub eval_successes: u64,
     pub critic: Option<TdStats>,
+    /// `None` until the actor updates start.
+    pub actor: Option<ActorStats>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -171,7 +181,7 @@ struct State {
     counters: Counters,
 }
 
-const OPT_PREFIX: &str = "optim.critic.";
+const OPT_PREFIX: &str = "optim.";
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> LearnerError + '_ {
     move |source| LearnerError::Io {
@@ -189,7 +199,7 @@ fn save_checkpoint(state: &State, path: &Path, run_id: u64) -> Result<(), Learne
             .map_err(|_| LearnerError::Config("variable map lock poisoned".into()))?;
         tensors.extend(data.iter().map(|(n, v)| (n.clone(), v.as_tensor().clone())));
     }
-    tensors.extend(state.rule.state(OPT_PREFIX));
+    tensors.extend(state.rule.state(OPT_PREFIX)?);
     let t = state.rule.updates();
     let extra = BTreeMap::from([
         ("run_id".to_string(), run_id.to_string()),
@@ -200,6 +210,15 @@ fn save_checkpoint(state: &State, path: &Path, run_id: u64) -> Result<(), Learne
         ),
         ("optimizer_steps".to_string(), t.to_string()),
         ("update_rule".to_string(), state.rule.name().to_string()),
+        (
+            EMBODIMENT_TOKEN_KEY.to_string(),
+            if state.policy.embodiment_token() {
+                "on"
+            } else {
+                "off"
+            }
+            .to_string(),
+        ),
         ("rng_seed".to_string(), hex(&state.rng.get_seed())),
         ("rng_stream".to_string(), state.rng.get_stream().to_string()),
         (
@@ -380,7 +399,10 @@ fn receive(
             Ok(()) => {
                 let a = t.header.actor_id as usize;
                 shards[a].push(t);
-                from.push(a);
+                // FINAL observations are not steps: the round quota counts transitions.
+                if t.header.flags & flags::FINAL == 0 {
+                    from.push(a);
+                }
             }
             Err(e) => {
                 *rejected += 1;
@@ -411,7 +433,13 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
         )));
     }
     let critic = TwinCritic::new(&pc, run.critic_seed, policy.device())?;
-    let rule: Box<dyn UpdateRule> = Box::new(CriticTd::new(&critic, c.critic.clone())?);
+    let rule: Box<dyn UpdateRule> = Box::new(Gqrm::new(
+        &policy,
+        &critic,
+        c.critic.clone(),
+        c.actor.clone(),
+        run.perturb.clone(),
+    )?);
     let mut state = State {
         policy,
         critic,
@@ -584,7 +612,8 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
             successes: sum(|b| b.successes),
             eval_episodes: sum(|b| b.eval_episodes),
             eval_successes: sum(|b| b.eval_successes),
-            critic: stats,
+            critic: stats.map(|s| s.critic),
+            actor: stats.and_then(|s| s.actor),
         };
         let json = serde_json::to_string(&line).map_err(|e| LearnerError::Config(e.to_string()))?;
         writeln!(metrics, "{json}").map_err(io_err(&metrics_path))?;

@@ -1,9 +1,9 @@
 //! Replay shards (REFERENCE §2): one per actor, a ring of the newest `capacity` transitions
 //! per env. The next observation of a transition is the next record of the same env's ring,
 //! so a transition can be sampled for TD once its successor has arrived, or when it is
-//! terminal (no bootstrap). Time-outs are terminal in the record but carry TRUNCATED: the
-//! env resets right after them and the next record starts a new episode, so no honest
-//! successor exists and they are not sampled.
+//! terminal (no bootstrap). A time-out is terminal for the episode but not for TD
+//! (TRUNCATED): the actor sends the observation it ended in as a FINAL record right after
+//! it, which is its successor; FINAL records are never sampled themselves.
 
 use std::collections::VecDeque;
 
@@ -81,12 +81,23 @@ impl Shard {
         self.rings.iter().flat_map(|r| r.iter().map(|b| &**b))
     }
 
+    /// Whether TD needs no successor: a true terminal (not a time-out).
+    fn ends_td(t: &Transition) -> bool {
+        let f = t.header.flags;
+        f & flags::TERMINAL != 0 && f & flags::TRUNCATED == 0
+    }
+
     fn usable(ring: &VecDeque<Box<Transition>>, i: usize) -> bool {
         let f = ring[i].header.flags;
-        if f & flags::TRUNCATED != 0 {
+        if f & flags::FINAL != 0 {
             return false;
         }
-        f & flags::TERMINAL != 0 || i + 1 < ring.len()
+        if Self::ends_td(&ring[i]) {
+            return true;
+        }
+        // A time-out's successor must be its FINAL record (it may have been dropped).
+        ring.get(i + 1)
+            .is_some_and(|next| f & flags::TRUNCATED == 0 || next.header.flags & flags::FINAL != 0)
     }
 
     /// Transitions that can be sampled now.
@@ -117,10 +128,9 @@ impl Shard {
                 let (e, i) = index[rng.random_range(0..index.len())];
                 let ring = &self.rings[e];
                 let transition = &*ring[i];
-                let terminal = transition.header.flags & flags::TERMINAL != 0;
                 Sampled {
                     transition,
-                    next: (!terminal).then(|| &*ring[i + 1]),
+                    next: (!Self::ends_td(transition)).then(|| &*ring[i + 1]),
                 }
             })
             .collect()
@@ -169,19 +179,27 @@ mod tests {
     }
 
     #[test]
-    fn terminal_records_need_no_successor_truncated_ones_are_not_sampled_gaps_count() {
+    fn terminals_need_no_successor_time_outs_bootstrap_from_their_final_record_gaps_count() {
         let mut shard = Shard::new(1, 10);
+        let time_out = flags::TERMINAL | flags::TRUNCATED;
         shard.push(&record(0, 0, flags::TERMINAL));
-        shard.push(&record(0, 1, flags::TERMINAL | flags::TRUNCATED));
+        shard.push(&record(0, 1, time_out));
+        shard.push(&record(0, 2, flags::FINAL));
+        // A time-out whose FINAL record was dropped: the next record is a new episode.
+        shard.push(&record(0, 3, time_out));
         shard.push(&record(0, 5, 0));
-        assert_eq!(shard.dropped, 3);
-        assert_eq!(shard.usable_len(), 1);
+        assert_eq!(shard.dropped, 1);
+        assert_eq!(shard.usable_len(), 2);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-        let s = shard.sample(4, &mut rng);
-        assert!(
-            s.iter()
-                .all(|s| s.transition.header.sequence == 0 && s.next.is_none())
-        );
+        let s = shard.sample(40, &mut rng);
+        for s in &s {
+            match s.transition.header.sequence {
+                0 => assert!(s.next.is_none()),
+                1 => assert_eq!(s.next.map(|n| n.header.flags), Some(flags::FINAL)),
+                seq => panic!("sampled {seq}"),
+            }
+        }
+        assert!(s.iter().any(|s| s.next.is_some()) && s.iter().any(|s| s.next.is_none()));
         assert!(Shard::new(1, 4).sample(3, &mut rng).is_empty());
     }
 }

@@ -1,16 +1,29 @@
 //! The learner's update rule: what one round does with the shards. The rule owns its
-//! optimisers, so a checkpoint stores and restores it as a whole. [`CriticTd`] is the
-//! critics' TD update alone (issue 5); the GQRM actor update is the next rule.
+//! optimisers, so a checkpoint stores and restores it as a whole. [`Gqrm`] is the paper's
+//! schedule (REFERENCE §3): critic updates on every update, after `critic_only_updates` an
+//! actor update (GQRM, DPMD-original or SFT) after every `actor_every`-th.
 
-use candle_core::Tensor;
+use candle_core::{Device, Tensor};
 use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
 use xnavdp_policy::config::PolicyError;
 use xnavdp_policy::critic::TwinCritic;
 use xnavdp_policy::model::Policy;
+use xnavdp_policy::perturb::PerturbConfig;
 
 use crate::critic_update::{CriticConfig, TdStats, critic_updates};
+use crate::gqrm::{ActorStats, ActorUpdate, GqrmConfig};
 use crate::optim::{Adam, AdamConfig};
 use crate::replay::Shard;
+
+/// What one round measured.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct RoundStats {
+    /// Means over the round's critic updates.
+    pub critic: TdStats,
+    /// Means over its actor updates; `None` in the critic-only warm-up.
+    pub actor: Option<ActorStats>,
+}
 
 /// One learner round's update rule.
 pub trait UpdateRule {
@@ -24,11 +37,11 @@ pub trait UpdateRule {
         shards: &[&Shard],
         updates: usize,
         rng: &mut ChaCha8Rng,
-    ) -> Result<Option<TdStats>, PolicyError>;
-    /// Optimiser updates taken so far.
+    ) -> Result<Option<RoundStats>, PolicyError>;
+    /// Critic updates taken so far.
     fn updates(&self) -> u64;
-    /// The optimiser state as named tensors (under `prefix`).
-    fn state(&self, prefix: &str) -> Vec<(String, Tensor)>;
+    /// The optimisers' state as named tensors (under `prefix`).
+    fn state(&self, prefix: &str) -> Result<Vec<(String, Tensor)>, PolicyError>;
     /// Restores [`UpdateRule::state`] and the update count.
     fn load_state(
         &mut self,
@@ -38,24 +51,51 @@ pub trait UpdateRule {
     ) -> Result<(), String>;
 }
 
-/// The critics' TD update (REFERENCE §3) with its Adam.
-pub struct CriticTd {
-    opt: Adam,
-    config: CriticConfig,
+/// Critic TD updates with the actor update of `config.method` interleaved.
+pub struct Gqrm {
+    critic_opt: Adam,
+    critic_config: CriticConfig,
+    actor: ActorUpdate,
 }
 
-impl CriticTd {
-    pub fn new(critic: &TwinCritic, config: CriticConfig) -> Result<CriticTd, PolicyError> {
-        Ok(CriticTd {
-            opt: Adam::new(critic.trainable_vars()?, AdamConfig::default())?,
-            config,
+impl Gqrm {
+    pub fn new(
+        policy: &Policy,
+        critic: &TwinCritic,
+        critic_config: CriticConfig,
+        config: GqrmConfig,
+        perturb: PerturbConfig,
+    ) -> Result<Gqrm, PolicyError> {
+        Ok(Gqrm {
+            critic_opt: Adam::new(critic.trainable_vars()?, AdamConfig::default())?,
+            critic_config,
+            actor: ActorUpdate::new(policy, config, perturb)?,
         })
+    }
+
+    /// Actor updates taken so far.
+    pub fn actor_updates(&self) -> u64 {
+        self.actor.opt.steps()
+    }
+
+    pub fn temperature(&self) -> f64 {
+        self.actor.temperature()
     }
 }
 
-impl UpdateRule for CriticTd {
+fn scalar(tensors: &[(String, Tensor)], name: &str) -> Result<f64, String> {
+    let (_, t) = tensors
+        .iter()
+        .find(|(n, _)| n == name)
+        .ok_or_else(|| format!("optimiser state {name} is missing"))?;
+    t.to_dtype(candle_core::DType::F64)
+        .and_then(|t| t.to_scalar::<f64>())
+        .map_err(|e| format!("optimiser state {name}: {e}"))
+}
+
+impl UpdateRule for Gqrm {
     fn name(&self) -> &'static str {
-        "critic-td"
+        self.actor.config.method.name()
     }
 
     fn round(
@@ -65,24 +105,83 @@ impl UpdateRule for CriticTd {
         shards: &[&Shard],
         updates: usize,
         rng: &mut ChaCha8Rng,
-    ) -> Result<Option<TdStats>, PolicyError> {
-        critic_updates(
-            policy,
-            critic,
-            &mut self.opt,
-            shards,
-            updates,
-            &self.config,
-            rng,
-        )
+    ) -> Result<Option<RoundStats>, PolicyError> {
+        let live: Vec<&Shard> = shards
+            .iter()
+            .copied()
+            .filter(|s| s.usable_len() > 0)
+            .collect();
+        if live.is_empty() || updates == 0 {
+            return Ok(None);
+        }
+        let mut critic_sum = TdStats::default();
+        let mut actor_sum: Option<ActorStats> = None;
+        for _ in 0..updates {
+            let opt = &mut self.critic_opt;
+            let Some(td) = critic_updates(policy, critic, opt, &live, 1, &self.critic_config, rng)?
+            else {
+                return Ok(None);
+            };
+            critic_sum.loss += td.loss;
+            critic_sum.q += td.q;
+            critic_sum.target += td.target;
+            critic_sum.grad_norm += td.grad_norm;
+            if self.actor.config.actor_after(self.critic_opt.steps()) {
+                let a = self.actor.step(policy, critic, &live, rng)?;
+                let sum = actor_sum.get_or_insert_with(ActorStats::default);
+                sum.updates += a.updates;
+                sum.loss += a.loss;
+                sum.grad_norm += a.grad_norm;
+                sum.dual += a.dual;
+                sum.q_mean += a.q_mean;
+                sum.q_spread += a.q_spread;
+                sum.q_best_gap += a.q_best_gap;
+                sum.kept += a.kept;
+                sum.empty_states += a.empty_states;
+            }
+        }
+        let u = updates as f64;
+        let critic = TdStats {
+            loss: critic_sum.loss / u,
+            q: critic_sum.q / u,
+            target: critic_sum.target / u,
+            grad_norm: critic_sum.grad_norm / u,
+        };
+        let actor = actor_sum.map(|s| {
+            let n = s.updates.max(1) as f64;
+            ActorStats {
+                updates: s.updates,
+                loss: s.loss / n,
+                grad_norm: s.grad_norm / n,
+                temperature: self.actor.temperature(),
+                dual: s.dual / n,
+                q_mean: s.q_mean / n,
+                q_spread: s.q_spread / n,
+                q_best_gap: s.q_best_gap / n,
+                kept: s.kept / n,
+                empty_states: s.empty_states / n,
+            }
+        });
+        Ok(Some(RoundStats { critic, actor }))
     }
 
     fn updates(&self) -> u64 {
-        self.opt.steps()
+        self.critic_opt.steps()
     }
 
-    fn state(&self, prefix: &str) -> Vec<(String, Tensor)> {
-        self.opt.state(prefix).0
+    fn state(&self, prefix: &str) -> Result<Vec<(String, Tensor)>, PolicyError> {
+        let mut out = self.critic_opt.state(&format!("{prefix}critic.")).0;
+        out.extend(self.actor.opt.state(&format!("{prefix}actor.")).0);
+        let cpu = &Device::Cpu;
+        out.push((
+            format!("{prefix}actor_steps"),
+            Tensor::new(self.actor.opt.steps() as f64, cpu)?,
+        ));
+        out.push((
+            format!("{prefix}log_temperature"),
+            Tensor::new(self.actor.log_temperature, cpu)?,
+        ));
+        Ok(out)
     }
 
     fn load_state(
@@ -91,6 +190,22 @@ impl UpdateRule for CriticTd {
         prefix: &str,
         updates: u64,
     ) -> Result<(), String> {
-        self.opt.load_state(tensors, prefix, updates)
+        self.critic_opt
+            .load_state(tensors, &format!("{prefix}critic."), updates)?;
+        let actor_steps = scalar(tensors, &format!("{prefix}actor_steps"))?;
+        if !(actor_steps >= 0.0 && actor_steps.fract() == 0.0) {
+            return Err(format!(
+                "optimiser state {prefix}actor_steps = {actor_steps}"
+            ));
+        }
+        self.actor
+            .opt
+            .load_state(tensors, &format!("{prefix}actor."), actor_steps as u64)?;
+        let log_t = scalar(tensors, &format!("{prefix}log_temperature"))?;
+        if !log_t.is_finite() {
+            return Err(format!("optimiser state {prefix}log_temperature = {log_t}"));
+        }
+        self.actor.log_temperature = log_t;
+        Ok(())
     }
 }

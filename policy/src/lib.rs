@@ -12,5 +12,6 @@ pub mod diffusion;
 pub mod flops;
 pub mod load;
 pub mod model;
+pub mod perturb;
 pub mod sample;
 pub mod weights;

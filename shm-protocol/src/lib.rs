@@ -20,7 +20,7 @@ pub mod services;
 /// "XNAV", little endian: the first four bytes of every record.
 pub const MAGIC: u32 = u32::from_le_bytes(*b"XNAV");
 /// Bumped on every layout change.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 /// Depth image of a transition (the policy's default camera).
 pub const DEPTH_WIDTH: usize = 64;
 pub const DEPTH_HEIGHT: usize = 48;
@@ -40,8 +40,12 @@ pub mod flags {
     pub const EVAL: u32 = 4;
     /// The episode succeeded (only with TERMINAL).
     pub const SUCCESS: u32 = 8;
+    /// Not a transition: the observation at a time-out, sent right after the TRUNCATED
+    /// record so the learner can bootstrap through it (protocol version 2). Its chunk and
+    /// reward are zero and it is never sampled itself.
+    pub const FINAL: u32 = 16;
     /// Every defined bit.
-    pub const ALL: u32 = TERMINAL | TRUNCATED | EVAL | SUCCESS;
+    pub const ALL: u32 = TERMINAL | TRUNCATED | EVAL | SUCCESS | FINAL;
 }
 
 /// What every record starts with.
@@ -339,6 +343,8 @@ pub enum RecordError {
     Embodiment(u32),
     #[error("unknown flag bits {0:#x}")]
     Flags(u32),
+    #[error("a FINAL observation record carries transition flags {0:#x}")]
+    FinalFlags(u32),
     #[error("non-finite or out-of-range number in {0}")]
     Number(&'static str),
     #[error("weight blob of {found} bytes, expected {expected}")]
@@ -392,6 +398,10 @@ pub fn validate_transition(t: &Transition, e: &Expect) -> Result<(), RecordError
     }
     if h.flags & !flags::ALL != 0 {
         return Err(RecordError::Flags(h.flags & !flags::ALL));
+    }
+    let ends = flags::TERMINAL | flags::TRUNCATED | flags::SUCCESS;
+    if h.flags & flags::FINAL != 0 && h.flags & ends != 0 {
+        return Err(RecordError::FinalFlags(h.flags));
     }
     if !t.goal.iter().all(|v| v.is_finite()) {
         return Err(RecordError::Number("goal"));
@@ -551,15 +561,19 @@ mod tests {
     #[test]
     fn a_good_record_passes_and_each_defect_is_named() {
         validate_transition(&record(), &EXPECT).unwrap();
+        let mut last = record();
+        last.header.flags = flags::FINAL | flags::EVAL;
+        validate_transition(&last, &EXPECT).unwrap();
         type Spoil = fn(&mut Transition);
         let cases: Vec<(Spoil, &str)> = vec![
             (|t| t.header.magic = 0, "magic"),
-            (|t| t.header.version = 2, "version"),
+            (|t| t.header.version = 1, "version"),
             (|t| t.header.run_id = 8, "run"),
             (|t| t.header.actor_id = 2, "actor"),
             (|t| t.header.env_id = 4, "env"),
             (|t| t.header.embodiment = 3, "embodiment"),
             (|t| t.header.flags = 64, "flag"),
+            (|t| t.header.flags = flags::FINAL | flags::TERMINAL, "FINAL"),
             (|t| t.goal[1] = f32::NAN, "goal"),
             (|t| t.pose[2] = f32::INFINITY, "pose"),
             (|t| t.depth[100] = f32::INFINITY, "depth"),

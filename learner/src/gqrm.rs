@@ -1,0 +1,913 @@
+//! The GQRM actor update (paper Sec. "GQRM", REFERENCE §4) and its two baselines, run on
+//! the learner's shards. For every sampled state s of every shard:
+//!
+//!   1. G(s): N perturbed candidates a0 of the current policy (no gradient), q = min(Q1, Q2)
+//!   2. z = clip(c (q − Q̄_G(s)) / (σ_G(s) + ε), −h, h)                     (eq. group_q)
+//!   3. w = exp(z / λ) for the top-k candidates by q with z > 0, else 0
+//!   4. L = Σ_{k < 6} Σ w ‖ε_ft(√ᾱ_k a0 + √(1 − ᾱ_k) ε, k, s, e) − ε‖² / (S · k_top)
+//!      (eq. weighted_rsm)
+//!
+//! one noise ε per candidate shared by the six steps, gradients only into the ft decoder
+//! and the embodiment modules, averaged across shards (DDP), clipped, Adam.
+//!
+//! DPMD-original (eq. dpmd) normalises q across the whole minibatch instead of within the
+//! state's group and rescales the weights to mean 1 over the minibatch, so a hard state whose
+//! candidates all score below the minibatch mean gets no weight. SFT keeps k random
+//! candidates of each state with weight 1: the same data and update without Q.
+//!
+//! The learned temperature minimises the dual (MPO/REPS) on the scores it weights,
+//!   g(λ) = λ ε_KL + λ mean_s log mean_j exp(z_sj / λ),
+//! one gradient step on log λ per actor update; the fixed temperature stays put.
+
+use candle_core::backprop::GradStore;
+use candle_core::{Tensor, Var};
+use rand::Rng;
+use rand::SeedableRng;
+use rand::seq::index;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use xnavdp_policy::config::PolicyError;
+use xnavdp_policy::critic::TwinCritic;
+use xnavdp_policy::diffusion::standard_normal;
+use xnavdp_policy::model::{Memory, Mode, Policy};
+use xnavdp_policy::perturb::{PerturbConfig, chunks_of, network_units, perturbed_candidates};
+use xnavdp_policy::sample::sample;
+use xnavdp_shm_protocol::{CHUNK_LEN, Transition};
+
+use crate::critic_update::observation;
+use crate::optim::{Adam, clip_grad_norm, mean_gradients};
+use crate::replay::Shard;
+
+/// Which actor update.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// Group-normalised Q-weighted score matching (the paper's method).
+    Gqrm,
+    /// DPMD-original: the same update with minibatch-wide normalisation.
+    Dpmd,
+    /// The same candidates and update with uniform weights.
+    Sft,
+}
+
+impl Method {
+    pub const ALL: [Method; 3] = [Method::Gqrm, Method::Dpmd, Method::Sft];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Gqrm => "gqrm",
+            Method::Dpmd => "dpmd",
+            Method::Sft => "sft",
+        }
+    }
+
+    pub fn parse(name: &str) -> Option<Method> {
+        Method::ALL.into_iter().find(|m| m.name() == name)
+    }
+}
+
+/// The dispersion GQRM divides by.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Dispersion {
+    /// σ_G(s), the group's own standard deviation (paper main text).
+    Group,
+    /// The standard deviation over the whole minibatch (paper appendix, reference code,
+    /// which uses c = 2 with it).
+    Minibatch,
+}
+
+/// Whether λ is learned by the dual or fixed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TemperatureMode {
+    Learned,
+    Fixed,
+}
+
+/// Hyperparameters of the actor update (REFERENCE §3–§4 values as defaults).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GqrmConfig {
+    pub method: Method,
+    /// Perturbed candidates per state (64).
+    pub candidates: usize,
+    /// Goal and no-goal samples per state that the candidates perturb (64: one pair each).
+    pub samples: usize,
+    /// States per shard per actor update (24).
+    pub states: usize,
+    pub dispersion: Dispersion,
+    /// c and h of eq. group_q, ε of its denominator.
+    pub score_scale: f64,
+    pub score_clip: f64,
+    pub score_eps: f64,
+    /// Candidates kept per state (5).
+    pub top_k: usize,
+    pub temperature_mode: TemperatureMode,
+    /// λ: the fixed value, or the learned one's start.
+    pub temperature: f64,
+    /// The learned λ stays in this range.
+    pub temperature_range: [f64; 2],
+    /// ε_KL of the dual and the step size on log λ.
+    pub kl_epsilon: f64,
+    pub temperature_lr: f64,
+    /// Adam learning rate, linear from `lr` to `lr_final` over `lr_decay_updates` actor updates.
+    pub lr: f64,
+    pub lr_final: f64,
+    pub lr_decay_updates: u64,
+    pub grad_clip: f64,
+    /// Critic updates before the first actor update (100), then one every `actor_every`.
+    pub critic_only_updates: u64,
+    pub actor_every: u64,
+}
+
+impl Default for GqrmConfig {
+    fn default() -> Self {
+        GqrmConfig {
+            method: Method::Gqrm,
+            candidates: 64,
+            samples: 64,
+            states: 24,
+            dispersion: Dispersion::Group,
+            score_scale: 1.0,
+            score_clip: 3.0,
+            score_eps: 1e-6,
+            top_k: 5,
+            temperature_mode: TemperatureMode::Learned,
+            temperature: 1.0,
+            temperature_range: [0.05, 20.0],
+            kl_epsilon: 0.1,
+            temperature_lr: 0.05,
+            lr: 2e-5,
+            lr_final: 1e-5,
+            lr_decay_updates: 10_000,
+            grad_clip: 5.0,
+            critic_only_updates: 100,
+            actor_every: 2,
+        }
+    }
+}
+
+impl GqrmConfig {
+    pub fn lr_at(&self, update: u64) -> f64 {
+        let t = (update as f64 / self.lr_decay_updates.max(1) as f64).min(1.0);
+        self.lr + (self.lr_final - self.lr) * t
+    }
+
+    /// Whether the critic update numbered `update` (1-based) is followed by an actor update.
+    pub fn actor_after(&self, update: u64) -> bool {
+        update > self.critic_only_updates
+            && (update - self.critic_only_updates).is_multiple_of(self.actor_every.max(1))
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        let [lo, hi] = self.temperature_range;
+        if self.candidates == 0 || self.samples == 0 || self.states == 0 || self.top_k == 0 {
+            return Err("gqrm: candidates, samples, states and top_k must be positive".into());
+        }
+        if self.top_k > self.candidates {
+            return Err(format!(
+                "gqrm: top_k {} exceeds the {} candidates per state",
+                self.top_k, self.candidates
+            ));
+        }
+        if !(lo > 0.0 && lo <= hi && (lo..=hi).contains(&self.temperature)) {
+            return Err(format!(
+                "gqrm: temperature {} must lie in temperature_range {lo}..{hi} (positive)",
+                self.temperature
+            ));
+        }
+        if !(self.score_scale > 0.0 && self.score_clip > 0.0 && self.score_eps > 0.0) {
+            return Err("gqrm: score_scale, score_clip and score_eps must be positive".into());
+        }
+        Ok(())
+    }
+}
+
+/// What the actor updates of one round measured (means over updates and shards).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct ActorStats {
+    /// Actor updates taken in the round.
+    pub updates: u64,
+    pub loss: f64,
+    pub grad_norm: f64,
+    /// λ after the round and the dual's value.
+    pub temperature: f64,
+    pub dual: f64,
+    /// Mean q of the candidates, mean within-group std (the candidates' spread) and mean gap
+    /// between a group's best and its mean.
+    pub q_mean: f64,
+    pub q_spread: f64,
+    pub q_best_gap: f64,
+    /// Candidates with positive weight per state, and the fraction of states with none.
+    pub kept: f64,
+    pub empty_states: f64,
+}
+
+fn mean_std(values: impl Iterator<Item = f64> + Clone) -> (f64, f64) {
+    let n = values.clone().count().max(1) as f64;
+    let mean = values.clone().sum::<f64>() / n;
+    let var = values.map(|v| (v - mean).powi(2)).sum::<f64>() / n;
+    (mean, var.sqrt())
+}
+
+/// z for every candidate of every state (eq. group_q; DPMD: minibatch statistics).
+pub fn normalised_scores(q: &[Vec<f32>], c: &GqrmConfig) -> Vec<Vec<f64>> {
+    let all = q.iter().flatten().map(|&v| f64::from(v));
+    let (batch_mean, batch_std) = mean_std(all);
+    q.iter()
+        .map(|group| {
+            let values = group.iter().map(|&v| f64::from(v));
+            let (group_mean, group_std) = mean_std(values.clone());
+            let (centre, spread) = match (c.method, c.dispersion) {
+                (Method::Dpmd, _) => (batch_mean, batch_std),
+                (_, Dispersion::Group) => (group_mean, group_std),
+                (_, Dispersion::Minibatch) => (group_mean, batch_std),
+            };
+            values
+                .map(|v| {
+                    (c.score_scale * (v - centre) / (spread + c.score_eps))
+                        .clamp(-c.score_clip, c.score_clip)
+                })
+                .collect()
+        })
+        .collect()
+}
+
+/// The candidates' weights: exp(z / λ) for the top-k by q with z > 0 (DPMD: then rescaled
+/// to mean 1 over the minibatch's S·k slots); SFT: 1 for k random candidates per state.
+pub fn candidate_weights<R: Rng>(
+    q: &[Vec<f32>],
+    z: &[Vec<f64>],
+    temperature: f64,
+    c: &GqrmConfig,
+    rng: &mut R,
+) -> Vec<Vec<f64>> {
+    let mut w: Vec<Vec<f64>> = q
+        .iter()
+        .zip(z)
+        .map(|(qs, zs)| {
+            let k = c.top_k.min(qs.len());
+            let mut out = vec![0.0; qs.len()];
+            if c.method == Method::Sft {
+                for j in index::sample(rng, qs.len(), k) {
+                    out[j] = 1.0;
+                }
+                return out;
+            }
+            let mut order: Vec<usize> = (0..qs.len()).collect();
+            order.sort_by(|&a, &b| qs[b].total_cmp(&qs[a]));
+            for &j in order.iter().take(k) {
+                if zs[j] > 0.0 {
+                    out[j] = (zs[j] / temperature).exp();
+                }
+            }
+            out
+        })
+        .collect();
+    if c.method == Method::Dpmd {
+        let total: f64 = w.iter().flatten().sum();
+        let slots = (w.len() * c.top_k) as f64;
+        if total > 0.0 {
+            for x in w.iter_mut().flatten() {
+                *x *= slots / total;
+            }
+        }
+    }
+    w
+}
+
+/// The dual g(λ) = λ ε_KL + λ mean_s log mean_j exp(z_sj / λ) and its derivative in log λ.
+pub fn temperature_dual(z: &[Vec<f64>], temperature: f64, kl_epsilon: f64) -> (f64, f64) {
+    let lambda = temperature;
+    let (mut lse_sum, mut expect_sum) = (0.0, 0.0);
+    for group in z.iter().filter(|g| !g.is_empty()) {
+        let scaled: Vec<f64> = group.iter().map(|v| v / lambda).collect();
+        let m = scaled.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        let e: Vec<f64> = scaled.iter().map(|s| (s - m).exp()).collect();
+        let sum: f64 = e.iter().sum();
+        lse_sum += m + (sum / group.len() as f64).ln();
+        // Σ_j softmax_j z_j / λ
+        expect_sum += e.iter().zip(&scaled).map(|(p, s)| p * s).sum::<f64>() / sum;
+    }
+    let groups = z.iter().filter(|g| !g.is_empty()).count().max(1) as f64;
+    let (lse, expect) = (lse_sum / groups, expect_sum / groups);
+    let value = lambda * (kl_epsilon + lse);
+    // dg/dλ = ε_KL + mean lse − mean E_softmax[z / λ]; d/dlog λ = λ dg/dλ.
+    (value, lambda * (kl_epsilon + lse - expect))
+}
+
+/// One shard's candidate groups: S states with N candidates each.
+pub struct Groups {
+    /// The states' encoded observations (detached), S rows.
+    pub memory: Memory,
+    pub embodiments: Vec<u32>,
+    /// Candidates in network units, [S · N, H, 2], state-major.
+    pub x0: Tensor,
+    pub candidates: usize,
+}
+
+/// N perturbed candidates of the current policy for each state of `states`, perturbed as
+/// the actors explore.
+pub fn draw_groups(
+    policy: &Policy,
+    states: &[&Transition],
+    c: &GqrmConfig,
+    perturb: &PerturbConfig,
+    seed: u64,
+) -> Result<Groups, PolicyError> {
+    let device = policy.device();
+    let (depth, goal) = observation(states, device)?;
+    let embodiments: Vec<u32> = states.iter().map(|t| t.header.embodiment).collect();
+    let s = sample(
+        policy,
+        &depth,
+        &goal,
+        &embodiments,
+        c.samples,
+        c.samples,
+        seed,
+    )?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x9e37_79b9);
+    let groups = perturbed_candidates(
+        &chunks_of(&s.goal)?,
+        &chunks_of(&s.nogoal)?,
+        c.candidates,
+        perturb,
+        &mut rng,
+    );
+    let scale = policy.config().action_scale;
+    let flat: Vec<f32> = groups
+        .iter()
+        .flatten()
+        .flat_map(|ch| network_units::<CHUNK_LEN>(ch, scale))
+        .flatten()
+        .collect();
+    let x0 = Tensor::from_vec(flat, (states.len() * c.candidates, CHUNK_LEN, 2), device)?;
+    let memory = policy.encode_observation(&depth, Some(&goal))?.detach();
+    Ok(Groups {
+        memory,
+        embodiments,
+        x0,
+        candidates: c.candidates,
+    })
+}
+
+impl Groups {
+    /// min(Q1, Q2) of every candidate, per state.
+    pub fn q_values(&self, critic: &TwinCritic) -> Result<Vec<Vec<f32>>, PolicyError> {
+        let memory = self.memory.repeat_interleave(self.candidates)?;
+        let q = critic.q_min(&memory, &self.x0)?.to_vec1::<f32>()?;
+        Ok(q.chunks(self.candidates).map(<[f32]>::to_vec).collect())
+    }
+}
+
+/// eq. weighted_rsm on the ft path: Σ_{k < finetuned_steps} Σ w ‖ε_ft(x_k) − ε‖² / slots
+/// over the candidates with positive weight; `None` when no candidate has one.
+pub fn weighted_denoising_loss(
+    policy: &Policy,
+    groups: &Groups,
+    weights: &[Vec<f64>],
+    slots: usize,
+    seed: u64,
+) -> Result<Option<Tensor>, PolicyError> {
+    let device = policy.device();
+    let n = groups.candidates;
+    let kept: Vec<(usize, usize, f64)> = weights
+        .iter()
+        .enumerate()
+        .flat_map(|(i, ws)| {
+            ws.iter()
+                .enumerate()
+                .filter(|(_, w)| **w > 0.0)
+                .map(move |(j, &w)| (i, j, w))
+        })
+        .collect();
+    if kept.is_empty() {
+        return Ok(None);
+    }
+    let m = kept.len();
+    let rows: Vec<u32> = kept.iter().map(|&(i, j, _)| (i * n + j) as u32).collect();
+    let states: Vec<u32> = kept.iter().map(|&(i, _, _)| i as u32).collect();
+    let ids: Vec<u32> = kept
+        .iter()
+        .map(|&(i, _, _)| groups.embodiments[i])
+        .collect();
+    let w: Vec<f32> = kept.iter().map(|&(_, _, w)| w as f32).collect();
+    let x0 = groups
+        .x0
+        .index_select(&Tensor::from_vec(rows, m, device)?, 0)?;
+    let memory = groups
+        .memory
+        .select(&Tensor::from_vec(states, m, device)?)?;
+    let ids = Tensor::from_vec(ids, m, device)?;
+    let w = Tensor::from_vec(w, m, device)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let eps: Vec<f32> = (0..x0.elem_count())
+        .map(|_| standard_normal(&mut rng) as f32)
+        .collect();
+    let eps = Tensor::from_vec(eps, x0.dims(), device)?;
+    let ddpm = policy.ddpm();
+    let mut loss: Option<Tensor> = None;
+    for k in 0..policy.config().finetuned_steps {
+        let x_k = ddpm.add_noise(&x0, &eps, k)?;
+        let pred = policy.epsilon(&x_k, k, &memory, &ids, true)?;
+        let per = (pred - &eps)?.sqr()?.mean((1, 2))?;
+        let term = (per * &w)?.sum_all()?;
+        loss = Some(match loss {
+            Some(acc) => (acc + term)?,
+            None => term,
+        });
+    }
+    Ok(loss.map(|l| l / slots.max(1) as f64).transpose()?)
+}
+
+/// The actor side of [`Gqrm`]: its Adam and λ.
+pub struct ActorUpdate {
+    pub opt: Adam,
+    /// log λ (the dual's variable).
+    pub log_temperature: f64,
+    pub config: GqrmConfig,
+    pub perturb: PerturbConfig,
+}
+
+/// One shard's groups with their scores, then their weights and loss noise seed.
+struct Scored {
+    groups: Groups,
+    q: Vec<Vec<f32>>,
+    z: Vec<Vec<f64>>,
+    weights: Vec<Vec<f64>>,
+    seed: u64,
+}
+
+struct ShardPart {
+    grads: Option<GradStore>,
+    loss: f64,
+    q: Vec<Vec<f32>>,
+    weights: Vec<Vec<f64>>,
+}
+
+impl ActorUpdate {
+    pub fn new(
+        policy: &Policy,
+        config: GqrmConfig,
+        perturb: PerturbConfig,
+    ) -> Result<ActorUpdate, PolicyError> {
+        config.validate().map_err(PolicyError::InvalidRequest)?;
+        perturb.validate().map_err(PolicyError::InvalidRequest)?;
+        Ok(ActorUpdate {
+            opt: Adam::new(policy.trainable_vars(Mode::Rl)?, Default::default())?,
+            log_temperature: config.temperature.ln(),
+            config,
+            perturb,
+        })
+    }
+
+    pub fn temperature(&self) -> f64 {
+        self.log_temperature.exp()
+    }
+
+    /// One actor update over `shards`, returning its statistics.
+    pub fn step(
+        &mut self,
+        policy: &Policy,
+        critic: &TwinCritic,
+        shards: &[&Shard],
+        rng: &mut ChaCha8Rng,
+    ) -> Result<ActorStats, PolicyError> {
+        let c = &self.config;
+        let vars: Vec<Var> = policy.trainable_vars(Mode::Rl)?;
+        let draws: Vec<(Vec<&Transition>, u64)> = shards
+            .iter()
+            .map(|s| {
+                let states = s
+                    .sample(c.states, rng)
+                    .into_iter()
+                    .map(|x| x.transition)
+                    .collect();
+                (states, rng.random())
+            })
+            .collect();
+        // The candidates and their scores first: λ's dual step sees every shard's z.
+        let mut scored: Vec<Scored> = draws
+            .par_iter()
+            .filter(|(states, _)| !states.is_empty())
+            .map(|(states, seed)| {
+                let groups = draw_groups(policy, states, c, &self.perturb, *seed)?;
+                let q = groups.q_values(critic)?;
+                let z = normalised_scores(&q, c);
+                Ok(Scored {
+                    groups,
+                    q,
+                    z,
+                    weights: Vec::new(),
+                    seed: 0,
+                })
+            })
+            .collect::<Result<_, PolicyError>>()?;
+        let all_z: Vec<Vec<f64>> = scored.iter().flat_map(|s| s.z.clone()).collect();
+        let (dual, grad) = temperature_dual(&all_z, self.temperature(), c.kl_epsilon);
+        if c.temperature_mode == TemperatureMode::Learned && c.method != Method::Sft {
+            let [lo, hi] = c.temperature_range;
+            self.log_temperature =
+                (self.log_temperature - c.temperature_lr * grad).clamp(lo.ln(), hi.ln());
+        }
+        let temperature = self.temperature();
+        for s in &mut scored {
+            s.weights = candidate_weights(&s.q, &s.z, temperature, c, rng);
+            s.seed = rng.random();
+        }
+        let parts: Vec<ShardPart> = scored
+            .into_par_iter()
+            .map(|s| {
+                let slots = s.q.len() * c.top_k;
+                let loss = weighted_denoising_loss(policy, &s.groups, &s.weights, slots, s.seed)?;
+                let (grads, loss) = match loss {
+                    Some(l) => (Some(l.backward()?), f64::from(l.to_scalar::<f32>()?)),
+                    None => (None, 0.0),
+                };
+                Ok(ShardPart {
+                    grads,
+                    loss,
+                    q: s.q,
+                    weights: s.weights,
+                })
+            })
+            .collect::<Result<_, PolicyError>>()?;
+
+        let mut stats = ActorStats {
+            updates: 1,
+            temperature,
+            dual,
+            ..ActorStats::default()
+        };
+        let shards_n = parts.len().max(1) as f64;
+        let mut groups_n = 0usize;
+        let mut grads = Vec::new();
+        for p in parts {
+            stats.loss += p.loss / shards_n;
+            for (q, w) in p.q.iter().zip(&p.weights) {
+                let (mean, std) = mean_std(q.iter().map(|&v| f64::from(v)));
+                let best = q.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                stats.q_mean += mean;
+                stats.q_spread += std;
+                stats.q_best_gap += f64::from(best) - mean;
+                let kept = w.iter().filter(|&&x| x > 0.0).count();
+                stats.kept += kept as f64;
+                stats.empty_states += f64::from(u8::from(kept == 0));
+                groups_n += 1;
+            }
+            grads.extend(p.grads);
+        }
+        let g = groups_n.max(1) as f64;
+        for x in [
+            &mut stats.q_mean,
+            &mut stats.q_spread,
+            &mut stats.q_best_gap,
+            &mut stats.kept,
+            &mut stats.empty_states,
+        ] {
+            *x /= g;
+        }
+        if !grads.is_empty() {
+            let mut grads = mean_gradients(grads, &vars)?;
+            stats.grad_norm = clip_grad_norm(&mut grads, &vars, c.grad_clip)?;
+            let lr = c.lr_at(self.opt.steps());
+            self.opt.step(&grads, lr)?;
+        }
+        Ok(stats)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+    use xnavdp_policy::config::PolicyConfig;
+    use xnavdp_policy::dataset::{Dataset, SCORE_CANDIDATES};
+    use xnavdp_shm_protocol::{DEPTH_PIXELS, RecordHeader, RewardTerms};
+
+    use crate::pretrain::{PretrainConfig, pretrain};
+
+    fn close(a: &[f64], b: &[f64]) {
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(b) {
+            assert!((x - y).abs() < 1e-3, "{a:?} vs {b:?}");
+        }
+    }
+
+    fn config(method: Method, top_k: usize) -> GqrmConfig {
+        GqrmConfig {
+            method,
+            top_k,
+            ..GqrmConfig::default()
+        }
+    }
+
+    #[test]
+    fn group_normalisation_clipping_zeroing_and_top_k_match_hand_computed_values() {
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        // Group 0: mean 2.5, std √1.25; group 1 is degenerate (std 0 → z = 0 → no weight).
+        let q = vec![vec![1.0, 2.0, 3.0, 4.0], vec![10.0; 4]];
+        let c = config(Method::Gqrm, 2);
+        let z = normalised_scores(&q, &c);
+        let s = 1.25f64.sqrt();
+        close(&z[0], &[-1.5 / s, -0.5 / s, 0.5 / s, 1.5 / s]);
+        close(&z[1], &[0.0; 4]);
+        let w = candidate_weights(&q, &z, 1.0, &c, &mut rng);
+        close(&w[0], &[0.0, 0.0, (0.5 / s).exp(), (1.5 / s).exp()]);
+        close(&w[1], &[0.0; 4]);
+        // λ = 0.5 sharpens the same weights.
+        let w = candidate_weights(&q, &z, 0.5, &c, &mut rng);
+        close(&w[0], &[0.0, 0.0, (1.0 / s).exp(), (3.0 / s).exp()]);
+        // Top-k counts by q and z ≤ 0 stays zero even inside the top k.
+        let w = candidate_weights(&q, &z, 1.0, &config(Method::Gqrm, 3), &mut rng);
+        assert_eq!(w[0][1], 0.0);
+        // Clip at h: with c = 2 the outlier's z = 2 · 90 / 30 = 6 → 3.
+        let mut outlier = vec![0.0f32; 9];
+        outlier.push(100.0);
+        let clipped = GqrmConfig {
+            score_scale: 2.0,
+            ..GqrmConfig::default()
+        };
+        let z = normalised_scores(&[outlier], &clipped);
+        assert_eq!(z[0][9], 3.0);
+        assert!((z[0][0] + 2.0 / 3.0).abs() < 1e-6, "{}", z[0][0]);
+        // The reference variant: own group mean, the minibatch's std (here √(25.25 + ...)).
+        let mb = GqrmConfig {
+            dispersion: Dispersion::Minibatch,
+            ..GqrmConfig::default()
+        };
+        let z = normalised_scores(&q, &mb);
+        let all: Vec<f64> = q.iter().flatten().map(|&v| f64::from(v)).collect();
+        let (_, batch_std) = mean_std(all.iter().copied());
+        close(
+            &z[0],
+            &[
+                -1.5 / batch_std,
+                -0.5 / batch_std,
+                0.5 / batch_std,
+                1.5 / batch_std,
+            ],
+        );
+    }
+
+    #[test]
+    fn dpmd_global_normalisation_ignores_a_hard_state_that_gqrm_learns_from() {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let easy = vec![10.0, 11.0, 12.0, 13.0];
+        let hard = vec![-5.0, -4.0, -3.0, -2.0];
+        let q = vec![easy, hard];
+        let dpmd = config(Method::Dpmd, 2);
+        let w = candidate_weights(&q, &normalised_scores(&q, &dpmd), 1.0, &dpmd, &mut rng);
+        assert!(
+            w[1].iter().all(|&x| x == 0.0),
+            "DPMD weights the hard state: {w:?}"
+        );
+        assert!(w[0][3] > w[0][2] && w[0][2] > 0.0);
+        // Rescaled to mean 1 over the minibatch's S · k slots.
+        let total: f64 = w.iter().flatten().sum();
+        assert!((total - 4.0).abs() < 1e-9, "{total}");
+        let gqrm = config(Method::Gqrm, 2);
+        let w = candidate_weights(&q, &normalised_scores(&q, &gqrm), 1.0, &gqrm, &mut rng);
+        assert!(
+            w[1][3] > w[1][2] && w[1][2] > 0.0,
+            "GQRM ignores the hard state: {w:?}"
+        );
+        assert_eq!(w[1][0], 0.0);
+        // The two groups differ only by a shift, so GQRM weights them identically.
+        close(&w[0], &w[1]);
+    }
+
+    #[test]
+    fn sft_keeps_k_random_candidates_with_unit_weight() {
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let q: Vec<Vec<f32>> = (0..50)
+            .map(|_| (0..8).map(|j| j as f32).collect())
+            .collect();
+        let sft = config(Method::Sft, 3);
+        let w = candidate_weights(&q, &normalised_scores(&q, &sft), 1.0, &sft, &mut rng);
+        let mut best = 0;
+        for ws in &w {
+            assert_eq!(ws.iter().filter(|&&x| x == 1.0).count(), 3);
+            assert!(ws.iter().all(|&x| x == 0.0 || x == 1.0));
+            best += usize::from(ws[7] == 1.0);
+        }
+        // Q is ignored: the best candidate is kept about 3/8 of the time, not always.
+        assert!((8..=32).contains(&best), "{best} of 50");
+    }
+
+    #[test]
+    fn the_dual_gradient_is_exact_and_the_learned_temperature_depends_on_the_scores() {
+        let z = vec![vec![-1.0, 0.5, 2.0, 3.0], vec![0.1, -0.2, 0.0, 0.3]];
+        for lambda in [0.2, 1.0, 4.0] {
+            let (_, grad) = temperature_dual(&z, lambda, 0.1);
+            let h = 1e-5f64;
+            let up = temperature_dual(&z, lambda * h.exp(), 0.1).0;
+            let down = temperature_dual(&z, lambda * (-h).exp(), 0.1).0;
+            let numeric = (up - down) / (2.0 * h);
+            assert!(
+                (grad - numeric).abs() < 1e-6,
+                "λ {lambda}: {grad} vs {numeric}"
+            );
+        }
+        let minimise = |z: &[Vec<f64>]| {
+            let mut log_l = 0.0f64;
+            for _ in 0..3000 {
+                log_l -= 0.05 * temperature_dual(z, log_l.exp(), 0.1).1;
+            }
+            log_l.exp()
+        };
+        let wide = minimise(&[vec![-3.0, -1.0, 1.0, 3.0]]);
+        let narrow = minimise(&[vec![-0.3, -0.1, 0.1, 0.3]]);
+        // λ* scales with the spread of the scores: z and λ enter as z / λ.
+        assert!((wide / narrow - 10.0).abs() < 0.05, "{wide} vs {narrow}");
+        let (_, g) = temperature_dual(&[vec![-3.0, -1.0, 1.0, 3.0]], wide, 0.1);
+        assert!(g.abs() < 1e-6);
+    }
+
+    fn tiny() -> PolicyConfig {
+        PolicyConfig {
+            d_model: 32,
+            decoder_layers: 1,
+            ff: 64,
+            ..PolicyConfig::default()
+        }
+    }
+
+    fn state(embodiment: u32, depth: f32, goal: [f32; 2]) -> Transition {
+        let mut header = RecordHeader::new(1, 0);
+        header.embodiment = embodiment;
+        Transition {
+            header,
+            goal,
+            pose: [0.0; 3],
+            depth: [depth; DEPTH_PIXELS],
+            chunk: [[0.1, 0.0]; CHUNK_LEN],
+            reward: 0.0,
+            terms: RewardTerms::default(),
+            steps: 30,
+        }
+    }
+
+    #[test]
+    fn an_actor_update_changes_only_the_fine_tuned_and_embodiment_parameters() {
+        let config = tiny();
+        let mut policy = Policy::new(config.clone(), &Device::Cpu).unwrap();
+        // As load_policy leaves it for a checkpoint that does not turn the token on.
+        policy.set_embodiment_token(false);
+        let critic = TwinCritic::new(&config, 3, &Device::Cpu).unwrap();
+        let mut shard = Shard::new(1, 20);
+        for seq in 0..10 {
+            let mut t = state((seq % 3) as u32, 1.0 + seq as f32 * 0.2, [2.0, 1.0]);
+            t.header.sequence = seq;
+            shard.push(&t);
+        }
+        let before: Vec<(String, Vec<f32>)> = {
+            let data = policy.varmap().data().lock().unwrap();
+            data.iter()
+                .map(|(n, v)| {
+                    (
+                        n.clone(),
+                        v.as_tensor().flatten_all().unwrap().to_vec1().unwrap(),
+                    )
+                })
+                .collect()
+        };
+        let mut update = ActorUpdate::new(
+            &policy,
+            GqrmConfig {
+                candidates: 8,
+                samples: 4,
+                states: 4,
+                top_k: 3,
+                lr: 1e-3,
+                ..GqrmConfig::default()
+            },
+            PerturbConfig::default(),
+        )
+        .unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let t0 = update.temperature();
+        let stats = update
+            .step(&policy, &critic, &[&shard, &shard], &mut rng)
+            .unwrap();
+        assert_eq!(update.opt.steps(), 1);
+        assert!(stats.loss > 0.0 && stats.grad_norm > 0.0, "{stats:?}");
+        assert!(stats.kept > 0.0 && stats.kept <= 3.0);
+        assert!(update.temperature() != t0, "the learned temperature moved");
+        let data = policy.varmap().data().lock().unwrap();
+        let mut changed_ft = 0;
+        for (name, old) in &before {
+            let now: Vec<f32> = data[name]
+                .as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            let moved = now != *old;
+            // The token is off, so its projection gets no gradient either.
+            let trainable = name.starts_with("ft.")
+                || (name.starts_with("embodiment.") && !name.starts_with("embodiment.token."));
+            assert!(trainable || !moved, "{name} changed");
+            changed_ft += usize::from(moved && name.starts_with("ft."));
+        }
+        assert!(changed_ft > 0, "no ft parameter moved");
+    }
+
+    /// A toy bimodal problem: one state whose expert chunks go left or right with equal
+    /// frequency. Right is the better mode (q = +1 vs −1); GQRM must move the sampled mass
+    /// there. Pretraining gives the bimodal base (here with more mass on the left), then
+    /// GQRM updates the ft path only.
+    #[test]
+    fn gqrm_moves_the_sampled_mass_to_the_better_mode_of_a_bimodal_policy() {
+        let config = tiny();
+        let policy = Policy::new(config.clone(), &Device::Cpu).unwrap();
+        let (w, h) = (config.depth_width as u32, config.depth_height as u32);
+        let mut data = Dataset::new(w, h);
+        for i in 0..16 {
+            data.depth_mm
+                .extend(std::iter::repeat_n(3000u16, (w * h) as usize));
+            data.goals.push([3.0, 0.0]);
+            let side = if i % 2 == 0 { 1.0 } else { -1.0 };
+            let mut wp = [[0f32; 2]; CHUNK_LEN];
+            for (k, p) in wp.iter_mut().enumerate() {
+                let s = (k + 1) as f32 / CHUNK_LEN as f32;
+                *p = [1.5 * s, side * 1.2 * s * s];
+            }
+            data.waypoints.push(wp);
+            for _ in 0..SCORE_CANDIDATES {
+                data.candidates.push(wp);
+                data.scores.push(0.0);
+            }
+        }
+        let train = PretrainConfig {
+            steps: 400,
+            batch: 16,
+            lr: 3e-3,
+            lr_final: 3e-4,
+            warmup: 20,
+            ..Default::default()
+        };
+        pretrain(&policy, &data, &train, |_, _| {}).unwrap();
+        let s = state(0, 3.0, [3.0, 0.0]);
+        let states: Vec<&Transition> = vec![&s; 8];
+        let no_perturbation = GqrmConfig {
+            candidates: 32,
+            samples: 32,
+            states: 8,
+            top_k: 8,
+            temperature_mode: TemperatureMode::Fixed,
+            lr: 2e-3,
+            lr_final: 2e-3,
+            ..GqrmConfig::default()
+        };
+        let none = PerturbConfig::named("none").unwrap();
+        // q = +1 when the chunk ends right (y < 0), −1 otherwise.
+        let endpoint_q = |g: &Groups| -> Vec<Vec<f32>> {
+            let x = g.x0.to_vec3::<f32>().unwrap();
+            let q: Vec<f32> = x
+                .iter()
+                .map(|c| {
+                    if c.iter().map(|d| d[1]).sum::<f32>() < 0.0 {
+                        1.0
+                    } else {
+                        -1.0
+                    }
+                })
+                .collect();
+            q.chunks(g.candidates).map(<[f32]>::to_vec).collect()
+        };
+        let right_share = |seed: u64| {
+            let g = draw_groups(&policy, &states, &no_perturbation, &none, seed).unwrap();
+            let q = endpoint_q(&g);
+            let n = q.iter().flatten().count() as f64;
+            q.iter().flatten().filter(|&&v| v > 0.0).count() as f64 / n
+        };
+        let before = right_share(1000);
+        assert!((0.1..=0.9).contains(&before), "not bimodal: {before} right");
+        let vars = policy.trainable_vars(Mode::Rl).unwrap();
+        let mut opt = Adam::new(vars.clone(), Default::default()).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        for step in 0..25u64 {
+            let g = draw_groups(&policy, &states, &no_perturbation, &none, step).unwrap();
+            let q = endpoint_q(&g);
+            let z = normalised_scores(&q, &no_perturbation);
+            let w = candidate_weights(&q, &z, 1.0, &no_perturbation, &mut rng);
+            let slots = states.len() * no_perturbation.top_k;
+            if let Some(loss) = weighted_denoising_loss(&policy, &g, &w, slots, step).unwrap() {
+                let mut grads = loss.backward().unwrap();
+                clip_grad_norm(&mut grads, &vars, 5.0).unwrap();
+                opt.step(&grads, 2e-3).unwrap();
+            }
+        }
+        let after = right_share(1000);
+        println!("right share {before:.3} -> {after:.3}");
+        // 256 samples each: a binomial share's std is ≤ 0.031, so +0.3 is over 9σ.
+        assert!(
+            after >= before + 0.3 && after >= 0.6,
+            "right share {before} -> {after}"
+        );
+    }
+}
