@@ -219,7 +219,9 @@ fn windowed_rate(episodes: &[f32], successes: &[f32], window: usize) -> Vec<f32>
 /// The training curves of a run (`metrics.jsonl`) as PNGs in `out`; returns their paths.
 /// critic_loss (log), actor_loss (log), temperature (log), success (linear: evaluation
 /// episodes blue, training episodes orange, over windows of 10 rounds) and q (linear:
-/// replay Q blue, candidates' mean green, within-group spread orange, best-minus-mean red).
+/// replay Q blue, candidates' mean green, within-group spread orange, best-minus-mean red)
+/// and behind (linear: the share of candidates ending behind the robot, all blue, weighted
+/// orange).
 pub fn write_training_plots(metrics: &Path, out: &Path) -> Result<Vec<PathBuf>> {
     let text = std::fs::read_to_string(metrics)
         .with_context(|| format!("cannot read {}", metrics.display()))?;
@@ -266,6 +268,14 @@ pub fn write_training_plots(metrics: &Path, out: &Path) -> Result<Vec<PathBuf>> 
                 (col(&["actor", "q_mean"]), GREEN),
                 (col(&["actor", "q_spread"]), ORANGE),
                 (col(&["actor", "q_best_gap"]), RED),
+            ],
+        ),
+        (
+            "behind",
+            Axis::Linear,
+            vec![
+                (col(&["actor", "backward_all"]), BLUE),
+                (col(&["actor", "backward_kept"]), ORANGE),
             ],
         ),
     ];

@@ -66,7 +66,7 @@ impl TrainConfig {
             "paper" => Ok(paper),
             "quick" => Ok(TrainConfig {
                 actors: 2,
-                max_updates: Some(200),
+                max_updates: Some(1200),
                 actor: ActorConfig {
                     env: EnvConfig {
                         envs: 2,          // 8
@@ -87,21 +87,21 @@ impl TrainConfig {
                         lr: 3e-4,               // 2e-5
                         lr_final: 1e-4,         // 1e-5
                         lr_decay_updates: 1000, // 10,000
-                        minibatch: 8,           // 24
+                        minibatch: 16,          // 24
                         ..CriticConfig::default()
                     },
                     actor: GqrmConfig {
-                        candidates: 16,        // 64
-                        samples: 8,            // 64
-                        states: 8,             // 24
-                        top_k: 3,              // 5
-                        lr: 1e-4,              // 2e-5
-                        lr_final: 5e-5,        // 1e-5
-                        lr_decay_updates: 500, // 10,000
+                        candidates: 16,           // 64
+                        samples: 8,               // 64
+                        states: 8,                // 24
+                        top_k: 3,                 // 5
+                        lr: 3e-5,                 // 2e-5
+                        lr_final: 1.5e-5,         // 1e-5
+                        lr_decay_updates: 1000,   // 10,000
+                        critic_only_updates: 400, // 100
                         ..GqrmConfig::default()
                     },
                     replay_warmup: 8,     // 192
-                    updates_per_round: 4, // 8
                     checkpoint_every: 25, // 50
                     dump_every: 10,       // 50
                     ..LearnerConfig::default()
@@ -398,7 +398,7 @@ fn status_line(m: &serde_json::Value) -> String {
     };
     let actor = &m["actor"];
     format!(
-        "round {:>4}  v{:<4} updates {:>5}  env steps/s {:>6.0}  replay {:>5}  critic loss {}  q {}  actor loss {}  λ {}  q spread {}  eval SR {eval}  ({:.0} s)",
+        "round {:>4}  v{:<4} updates {:>5}  env steps/s {:>6.0}  replay {:>5}  critic loss {}  q {}  actor loss {}  λ {}  q spread {}  behind kept/all {}/{}  eval SR {eval}  ({:.0} s)",
         f("round"),
         f("version"),
         f("updates"),
@@ -409,6 +409,8 @@ fn status_line(m: &serde_json::Value) -> String {
         num(&actor["loss"], 4),
         num(&actor["temperature"], 2),
         num(&actor["q_spread"], 3),
+        num(&actor["backward_kept"], 2),
+        num(&actor["backward_all"], 2),
         f("seconds"),
     )
 }

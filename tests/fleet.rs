@@ -121,9 +121,10 @@ fn check_run(dir: &Path, actors: usize, skip: usize) -> serde_json::Value {
 fn two_runs_at_once_each_deliver_every_transition_and_advance_the_weights() {
     let tmp = tempfile::tempdir().unwrap();
     let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
-    // Run b is asynchronous: its actors may run two rounds ahead of the weights, and it
-    // trains with DPMD-original. Both start the actor updates after 4 critic updates.
-    let spawn = |dir: &Path, seed: &str, lag: &str, method: &str| {
+    // Run b is asynchronous: its actors may run two rounds ahead of the weights, it trains
+    // with DPMD-original and records planned chunks. Both start the actor updates after 4
+    // critic updates.
+    let spawn = |dir: &Path, seed: &str, lag: &str, method: &str, chunk: &str| {
         let out = dir.to_str().unwrap();
         spawn_train(&[
             "--out",
@@ -138,9 +139,14 @@ fn two_runs_at_once_each_deliver_every_transition_and_advance_the_weights() {
             method,
             "--set",
             "learner.actor.critic_only_updates=4",
+            "--set",
+            chunk,
         ])
     };
-    let (pa, pb) = (spawn(&a, "1", "0", "gqrm"), spawn(&b, "2", "2", "dpmd"));
+    let (pa, pb) = (
+        spawn(&a, "1", "0", "gqrm", "actor.record_chunk=executed"),
+        spawn(&b, "2", "2", "dpmd", "actor.record_chunk=planned"),
+    );
     for (p, dir) in [(pa, &a), (pb, &b)] {
         let o = p.wait_with_output().unwrap();
         assert!(o.status.success(), "{}", stderr(&o));
@@ -158,7 +164,14 @@ fn two_runs_at_once_each_deliver_every_transition_and_advance_the_weights() {
         assert!(first["updates"].as_u64().unwrap() > 4, "{first}");
         let temperature = first["actor"]["temperature"].as_f64().unwrap();
         assert!(temperature > 0.0 && temperature != 1.0, "{first}");
-        for plot in ["critic_loss", "actor_loss", "temperature", "success", "q"] {
+        for plot in [
+            "critic_loss",
+            "actor_loss",
+            "temperature",
+            "success",
+            "q",
+            "behind",
+        ] {
             assert!(dir.join(format!("plots/{plot}.png")).exists(), "{plot}");
         }
     }

@@ -70,6 +70,19 @@ pub struct ActorConfig {
     pub weight_timeout_s: f64,
     pub heartbeat_every_s: f64,
     pub perturb: PerturbConfig,
+    /// Which chunk a transition records as its action.
+    pub record_chunk: RecordedChunk,
+}
+
+/// The action a transition carries, which the critics learn Q of.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RecordedChunk {
+    /// The chunk after post-processing, as the MPC tracked it (the reference code's).
+    Executed,
+    /// The candidate the actor chose, before post-processing: the kind of chunk the actor's
+    /// selection and the GQRM update score with Q.
+    Planned,
 }
 
 impl Default for ActorConfig {
@@ -88,6 +101,7 @@ impl Default for ActorConfig {
             weight_timeout_s: 120.0,
             heartbeat_every_s: 1.0,
             perturb: PerturbConfig::default(),
+            record_chunk: RecordedChunk::Executed,
         }
     }
 }
@@ -365,7 +379,13 @@ pub fn run_actor(run: ActorRun<'_>) -> Result<ActorSummary, ActorError> {
             header.embodiment = r.observation.embodiment.index() as u32;
             header.actor_steps = summary.steps;
             header.flags = record_flags(r, eval);
-            let sent = send(&ports, |t| write_transition(t, &header, r, poses[i], scale));
+            let action = match c.record_chunk {
+                RecordedChunk::Executed => &r.chunk,
+                RecordedChunk::Planned => &chunks[i],
+            };
+            let sent = send(&ports, |t| {
+                write_transition(t, &header, r, action, poses[i], scale);
+            });
             count_send(sent, &mut summary, run.actor_id);
             header.sequence += 1;
             if let Some(fin) = &r.final_state {
@@ -509,12 +529,13 @@ fn write_transition(
     t: &mut Transition,
     header: &RecordHeader,
     r: &StepResult,
+    action: &[[f64; 2]],
     pose: ([f64; 2], f64),
     scale: f64,
 ) {
     t.header = *header;
     write_observation(t, &r.observation, pose);
-    t.chunk = network_units(&r.chunk, scale);
+    t.chunk = network_units(action, scale);
     t.reward = r.reward as f32;
     t.terms = RewardTerms {
         living: r.terms.living as f32,

@@ -203,6 +203,11 @@ pub struct ActorStats {
     /// Candidates with positive weight per state, and the fraction of states with none.
     pub kept: f64,
     pub empty_states: f64,
+    /// The share of candidates that end behind the robot, among all and among the weighted
+    /// ones: a critic that tells reversed chunks from forward ones keeps them at another
+    /// rate than the perturbation makes them.
+    pub backward_all: f64,
+    pub backward_kept: f64,
 }
 
 fn mean_std(values: impl Iterator<Item = f64> + Clone) -> (f64, f64) {
@@ -355,6 +360,19 @@ pub fn draw_groups(
 }
 
 impl Groups {
+    /// Whether each candidate ends behind the robot (its x deltas sum below zero), per state.
+    pub fn ends_behind(&self) -> Result<Vec<Vec<bool>>, PolicyError> {
+        let x = self.x0.to_vec3::<f32>()?;
+        let behind: Vec<bool> = x
+            .iter()
+            .map(|c| c.iter().map(|d| d[0]).sum::<f32>() < 0.0)
+            .collect();
+        Ok(behind
+            .chunks(self.candidates)
+            .map(<[bool]>::to_vec)
+            .collect())
+    }
+
     /// min(Q1, Q2) of every candidate, per state.
     pub fn q_values(&self, critic: &TwinCritic) -> Result<Vec<Vec<f32>>, PolicyError> {
         let memory = self.memory.repeat_interleave(self.candidates)?;
@@ -446,6 +464,7 @@ struct ShardPart {
     loss: f64,
     q: Vec<Vec<f32>>,
     weights: Vec<Vec<f64>>,
+    behind: Vec<Vec<bool>>,
 }
 
 impl ActorUpdate {
@@ -530,6 +549,7 @@ impl ActorUpdate {
                 Ok(ShardPart {
                     grads,
                     loss,
+                    behind: s.groups.ends_behind()?,
                     q: s.q,
                     weights: s.weights,
                 })
@@ -544,9 +564,18 @@ impl ActorUpdate {
         };
         let shards_n = parts.len().max(1) as f64;
         let mut groups_n = 0usize;
+        let (mut all_n, mut kept_n, mut behind_all, mut behind_kept) = (0usize, 0usize, 0, 0);
         let mut grads = Vec::new();
         for p in parts {
             stats.loss += p.loss / shards_n;
+            for (w, b) in p.weights.iter().flatten().zip(p.behind.iter().flatten()) {
+                all_n += 1;
+                behind_all += usize::from(*b);
+                if *w > 0.0 {
+                    kept_n += 1;
+                    behind_kept += usize::from(*b);
+                }
+            }
             for (q, w) in p.q.iter().zip(&p.weights) {
                 let (mean, std) = mean_std(q.iter().map(|&v| f64::from(v)));
                 let best = q.iter().copied().fold(f32::NEG_INFINITY, f32::max);
@@ -570,6 +599,8 @@ impl ActorUpdate {
         ] {
             *x /= g;
         }
+        stats.backward_all = behind_all as f64 / all_n.max(1) as f64;
+        stats.backward_kept = behind_kept as f64 / kept_n.max(1) as f64;
         if !grads.is_empty() {
             let mut grads = mean_gradients(grads, &vars)?;
             stats.grad_norm = clip_grad_norm(&mut grads, &vars, c.grad_clip)?;

@@ -513,7 +513,10 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
         Ok(())
     };
     let mut new_since_round = vec![0u64; n];
-    let mut last_seen: Vec<Option<Instant>> = vec![None; n];
+    // Every actor counts as live from the start, so the first rounds wait for an actor that
+    // is still loading instead of running without it (which made runs of the same seed
+    // differ); one that never shows up drops out after `stale_actor_s`.
+    let mut last_seen: Vec<Instant> = vec![Instant::now(); n];
     let mut beats: Vec<Option<Heartbeat>> = vec![None; n];
     let mut rejected = 0u64;
     let quota = run.round_steps * u64::from(run.envs_per_actor);
@@ -533,7 +536,7 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
         }
         for a in receive(&ports, &expect, &mut shards, &mut rejected)? {
             new_since_round[a] += 1;
-            last_seen[a] = Some(Instant::now());
+            last_seen[a] = Instant::now();
         }
         while let Some(sample) = ports
             .heartbeat
@@ -543,15 +546,13 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
             let b = *sample.payload();
             if validate_heartbeat(&b, &expect).is_ok() {
                 let a = b.header.actor_id as usize;
-                last_seen[a] = Some(Instant::now());
+                last_seen[a] = Instant::now();
                 beats[a] = Some(b);
             } else {
                 rejected += 1;
             }
         }
-        let live: Vec<usize> = (0..n)
-            .filter(|&a| last_seen[a].is_some_and(|t| t.elapsed() < stale))
-            .collect();
+        let live: Vec<usize> = (0..n).filter(|&a| last_seen[a].elapsed() < stale).collect();
         let ready = live
             .iter()
             .filter(|&&a| new_since_round[a] >= quota)
@@ -568,6 +569,7 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
         }
 
         // One round: the update rule on the shards past their warm-up, then the broadcast.
+        let busy_from = Instant::now();
         let warm: Vec<&Shard> = shards
             .iter()
             .filter(|s| s.usable_len() >= c.replay_warmup.max(1))
@@ -625,6 +627,13 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
         if c.dump_every > 0 && state.counters.rounds.is_multiple_of(c.dump_every) {
             dump(&shards)?;
         }
+        // The round's time is the learner's, not the actors' silence: without this a long
+        // round made every actor look stale, and the next round (or the drain) ran
+        // without them.
+        let busy = busy_from.elapsed();
+        for seen in &mut last_seen {
+            *seen += busy;
+        }
         if run.max_updates.is_some_and(|u| state.rule.updates() >= u) {
             break "max-updates";
         }
@@ -659,8 +668,7 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
                 finished[a] = true;
             }
         }
-        let pending =
-            (0..n).any(|a| !finished[a] && last_seen[a].is_some_and(|t| t.elapsed() < stale));
+        let pending = (0..n).any(|a| !finished[a] && last_seen[a].elapsed() < stale);
         if !pending {
             break;
         }

@@ -138,6 +138,8 @@ impl UpdateRule for Gqrm {
                 sum.q_best_gap += a.q_best_gap;
                 sum.kept += a.kept;
                 sum.empty_states += a.empty_states;
+                sum.backward_all += a.backward_all;
+                sum.backward_kept += a.backward_kept;
             }
         }
         let u = updates as f64;
@@ -160,6 +162,8 @@ impl UpdateRule for Gqrm {
                 q_best_gap: s.q_best_gap / n,
                 kept: s.kept / n,
                 empty_states: s.empty_states / n,
+                backward_all: s.backward_all / n,
+                backward_kept: s.backward_kept / n,
             }
         });
         Ok(Some(RoundStats { critic, actor }))
