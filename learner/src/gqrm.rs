@@ -441,7 +441,7 @@ pub fn weighted_denoising_loss(
     Ok(loss.map(|l| l / slots.max(1) as f64).transpose()?)
 }
 
-/// The actor side of [`Gqrm`]: its Adam and λ.
+/// The actor side of [`crate::update::Gqrm`]: its Adam and λ.
 pub struct ActorUpdate {
     pub opt: Adam,
     /// log λ (the dual's variable).
