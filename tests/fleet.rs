@@ -22,6 +22,15 @@ fn train(args: &[&str]) -> Output {
         .expect("xnavdp runs")
 }
 
+/// `xnavdp train --resume DIR` with `args`, to completion.
+fn resume(dir: &Path, args: &[&str]) -> Output {
+    Command::new(exe())
+        .args(["train", "--resume", dir.to_str().unwrap()])
+        .args(args)
+        .output()
+        .expect("xnavdp runs")
+}
+
 /// Starts `xnavdp train` from the shipped checkpoint in the background.
 fn spawn_train(args: &[&str]) -> std::process::Child {
     Command::new(exe())
@@ -243,16 +252,7 @@ fn a_resumed_run_continues_its_counters_and_bad_input_is_refused() {
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("--resume"), "{}", stderr(&o));
 
-    let o = Command::new(exe())
-        .args([
-            "train",
-            "--resume",
-            dir.to_str().unwrap(),
-            "--updates",
-            "16",
-        ])
-        .output()
-        .unwrap();
+    let o = resume(&dir, &["--updates", "16"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let second = check_run(&dir, 2, 1);
     assert!(second["updates"].as_u64().unwrap() >= 16, "{second}");
@@ -278,10 +278,7 @@ fn a_resumed_run_continues_its_counters_and_bad_input_is_refused() {
     let log = std::fs::read_to_string(dir.join("logs/learner.log")).unwrap();
     assert!(log.contains("resumed from"), "{log}");
     std::fs::write(dir.join("config.toml"), "actors = \"many\"").unwrap();
-    let o = Command::new(exe())
-        .args(["train", "--resume", dir.to_str().unwrap()])
-        .output()
-        .unwrap();
+    let o = resume(&dir, &[]);
     assert_eq!(o.status.code(), Some(1));
     assert!(
         stderr(&o).contains("not a valid run config"),
@@ -464,16 +461,7 @@ fn a_killed_learner_stops_the_run_and_resume_continues_from_its_last_checkpoint(
     assert!(stderr(&o).contains("--resume"), "{}", stderr(&o));
     let before = jsonl(&metrics).last().unwrap()["round"].as_u64().unwrap();
 
-    let o = Command::new(exe())
-        .args([
-            "train",
-            "--resume",
-            dir.to_str().unwrap(),
-            "--updates",
-            "24",
-        ])
-        .output()
-        .unwrap();
+    let o = resume(&dir, &["--updates", "24"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let after = json(&dir.join("learner.json"));
     assert!(after["rounds"].as_u64().unwrap() > before, "{after}");

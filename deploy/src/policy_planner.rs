@@ -118,12 +118,7 @@ mod tests {
 
     #[test]
     fn the_planner_executes_the_candidate_with_the_highest_filtering_score() {
-        let config = PolicyConfig {
-            d_model: 32,
-            decoder_layers: 1,
-            ff: 64,
-            ..PolicyConfig::default()
-        };
+        let config = PolicyConfig::tiny();
         let (h, w) = (config.depth_height, config.depth_width);
         let planner = PolicyPlanner::new(Policy::new(config, &Device::Cpu).unwrap(), 6, 0);
         let cpu = &Device::Cpu;

@@ -19,7 +19,7 @@ use xnavdp_policy::model::Policy;
 use xnavdp_policy::sample::sample;
 use xnavdp_shm_protocol::{CHUNK_LEN, DEPTH_HEIGHT, DEPTH_PIXELS, DEPTH_WIDTH, Transition};
 
-use crate::optim::{Adam, clip_grad_norm, mean_gradients};
+use crate::optim::{Adam, clip_grad_norm, linear_decay, mean_gradients};
 use crate::replay::{Sampled, Shard};
 
 /// Hyperparameters of the critic update (REFERENCE §3 values as defaults).
@@ -57,8 +57,12 @@ impl Default for CriticConfig {
 
 impl CriticConfig {
     pub fn lr_at(&self, update: u64) -> f64 {
-        let t = (update as f64 / self.lr_decay_updates.max(1) as f64).min(1.0);
-        self.lr + (self.lr_final - self.lr) * t
+        linear_decay(
+            self.lr,
+            self.lr_final,
+            update as f64,
+            self.lr_decay_updates as f64,
+        )
     }
 }
 
@@ -69,6 +73,26 @@ pub struct TdStats {
     pub q: f64,
     pub target: f64,
     pub grad_norm: f64,
+}
+
+impl TdStats {
+    /// Field-wise sum, for means over shards and updates.
+    pub fn add(&mut self, o: &TdStats) {
+        self.loss += o.loss;
+        self.q += o.q;
+        self.target += o.target;
+        self.grad_norm += o.grad_norm;
+    }
+
+    /// Every field divided by `n`.
+    pub fn divided(self, n: f64) -> TdStats {
+        TdStats {
+            loss: self.loss / n,
+            q: self.q / n,
+            target: self.target / n,
+            grad_norm: self.grad_norm / n,
+        }
+    }
 }
 
 /// One shard's minibatch as tensors.
@@ -211,32 +235,22 @@ pub fn critic_updates(
             .map(|(samples, seed)| shard_gradients(policy, critic, samples, config, *seed))
             .collect::<Result<_, _>>()?;
         let n = per_shard.len() as f64;
-        let mut stats = TdStats::default();
+        let mut sum = TdStats::default();
         let mut parts = Vec::with_capacity(per_shard.len());
         for (g, s) in per_shard {
-            stats.loss += s.loss;
-            stats.q += s.q;
-            stats.target += s.target;
+            sum.add(&s);
             parts.push(g);
         }
         let mut grads = mean_gradients(parts, &vars)?;
+        let mut stats = sum.divided(n);
         stats.grad_norm = clip_grad_norm(&mut grads, &vars, config.grad_clip)?;
         opt.step(&grads, config.lr_at(opt.steps()))?;
         if opt.steps().is_multiple_of(config.polyak_every.max(1)) {
             critic.polyak(config.tau)?;
         }
-        total.loss += stats.loss / n;
-        total.q += stats.q / n;
-        total.target += stats.target / n;
-        total.grad_norm += stats.grad_norm;
+        total.add(&stats);
     }
-    let u = updates as f64;
-    Ok(Some(TdStats {
-        loss: total.loss / u,
-        q: total.q / u,
-        target: total.target / u,
-        grad_norm: total.grad_norm / u,
-    }))
+    Ok(Some(total.divided(updates as f64)))
 }
 
 #[cfg(test)]
@@ -265,12 +279,7 @@ mod tests {
 
     #[test]
     fn td_updates_fit_terminal_rewards_and_bootstrap_through_successors() {
-        let config = PolicyConfig {
-            d_model: 32,
-            decoder_layers: 1,
-            ff: 64,
-            ..PolicyConfig::default()
-        };
+        let config = PolicyConfig::tiny();
         let policy = Policy::new(config.clone(), &Device::Cpu).unwrap();
         let critic = TwinCritic::new(&config, 5, &Device::Cpu).unwrap();
         let mut opt = Adam::new(critic.trainable_vars().unwrap(), Default::default()).unwrap();
@@ -314,12 +323,7 @@ mod tests {
 
     #[test]
     fn time_outs_bootstrap_from_their_final_observation_true_terminals_do_not() {
-        let config = PolicyConfig {
-            d_model: 32,
-            decoder_layers: 1,
-            ff: 64,
-            ..PolicyConfig::default()
-        };
+        let config = PolicyConfig::tiny();
         let policy = Policy::new(config.clone(), &Device::Cpu).unwrap();
         let critic = TwinCritic::new(&config, 5, &Device::Cpu).unwrap();
         let frozen = CriticConfig {

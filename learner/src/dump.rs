@@ -217,6 +217,15 @@ pub fn write_shard(
     Ok(n)
 }
 
+/// Message `index` of `path` as a transition record.
+fn decode_record(path: &Path, index: usize, data: &[u8]) -> Result<Transition, DumpError> {
+    file_format::decode(data).map_err(|e| DumpError::Record {
+        path: path.to_path_buf(),
+        index,
+        detail: e.to_string(),
+    })
+}
+
 /// Every transition record of a dump, in file order (decoded, not yet validated).
 pub fn read_transitions(path: &Path) -> Result<Vec<Transition>, DumpError> {
     let bytes = std::fs::read(path).map_err(|source| DumpError::Io {
@@ -232,11 +241,7 @@ pub fn read_transitions(path: &Path) -> Result<Vec<Transition>, DumpError> {
         if m.channel.topic != TRANSITION_TOPIC {
             continue;
         }
-        let t = file_format::decode(&m.data).map_err(|e| DumpError::Record {
-            path: path.to_path_buf(),
-            index,
-            detail: e.to_string(),
-        })?;
+        let t = decode_record(path, index, &m.data)?;
         out.push(t);
     }
     Ok(out)
@@ -289,11 +294,7 @@ pub fn inspect(path: &Path) -> Result<Inspection, DumpError> {
         if m.channel.topic != TRANSITION_TOPIC || m.data.len() != TRANSITION_BYTES {
             continue;
         }
-        let t = file_format::decode(&m.data).map_err(|e| DumpError::Record {
-            path: path.to_path_buf(),
-            index,
-            detail: e.to_string(),
-        })?;
+        let t = decode_record(path, index, &m.data)?;
         r.transitions += 1;
         let robot = RobotId::ALL
             .get(t.header.embodiment as usize)

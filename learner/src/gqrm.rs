@@ -36,7 +36,7 @@ use xnavdp_policy::sample::sample;
 use xnavdp_shm_protocol::{CHUNK_LEN, Transition};
 
 use crate::critic_update::observation;
-use crate::optim::{Adam, clip_grad_norm, mean_gradients};
+use crate::optim::{Adam, clip_grad_norm, linear_decay, mean_gradients};
 use crate::replay::Shard;
 
 /// Which actor update.
@@ -151,8 +151,12 @@ impl Default for GqrmConfig {
 
 impl GqrmConfig {
     pub fn lr_at(&self, update: u64) -> f64 {
-        let t = (update as f64 / self.lr_decay_updates.max(1) as f64).min(1.0);
-        self.lr + (self.lr_final - self.lr) * t
+        linear_decay(
+            self.lr,
+            self.lr_final,
+            update as f64,
+            self.lr_decay_updates as f64,
+        )
     }
 
     /// Whether the critic update numbered `update` (1-based) is followed by an actor update.
@@ -208,6 +212,43 @@ pub struct ActorStats {
     /// rate than the perturbation makes them.
     pub backward_all: f64,
     pub backward_kept: f64,
+}
+
+impl ActorStats {
+    /// Field-wise sum of the per-update means (and of the update counts); λ is the newest.
+    pub fn add(&mut self, o: &ActorStats) {
+        self.updates += o.updates;
+        self.loss += o.loss;
+        self.grad_norm += o.grad_norm;
+        self.temperature = o.temperature;
+        self.dual += o.dual;
+        self.q_mean += o.q_mean;
+        self.q_spread += o.q_spread;
+        self.q_best_gap += o.q_best_gap;
+        self.kept += o.kept;
+        self.empty_states += o.empty_states;
+        self.backward_all += o.backward_all;
+        self.backward_kept += o.backward_kept;
+    }
+
+    /// The mean over the `updates` summed by [`ActorStats::add`].
+    pub fn mean(self) -> ActorStats {
+        let n = self.updates.max(1) as f64;
+        ActorStats {
+            updates: self.updates,
+            loss: self.loss / n,
+            grad_norm: self.grad_norm / n,
+            temperature: self.temperature,
+            dual: self.dual / n,
+            q_mean: self.q_mean / n,
+            q_spread: self.q_spread / n,
+            q_best_gap: self.q_best_gap / n,
+            kept: self.kept / n,
+            empty_states: self.empty_states / n,
+            backward_all: self.backward_all / n,
+            backward_kept: self.backward_kept / n,
+        }
+    }
 }
 
 fn mean_std(values: impl Iterator<Item = f64> + Clone) -> (f64, f64) {
@@ -499,6 +540,7 @@ impl ActorUpdate {
         let vars: Vec<Var> = policy.trainable_vars(Mode::Rl)?;
         let draws: Vec<(Vec<&Transition>, u64)> = shards
             .iter()
+            .filter(|s| s.usable_len() > 0)
             .map(|s| {
                 let states = s
                     .sample(c.states, rng)
@@ -758,15 +800,6 @@ mod tests {
         assert!(g.abs() < 1e-6);
     }
 
-    fn tiny() -> PolicyConfig {
-        PolicyConfig {
-            d_model: 32,
-            decoder_layers: 1,
-            ff: 64,
-            ..PolicyConfig::default()
-        }
-    }
-
     fn state(embodiment: u32, depth: f32, goal: [f32; 2]) -> Transition {
         let mut header = RecordHeader::new(1, 0);
         header.embodiment = embodiment;
@@ -784,7 +817,7 @@ mod tests {
 
     #[test]
     fn an_actor_update_changes_only_the_fine_tuned_and_embodiment_parameters() {
-        let config = tiny();
+        let config = PolicyConfig::tiny();
         let mut policy = Policy::new(config.clone(), &Device::Cpu).unwrap();
         // As load_policy leaves it for a checkpoint that does not turn the token on.
         policy.set_embodiment_token(false);
@@ -853,7 +886,7 @@ mod tests {
     /// GQRM updates the ft path only.
     #[test]
     fn gqrm_moves_the_sampled_mass_to_the_better_mode_of_a_bimodal_policy() {
-        let config = tiny();
+        let config = PolicyConfig::tiny();
         let policy = Policy::new(config.clone(), &Device::Cpu).unwrap();
         let (w, h) = (config.depth_width as u32, config.depth_height as u32);
         let mut data = Dataset::new(w, h);

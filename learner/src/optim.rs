@@ -112,6 +112,13 @@ impl Adam {
     }
 }
 
+/// A learning rate going linearly from `lr` to `lr_final` over `span` steps, then
+/// constant; `t` = steps taken.
+pub fn linear_decay(lr: f64, lr_final: f64, t: f64, span: f64) -> f64 {
+    let frac = (t / span.max(1.0)).min(1.0);
+    lr + (lr_final - lr) * frac
+}
+
 /// The all-reduce mean of DDP: the elementwise mean over `parts` of each variable's
 /// gradient (a variable missing from a part counts as a zero there).
 pub fn mean_gradients(parts: Vec<GradStore>, vars: &[Var]) -> candle_core::Result<GradStore> {

@@ -14,7 +14,7 @@ use xnavdp_policy::dataset::{CHUNK_LEN, Dataset, SCORE_CANDIDATES};
 use xnavdp_policy::diffusion::{standard_normal, waypoints_to_network};
 use xnavdp_policy::model::{Mode, Policy};
 
-use crate::optim::{Adam, AdamConfig, clip_grad_norm};
+use crate::optim::{Adam, AdamConfig, clip_grad_norm, linear_decay};
 
 /// Hyperparameters of pretraining.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -57,9 +57,8 @@ impl PretrainConfig {
         if step < self.warmup {
             return self.lr * (step + 1) as f64 / self.warmup as f64;
         }
-        let span = self.steps.saturating_sub(self.warmup).max(1) as f64;
-        let t = ((step - self.warmup) as f64 / span).min(1.0);
-        self.lr + (self.lr_final - self.lr) * t
+        let span = self.steps.saturating_sub(self.warmup) as f64;
+        linear_decay(self.lr, self.lr_final, (step - self.warmup) as f64, span)
     }
 }
 
@@ -252,12 +251,7 @@ mod tests {
 
     #[test]
     fn pretraining_on_a_tiny_dataset_drives_the_loss_down_and_keeps_ft_equal_to_base() {
-        let config = PolicyConfig {
-            d_model: 32,
-            decoder_layers: 1,
-            ff: 64,
-            ..PolicyConfig::default()
-        };
+        let config = PolicyConfig::tiny();
         let policy = Policy::new(config.clone(), &Device::Cpu).unwrap();
         let data = synthetic(8, &config);
         let train = PretrainConfig {

@@ -106,66 +106,27 @@ impl UpdateRule for Gqrm {
         updates: usize,
         rng: &mut ChaCha8Rng,
     ) -> Result<Option<RoundStats>, PolicyError> {
-        let live: Vec<&Shard> = shards
-            .iter()
-            .copied()
-            .filter(|s| s.usable_len() > 0)
-            .collect();
-        if live.is_empty() || updates == 0 {
+        if updates == 0 {
             return Ok(None);
         }
         let mut critic_sum = TdStats::default();
         let mut actor_sum: Option<ActorStats> = None;
         for _ in 0..updates {
             let opt = &mut self.critic_opt;
-            let Some(td) = critic_updates(policy, critic, opt, &live, 1, &self.critic_config, rng)?
+            // `None` when no shard can be sampled yet; the actor update then has none either.
+            let Some(td) =
+                critic_updates(policy, critic, opt, shards, 1, &self.critic_config, rng)?
             else {
                 return Ok(None);
             };
-            critic_sum.loss += td.loss;
-            critic_sum.q += td.q;
-            critic_sum.target += td.target;
-            critic_sum.grad_norm += td.grad_norm;
+            critic_sum.add(&td);
             if self.actor.config.actor_after(self.critic_opt.steps()) {
-                let a = self.actor.step(policy, critic, &live, rng)?;
-                let sum = actor_sum.get_or_insert_with(ActorStats::default);
-                sum.updates += a.updates;
-                sum.loss += a.loss;
-                sum.grad_norm += a.grad_norm;
-                sum.dual += a.dual;
-                sum.q_mean += a.q_mean;
-                sum.q_spread += a.q_spread;
-                sum.q_best_gap += a.q_best_gap;
-                sum.kept += a.kept;
-                sum.empty_states += a.empty_states;
-                sum.backward_all += a.backward_all;
-                sum.backward_kept += a.backward_kept;
+                let a = self.actor.step(policy, critic, shards, rng)?;
+                actor_sum.get_or_insert_with(ActorStats::default).add(&a);
             }
         }
-        let u = updates as f64;
-        let critic = TdStats {
-            loss: critic_sum.loss / u,
-            q: critic_sum.q / u,
-            target: critic_sum.target / u,
-            grad_norm: critic_sum.grad_norm / u,
-        };
-        let actor = actor_sum.map(|s| {
-            let n = s.updates.max(1) as f64;
-            ActorStats {
-                updates: s.updates,
-                loss: s.loss / n,
-                grad_norm: s.grad_norm / n,
-                temperature: self.actor.temperature(),
-                dual: s.dual / n,
-                q_mean: s.q_mean / n,
-                q_spread: s.q_spread / n,
-                q_best_gap: s.q_best_gap / n,
-                kept: s.kept / n,
-                empty_states: s.empty_states / n,
-                backward_all: s.backward_all / n,
-                backward_kept: s.backward_kept / n,
-            }
-        });
+        let critic = critic_sum.divided(updates as f64);
+        let actor = actor_sum.map(ActorStats::mean);
         Ok(Some(RoundStats { critic, actor }))
     }
 

@@ -129,6 +129,17 @@ pub(crate) fn conv_out(n: usize) -> usize {
 }
 
 impl PolicyConfig {
+    /// A small network of the default shapes (d_model 32, one decoder layer, ff 64): fast
+    /// enough for unit tests and toy problems.
+    pub fn tiny() -> PolicyConfig {
+        PolicyConfig {
+            d_model: 32,
+            decoder_layers: 1,
+            ff: 64,
+            ..PolicyConfig::default()
+        }
+    }
+
     /// Checks that every size is usable and the sizes agree with each other.
     pub fn validate(&self) -> Result<(), PolicyError> {
         let bad = |msg: String| Err(PolicyError::InvalidConfig(msg));

@@ -193,15 +193,6 @@ mod tests {
     use crate::model::Policy;
     use crate::model::tests::max_abs_diff;
 
-    fn small() -> PolicyConfig {
-        PolicyConfig {
-            d_model: 32,
-            decoder_layers: 1,
-            ff: 64,
-            ..PolicyConfig::default()
-        }
-    }
-
     fn memory(policy: &Policy, n: usize) -> Memory {
         let c = policy.config();
         let depth = Tensor::rand(
@@ -217,7 +208,7 @@ mod tests {
 
     #[test]
     fn twin_critics_are_independent_with_exact_targets_and_polyak_mixes() {
-        let config = small();
+        let config = PolicyConfig::tiny();
         let policy = Policy::new(config.clone(), &Device::Cpu).unwrap();
         let critic = TwinCritic::new(&config, 1, &Device::Cpu).unwrap();
         let m = memory(&policy, 5);
@@ -258,7 +249,7 @@ mod tests {
 
     #[test]
     fn gradients_of_the_td_loss_reach_only_the_online_critics() {
-        let config = small();
+        let config = PolicyConfig::tiny();
         let policy = Policy::new(config.clone(), &Device::Cpu).unwrap();
         let critic = TwinCritic::new(&config, 2, &Device::Cpu).unwrap();
         let m = memory(&policy, 4).detach();
@@ -294,7 +285,7 @@ mod tests {
 
     #[test]
     fn a_wrong_chunk_shape_is_an_error() {
-        let config = small();
+        let config = PolicyConfig::tiny();
         let policy = Policy::new(config.clone(), &Device::Cpu).unwrap();
         let critic = TwinCritic::new(&config, 3, &Device::Cpu).unwrap();
         let m = memory(&policy, 2);

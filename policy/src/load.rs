@@ -59,12 +59,7 @@ mod tests {
 
     #[test]
     fn the_embodiment_token_is_off_unless_the_checkpoint_turns_it_on() {
-        let config = PolicyConfig {
-            d_model: 32,
-            decoder_layers: 1,
-            ff: 64,
-            ..PolicyConfig::default()
-        };
+        let config = PolicyConfig::tiny();
         let policy = Policy::new(config.clone(), &Device::Cpu).unwrap();
         let dir = tempfile::tempdir().unwrap();
         let json = serde_json::to_string(&config).unwrap();

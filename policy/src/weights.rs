@@ -77,12 +77,7 @@ mod tests {
 
     #[test]
     fn a_blob_moves_the_rl_weights_between_two_policies_exactly() {
-        let config = PolicyConfig {
-            d_model: 32,
-            decoder_layers: 1,
-            ff: 64,
-            ..PolicyConfig::default()
-        };
+        let config = PolicyConfig::tiny();
         let a = Policy::new(config.clone(), &candle_core::Device::Cpu).unwrap();
         let b = Policy::new(
             PolicyConfig { seed: 9, ..config },
