@@ -11,8 +11,12 @@ use crate::scenes_cmd::write_file;
 
 #[derive(Args)]
 pub struct BenchArgs {
-    /// `ipc`: only the transport figures (iceoryx2 against memcpy and a Unix socket).
+    /// `ipc`: only the transport figures (iceoryx2 against memcpy and a Unix socket);
+    /// `serve`: only the inference server's (HTTP against the same decision in-process).
     what: Option<String>,
+    /// The checkpoint the `serve` figures load.
+    #[arg(long, default_value = "checkpoints/navdp-tiny.safetensors")]
+    checkpoint: PathBuf,
     /// Also write the figures as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -26,10 +30,13 @@ pub fn bench(args: BenchArgs) -> Result<()> {
         bail!("--seconds must be positive, got {}", args.seconds);
     }
     if let Some(what) = &args.what {
-        if what != "ipc" {
-            bail!("unknown benchmark `{what}` (expected ipc, or nothing for all figures)");
-        }
-        return ipc(&args);
+        return match what.as_str() {
+            "ipc" => ipc(&args),
+            "serve" => serve(&args),
+            _ => bail!(
+                "unknown benchmark `{what}` (expected ipc, serve, or nothing for all figures)"
+            ),
+        };
     }
     eprintln!("measuring, about {:.0} s per figure…", args.seconds);
     let mut figures = xnavdp_scenes::bench::run(args.seconds);
@@ -71,6 +78,46 @@ pub fn bench(args: BenchArgs) -> Result<()> {
     println!("{}", xnavdp_scenes::bench::table(&figures));
     if let Some(path) = args.json {
         write_file(&path, &serde_json::to_string_pretty(&figures)?)?;
+        println!("wrote {}", path.display());
+    }
+    Ok(())
+}
+
+/// The server figures: `/pointgoal_step` at batch 1 and 8 over loopback HTTP, one client.
+fn serve(args: &BenchArgs) -> Result<()> {
+    let mut figures = Vec::new();
+    for batch in [1, 8] {
+        let policy = xnavdp_policy::load::load_policy(&args.checkpoint)?;
+        let (http, direct) =
+            xnavdp_deploy::server::bench::pointgoal_rates(policy, batch, args.seconds)
+                .map_err(anyhow::Error::msg)?;
+        let what = format!("/pointgoal_step, batch {batch}, 8 candidates");
+        let direct_name = "the same decision in-process";
+        figures.push(Figure::new(
+            &format!("{what}: requests/s"),
+            http.per_second,
+            "requests/s",
+            direct_name,
+            direct.per_second,
+        ));
+        figures.push(Figure::new(
+            &format!("{what}: p50 latency"),
+            http.p50_ms,
+            "ms",
+            direct_name,
+            direct.p50_ms,
+        ));
+        figures.push(Figure::new(
+            &format!("{what}: p99 latency"),
+            http.p99_ms,
+            "ms",
+            direct_name,
+            direct.p99_ms,
+        ));
+    }
+    println!("{}", xnavdp_scenes::bench::table(&figures));
+    if let Some(path) = &args.json {
+        write_file(path, &serde_json::to_string_pretty(&figures)?)?;
         println!("wrote {}", path.display());
     }
     Ok(())

@@ -6,6 +6,7 @@ use anyhow::{Result, bail};
 use clap::Args;
 use xnavdp_deploy::eval::{EvalConfig, OraclePlanner, Planner, evaluate};
 use xnavdp_deploy::policy_planner::PolicyPlanner;
+use xnavdp_deploy::rtc::RtcConfig;
 use xnavdp_policy::load::load_policy;
 use xnavdp_scenes::RobotId;
 
@@ -37,6 +38,9 @@ pub struct EvalArgs {
     /// Simulated inference latency (s): each chunk runs this long before the next.
     #[arg(long, default_value_t = 0.4)]
     latency: f64,
+    /// RTC guidance toward the previous chunk (REFERENCE §6, the reference's η and steps).
+    #[arg(long, conflicts_with = "oracle")]
+    rtc: bool,
     #[arg(long)]
     json: Option<PathBuf>,
     #[arg(long)]
@@ -63,14 +67,16 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let (planner, method): (Box<dyn Planner>, String) = match &args.checkpoint {
         Some(path) => {
             let policy = load_policy(path)?;
+            let mut planner = PolicyPlanner::new(policy, CANDIDATES, args.seed);
+            if args.rtc {
+                planner = planner.with_rtc(RtcConfig::default());
+            }
             let method = format!(
-                "policy {} (best of {CANDIDATES} samples by its filtering score)",
-                path.display()
+                "policy {}{} (best of {CANDIDATES} samples by its filtering score)",
+                path.display(),
+                if args.rtc { " + RTC" } else { "" }
             );
-            (
-                Box::new(PolicyPlanner::new(policy, CANDIDATES, args.seed)),
-                method,
-            )
+            (Box::new(planner), method)
         }
         None => (Box::new(OraclePlanner::default()), "A* oracle".to_string()),
     };

@@ -7,6 +7,7 @@ mod plot;
 mod pretrain_cmd;
 mod replay_cmd;
 mod scenes_cmd;
+mod serve_cmd;
 mod train_cmd;
 
 use std::process::ExitCode;
@@ -48,29 +49,15 @@ enum Command {
     #[command(subcommand)]
     Replay(replay_cmd::ReplayCommand),
     /// A NavDP-compatible HTTP inference server.
-    Serve(Pending),
+    Serve(serve_cmd::ServeArgs),
     /// Performance figures as JSON and a table.
     Bench(bench_cmd::BenchArgs),
 }
-
-/// Accepts any arguments: the command is planned but not built yet.
-#[derive(clap::Args)]
-struct Pending {
-    #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
-    args: Vec<String>,
-}
-
-/// Exit status of a command that exists in the interface but is not built yet.
-const NOT_IMPLEMENTED: u8 = 2;
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     // iceoryx2 warns on every start that it runs without a config file: we want its defaults.
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
-    let pending = |name: &str| {
-        eprintln!("xnavdp {name}: not implemented yet");
-        ExitCode::from(NOT_IMPLEMENTED)
-    };
     let result = match cli.command {
         Command::Scenes(cmd) => scenes_cmd::run(cmd),
         Command::Bench(args) => bench_cmd::bench(args),
@@ -82,7 +69,7 @@ fn main() -> ExitCode {
         Command::Learner(args) => train_cmd::learner(args),
         Command::Eval(args) => eval_cmd::run(args),
         Command::Replay(cmd) => replay_cmd::run(cmd),
-        Command::Serve(_) => return pending("serve"),
+        Command::Serve(args) => serve_cmd::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

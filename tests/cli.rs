@@ -294,10 +294,53 @@ fn show_export_and_import_round_trip_through_files() {
 }
 
 #[test]
-fn commands_of_later_issues_say_not_implemented_with_exit_2() {
-    let o = xnavdp(&["serve", "--preset", "quick"]);
-    assert_eq!(o.status.code(), Some(2));
-    assert!(stderr(&o).contains("not implemented yet"), "{}", stderr(&o));
+fn serve_answers_a_navdp_client_and_refuses_a_bad_checkpoint() {
+    use std::io::{BufRead, BufReader};
+    use xnavdp_deploy::server::client::NavdpClient;
+    let checkpoint =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("checkpoints/navdp-tiny.safetensors");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_xnavdp"))
+        .args([
+            "serve",
+            "--checkpoint",
+            checkpoint.to_str().unwrap(),
+            "--bind",
+            "127.0.0.1:0",
+        ])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let addr = line
+        .trim()
+        .strip_prefix("listening on http://")
+        .unwrap_or_else(|| panic!("{line}"));
+    let client = NavdpClient::new(addr.parse().unwrap());
+    let k = [[57.6, 0.0, 32.0], [0.0, 57.6, 24.0], [0.0, 0.0, 1.0]];
+    let reset = client.reset(k, 1).unwrap();
+    assert_eq!(reset.status, 200, "{:?}", reset.body);
+    assert_eq!(reset.body["embodiment"], "dingo");
+    let metrics = client.send("GET", "/metrics", None, b"").unwrap();
+    assert_eq!(metrics.body["endpoints"]["/navigator_reset"]["requests"], 1);
+    child.kill().unwrap();
+    child.wait().unwrap();
+
+    let dir = tempfile::tempdir().unwrap();
+    let broken = dir.path().join("broken.safetensors");
+    std::fs::write(&broken, b"not a checkpoint").unwrap();
+    let o = xnavdp(&[
+        "serve",
+        "--checkpoint",
+        broken.to_str().unwrap(),
+        "--bind",
+        "127.0.0.1:0",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("broken.safetensors"), "{}", stderr(&o));
 }
 
 #[test]

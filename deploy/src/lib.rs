@@ -1,4 +1,7 @@
-//! Closed-loop evaluation and (later) the NavDP-compatible HTTP server.
+//! Closed-loop evaluation with optional RTC guidance, and the NavDP-compatible HTTP server.
 
 pub mod eval;
+pub mod plan;
 pub mod policy_planner;
+pub mod rtc;
+pub mod server;

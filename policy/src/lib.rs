@@ -10,6 +10,7 @@ pub mod critic;
 pub mod dataset;
 pub mod diffusion;
 pub mod flops;
+pub mod guidance;
 pub mod load;
 pub mod model;
 pub mod perturb;

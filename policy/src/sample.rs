@@ -9,6 +9,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::config::{PolicyConfig, PolicyError};
 use crate::diffusion::{network_to_waypoints, standard_normal};
+use crate::guidance::Guidance;
 use crate::model::{Memory, Policy};
 
 /// Candidate chunks of one sampling call, robot-frame waypoints in metres.
@@ -52,6 +53,32 @@ pub fn sample(
     n_nogoal: usize,
     seed: u64,
 ) -> Result<Samples, PolicyError> {
+    sample_guided(
+        policy,
+        depth,
+        goals,
+        embodiments,
+        n_goal,
+        n_nogoal,
+        seed,
+        None,
+    )
+}
+
+/// [`sample`] with RTC guidance of the goal-conditioned candidates on the ft steps below
+/// `guidance.steps` ([`crate::guidance`]); the no-goal candidates are never guided. With the
+/// same seed, a guided call draws the same noise as an unguided one.
+#[allow(clippy::too_many_arguments)]
+pub fn sample_guided(
+    policy: &Policy,
+    depth: &Tensor,
+    goals: &Tensor,
+    embodiments: &[u32],
+    n_goal: usize,
+    n_nogoal: usize,
+    seed: u64,
+    guidance: Option<&Guidance>,
+) -> Result<Samples, PolicyError> {
     let c = policy.config();
     let b = depth.dims().first().copied().unwrap_or(0);
     if b == 0 || n_goal + n_nogoal == 0 {
@@ -71,6 +98,9 @@ pub fn sample(
             id,
             count: c.embodiments,
         });
+    }
+    if let Some(g) = guidance {
+        g.check(b, n_goal, c.horizon)?;
     }
     let device = policy.device();
     // One encoding per state, shared by all its candidates.
@@ -102,11 +132,20 @@ pub fn sample(
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut x = noise(&mut rng, n_g + n_ng, c, device)?;
     for k in (0..c.diffusion_steps).rev() {
+        let guide = guidance.filter(|g| n_g > 0 && k < g.steps && policy.uses_ft(k, true));
+        let mut pull = None;
         let eps = if n_g > 0 && policy.uses_ft(k, true) {
             let goal_mem = memory.narrow(0, n_g)?;
             let goal_ids = ids.narrow(0, 0, n_g)?;
-            let eps_g =
-                policy.epsilon_inference(&x.narrow(0, 0, n_g)?, k, &goal_mem, &goal_ids, true)?;
+            let x_g = x.narrow(0, 0, n_g)?;
+            let eps_g = match guide {
+                Some(g) => {
+                    let (grad, eps) = g.gradient(policy, &x_g, k, &goal_mem, &goal_ids)?;
+                    pull = Some(grad.broadcast_mul(&g.scale(policy, k, b)?)?);
+                    eps
+                }
+                None => policy.epsilon_inference(&x_g, k, &goal_mem, &goal_ids, true)?,
+            };
             if n_ng > 0 {
                 let nogoal_mem = memory.narrow(n_g, n_ng)?;
                 let nogoal_ids = ids.narrow(0, n_g, n_ng)?;
@@ -125,6 +164,15 @@ pub fn sample(
             None
         };
         x = ddpm.step(&x, &eps, k, z.as_ref())?;
+        if let Some(pull) = pull {
+            // eq. of REFERENCE §6: x_{k-1} = μ_k + σ_k z + sqrt(ᾱ_k) η g on the goal rows.
+            let goal_rows = (x.narrow(0, 0, n_g)? + pull)?;
+            x = if n_ng > 0 {
+                Tensor::cat(&[goal_rows, x.narrow(0, n_g, n_ng)?], 0)?
+            } else {
+                goal_rows
+            };
+        }
     }
     let waypoints = network_to_waypoints(&x, c.action_scale)?;
     let shape = |n: usize| (b, n, c.horizon, c.action_dim);
@@ -185,6 +233,8 @@ pub fn decisions_per_second(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::diffusion::waypoints_to_network;
+    use crate::guidance::prefix_weights;
     use crate::model::tests::max_abs_diff;
 
     fn setup(b: usize) -> (Policy, Tensor, Tensor, Vec<u32>) {
@@ -240,6 +290,72 @@ mod tests {
         let g = sample(&policy, &depth, &goals, &ids, 4, 0, 5).expect("goal");
         let ng = sample(&policy, &depth, &goals, &ids, 0, 4, 5).expect("nogoal");
         assert!(max_abs_diff(&g.goal, &ng.nogoal) > 1e-4);
+    }
+
+    /// Σ W (x̂ − y)² per goal candidate of `s`, network units.
+    fn weighted_distance(s: &Samples, guide: &Guidance) -> Vec<f32> {
+        let (b, n, h, a) = s.goal.dims4().unwrap();
+        let net = waypoints_to_network(&s.goal.reshape((b * n, h, a)).unwrap(), 4.0).unwrap();
+        let y: Vec<Vec<Vec<f32>>> = guide.target.to_vec3().unwrap();
+        let w: Vec<Vec<f32>> = guide.weights.to_vec2().unwrap();
+        let x: Vec<Vec<Vec<f32>>> = net.to_vec3().unwrap();
+        x.iter()
+            .enumerate()
+            .map(|(row, chunk)| {
+                let st = row / n;
+                chunk
+                    .iter()
+                    .enumerate()
+                    .map(|(i, p)| {
+                        w[st][i] * ((p[0] - y[st][i][0]).powi(2) + (p[1] - y[st][i][1]).powi(2))
+                    })
+                    .sum()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn guidance_pulls_the_goal_candidates_toward_the_previous_chunk() {
+        let policy = Policy::new(PolicyConfig::tiny(), &Device::Cpu).unwrap();
+        let c = policy.config().clone();
+        let dev = Device::Cpu;
+        let depth = Tensor::rand(0.5f32, 4.0, (2, 1, c.depth_height, c.depth_width), &dev).unwrap();
+        let goals = Tensor::new(&[[3f32, 1.0], [2.0, -2.0]], &dev).unwrap();
+        let ids = [0, 2];
+        // A gentle left curve for state 0; state 1 has no previous chunk (zero weights).
+        let target: Vec<f32> = (0..24).flat_map(|i| [0.6f32, 0.02 * i as f32]).collect();
+        let target = Tensor::from_vec([target.clone(), target].concat(), (2, 24, 2), &dev).unwrap();
+        let w0 = prefix_weights(24, 20);
+        let weights = Tensor::from_vec([w0, vec![0.0; 24]].concat(), (2, 24), &dev).unwrap();
+        let guide = Guidance {
+            target,
+            weights,
+            eta: vec![0.5; 6],
+            steps: 6,
+        };
+        let free = sample(&policy, &depth, &goals, &ids, 6, 2, 9).unwrap();
+        let guided = sample_guided(&policy, &depth, &goals, &ids, 6, 2, 9, Some(&guide)).unwrap();
+        let (d_free, d_guided) = (
+            weighted_distance(&free, &guide),
+            weighted_distance(&guided, &guide),
+        );
+        for j in 0..6 {
+            assert!(
+                d_guided[j] < 0.8 * d_free[j],
+                "candidate {j}: {} vs {}",
+                d_guided[j],
+                d_free[j]
+            );
+        }
+        // The unguided state and the no-goal candidates come out as without guidance.
+        let state1 = |s: &Samples| s.goal.get(1).unwrap();
+        assert!(max_abs_diff(&state1(&free), &state1(&guided)) < 1e-4);
+        assert!(max_abs_diff(&free.nogoal, &guided.nogoal) < 1e-4);
+        let wrong = Guidance {
+            eta: vec![0.5; 5],
+            ..guide
+        };
+        assert!(sample_guided(&policy, &depth, &goals, &ids, 6, 2, 9, Some(&wrong)).is_err());
     }
 
     #[test]

@@ -270,6 +270,84 @@ fn optical_axes(pose: &CameraPose) -> [[f64; 3]; 3] {
     [forward, right, down]
 }
 
+/// A planar depth image of camera `from` resampled onto camera `to` (same optical centre and
+/// axes, other resolution and intrinsics). Each target pixel takes the median of the valid
+/// source readings whose centres fall inside its footprint (the nearest source pixel when the
+/// footprint holds none); readings outside `[min_depth, max_depth]` and target pixels outside
+/// the source's field of view become 0, "no reading", as the simulator renders them.
+pub fn remap_depth(
+    depth: &[f32],
+    from: &Intrinsics,
+    to: &Intrinsics,
+    min_depth: f32,
+    max_depth: f32,
+) -> Vec<f32> {
+    let (sw, sh) = (from.width as usize, from.height as usize);
+    // The source pixel range whose centres lie in the target's [lo, hi) pixel span.
+    let span = |lo: f64, hi: f64, to_f: f64, to_c: f64, f: f64, c: f64, n: usize| {
+        let a = (lo - to_c) / to_f * f + c;
+        let b = (hi - to_c) / to_f * f + c;
+        let first = (a - 0.5).ceil().max(0.0);
+        let last = ((b - 0.5).ceil() - 1.0).min(n as f64 - 1.0);
+        if first <= last {
+            Some((first as usize, last as usize))
+        } else {
+            let centre = ((a + b) / 2.0).floor();
+            (centre >= 0.0 && centre < n as f64).then_some((centre as usize, centre as usize))
+        }
+    };
+    let mut out = Vec::with_capacity(to.pixel_count());
+    let mut window = Vec::new();
+    for v in 0..to.height {
+        let rows = span(
+            f64::from(v),
+            f64::from(v) + 1.0,
+            to.fy,
+            to.cy,
+            from.fy,
+            from.cy,
+            sh,
+        );
+        for u in 0..to.width {
+            let cols = span(
+                f64::from(u),
+                f64::from(u) + 1.0,
+                to.fx,
+                to.cx,
+                from.fx,
+                from.cx,
+                sw,
+            );
+            let (Some((r0, r1)), Some((c0, c1))) = (rows, cols) else {
+                out.push(0.0);
+                continue;
+            };
+            window.clear();
+            for r in r0..=r1 {
+                let row = &depth[r * sw..(r + 1) * sw];
+                window.extend(
+                    row[c0..=c1]
+                        .iter()
+                        .copied()
+                        .filter(|d| *d > 0.0 && d.is_finite()),
+                );
+            }
+            let d = if window.is_empty() {
+                0.0
+            } else {
+                let mid = window.len() / 2;
+                *window.select_nth_unstable_by(mid, f32::total_cmp).1
+            };
+            out.push(if d >= min_depth && d <= max_depth {
+                d
+            } else {
+                0.0
+            });
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -580,5 +658,30 @@ mod tests {
             ..camera.intrinsics
         };
         assert!(bad.render(&caster, &poses[0], &mut []).is_err());
+    }
+
+    #[test]
+    fn remapping_onto_the_same_camera_is_the_identity_and_a_wider_one_gives_no_reading_outside() {
+        let k = Intrinsics::reference(64, 48).unwrap();
+        let depth: Vec<f32> = (0..64 * 48).map(|i| 0.5 + (i % 97) as f32 * 0.04).collect();
+        assert_eq!(remap_depth(&depth, &k, &k, 0.1, 5.0), depth);
+        // A 10x finer source with a constant plane reads the plane everywhere it overlaps.
+        let fine = Intrinsics::reference(640, 480).unwrap();
+        let plane = vec![2.5f32; 640 * 480];
+        let out = remap_depth(&plane, &fine, &k, 0.1, 5.0);
+        assert!(out.iter().all(|&d| d == 2.5), "{out:?}");
+        // A narrower source leaves the target's border without readings.
+        let narrow = Intrinsics::from_hfov(64, 48, 45f64.to_radians()).unwrap();
+        let out = remap_depth(&vec![2.0; 64 * 48], &narrow, &k, 0.1, 5.0);
+        assert_eq!(out[0], 0.0);
+        assert_eq!(out[24 * 64 + 32], 2.0);
+        // Out-of-range readings and holes are "no reading"; a median ignores isolated holes.
+        let mut noisy = vec![3.0f32; 640 * 480];
+        noisy[0] = 0.0;
+        noisy[1] = 9.0;
+        let out = remap_depth(&noisy, &fine, &k, 0.1, 5.0);
+        assert_eq!(out[0], 3.0);
+        let far = remap_depth(&vec![7.0; 64 * 48], &k, &k, 0.1, 5.0);
+        assert!(far.iter().all(|&d| d == 0.0));
     }
 }

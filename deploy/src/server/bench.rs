@@ -1,0 +1,136 @@
+//! Benchmark: `/pointgoal_step` over loopback HTTP against the same decision in-process, one
+//! closed-loop client, so the ratio is the server's overhead (decoding, remapping, JSON, HTTP).
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use candle_core::{Device, Tensor};
+use xnavdp_actor::embodiment::Embodiment;
+use xnavdp_policy::model::Policy;
+use xnavdp_scenes::RobotId;
+
+use super::client::{Frame, NavdpClient, step_parts};
+use super::{Server, ServerConfig, ServerError, serve};
+use crate::plan::plan;
+
+/// Requests per second and latency percentiles of one way of planning.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Rate {
+    pub per_second: f64,
+    pub p50_ms: f64,
+    pub p99_ms: f64,
+}
+
+fn rate(mut latencies: Vec<Duration>, wall: Duration) -> Rate {
+    latencies.sort_unstable();
+    let at = |q: f64| {
+        let i = ((q * latencies.len() as f64).ceil() as usize).clamp(1, latencies.len()) - 1;
+        latencies[i].as_secs_f64() * 1e3
+    };
+    Rate {
+        per_second: latencies.len() as f64 / wall.as_secs_f64(),
+        p50_ms: at(0.5),
+        p99_ms: at(0.99),
+    }
+}
+
+/// Calls `f` for about `seconds` (at least 5 times) and times each call.
+fn timed(seconds: f64, mut f: impl FnMut() -> Result<(), String>) -> Result<Rate, String> {
+    f()?;
+    let start = Instant::now();
+    let mut latencies = Vec::new();
+    while start.elapsed().as_secs_f64() < seconds || latencies.len() < 5 {
+        let t = Instant::now();
+        f()?;
+        latencies.push(t.elapsed());
+    }
+    Ok(rate(latencies, start.elapsed()))
+}
+
+/// (HTTP, in-process) rates at batch `batch` with the policy's own 64x48 camera.
+pub fn pointgoal_rates(policy: Policy, batch: usize, seconds: f64) -> Result<(Rate, Rate), String> {
+    let config = ServerConfig {
+        log_requests: false,
+        ..ServerConfig::default()
+    };
+    let candidates = config.candidates;
+    let server = Arc::new(Server::new(policy, config).map_err(|e| e.to_string())?);
+    let k = Embodiment::builtin(RobotId::Dingo).intrinsics();
+    let (w, h) = (k.width as usize, k.height as usize);
+    let frames: Vec<Frame> = (0..batch)
+        .map(|i| Frame {
+            width: w,
+            height: h,
+            bgr: vec![100; w * h * 3],
+            depth_m: (0..w * h)
+                .map(|p| 0.5 + ((p + i) % 40) as f32 * 0.1)
+                .collect(),
+        })
+        .collect();
+    let goals: Vec<[f64; 2]> = (0..batch).map(|i| [3.0, i as f64 - 1.0]).collect();
+
+    // In-process: the same decision on the same tensors.
+    let dev = Device::Cpu;
+    let depth: Vec<f32> = frames.iter().flat_map(|f| f.depth_m.clone()).collect();
+    let depth = Tensor::from_vec(depth, (batch, 1, h, w), &dev).map_err(|e| e.to_string())?;
+    let g: Vec<f32> = goals
+        .iter()
+        .flat_map(|g| [g[0] as f32, g[1] as f32])
+        .collect();
+    let g = Tensor::from_vec(g, (batch, 2), &dev).map_err(|e| e.to_string())?;
+    let ids = vec![0; batch];
+    let mut seed = 0;
+    let direct = timed(seconds, || {
+        seed += 1;
+        plan(
+            &server.policy,
+            &depth,
+            Some(&g),
+            &ids,
+            candidates,
+            seed,
+            None,
+        )
+        .map(|_| ())
+        .map_err(|e| e.to_string())
+    })?;
+
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .map_err(|e| e.to_string())?;
+    let listener = runtime
+        .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
+        .map_err(|e| e.to_string())?;
+    let addr = listener.local_addr().map_err(|e| e.to_string())?;
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let serving = runtime.spawn(serve(listener, server, async {
+        let _ = stopped.await;
+    }));
+    let client = NavdpClient::new(addr);
+    let intrinsic = [[k.fx, 0.0, k.cx], [0.0, k.fy, k.cy], [0.0, 0.0, 1.0]];
+    let parts = step_parts(&frames, Some(&goals), None).map_err(|e| e.to_string())?;
+    let http = (|| {
+        let reset = client.reset(intrinsic, batch).map_err(|e| e.to_string())?;
+        if reset.status != 200 {
+            return Err(format!("reset: {:?}", reset.body));
+        }
+        timed(seconds, || {
+            let r = client
+                .post_multipart("/pointgoal_step", &parts)
+                .map_err(|e| e.to_string())?;
+            if r.status == 200 {
+                Ok(())
+            } else {
+                Err(format!("step: {:?}", r.body))
+            }
+        })
+    })();
+    let _ = stop.send(());
+    let served: Result<Result<(), ServerError>, _> = runtime.block_on(serving);
+    served
+        .map_err(|e| e.to_string())?
+        .map_err(|e| e.to_string())?;
+    Ok((http?, direct))
+}
