@@ -104,6 +104,16 @@ fn observations() -> (Vec<Frame>, Vec<[f64; 2]>) {
     (frames, goals)
 }
 
+/// A grey frame of constant depth.
+fn flat(width: usize, height: usize, depth: f32) -> Frame {
+    Frame {
+        width,
+        height,
+        bgr: vec![128; width * height * 3],
+        depth_m: vec![depth; width * height],
+    }
+}
+
 fn policy_intrinsic() -> [[f64; 3]; 3] {
     let k = Embodiment::builtin(RobotId::Dingo).intrinsics();
     [[k.fx, 0.0, k.cx], [0.0, k.fy, k.cy], [0.0, 0.0, 1.0]]
@@ -220,12 +230,7 @@ fn a_camera_of_another_resolution_and_intrinsics_is_mapped_onto_the_policys() {
             1,
         )
         .unwrap());
-    let frame = Frame {
-        width: 640,
-        height: 360,
-        bgr: vec![128; 640 * 360 * 3],
-        depth_m: vec![2.0; 640 * 360],
-    };
+    let frame = flat(640, 360, 2.0);
     let reply = ok(client
         .pointgoal_step(&[frame], &[[3.0, 0.0]], None)
         .unwrap());
@@ -340,12 +345,7 @@ fn malformed_requests_get_a_4xx_json_error_and_the_server_keeps_serving() {
         "PNG",
     );
     // Wrong sizes: 47 rows cannot hold two stacked images; image and depth apart.
-    let odd = Frame {
-        width: 64,
-        height: 47,
-        bgr: vec![0; 64 * 47 * 3],
-        depth_m: vec![1.0; 64 * 47],
-    };
+    let odd = flat(64, 47, 1.0);
     let odd_parts = step_parts(&[odd], Some(&[[1.0, 0.0]; 2]), None).unwrap();
     refused(
         client
@@ -354,12 +354,7 @@ fn malformed_requests_get_a_4xx_json_error_and_the_server_keeps_serving() {
         400,
         "batch of 2",
     );
-    let small = Frame {
-        width: 32,
-        height: 24,
-        bgr: vec![0; 32 * 24 * 3],
-        depth_m: vec![1.0; 32 * 24],
-    };
+    let small = flat(32, 24, 1.0);
     let jpeg_small = step_parts(&[small.clone(), small], None, None).unwrap()[0]
         .3
         .clone();

@@ -86,6 +86,18 @@ pub enum TemperatureMode {
     Fixed,
 }
 
+/// What the actor update's candidates are drawn as.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Targets {
+    /// Perturbed as the actors explore (REFERENCE §4).
+    Explore,
+    /// The policy's own goal-conditioned samples, unperturbed (our diagnostic option: the
+    /// actors still explore with the perturbation, the update reweights only the policy's
+    /// samples).
+    Unperturbed,
+}
+
 /// Hyperparameters of the actor update (REFERENCE §3–§4 values as defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -120,6 +132,7 @@ pub struct GqrmConfig {
     /// Critic updates before the first actor update (100), then one every `actor_every`.
     pub critic_only_updates: u64,
     pub actor_every: u64,
+    pub targets: Targets,
 }
 
 impl Default for GqrmConfig {
@@ -145,6 +158,7 @@ impl Default for GqrmConfig {
             grad_clip: 5.0,
             critic_only_updates: 100,
             actor_every: 2,
+            targets: Targets::Explore,
         }
     }
 }
@@ -516,6 +530,14 @@ impl ActorUpdate {
     ) -> Result<ActorUpdate, PolicyError> {
         config.validate().map_err(PolicyError::InvalidRequest)?;
         perturb.validate().map_err(PolicyError::InvalidRequest)?;
+        let perturb = match config.targets {
+            Targets::Explore => perturb,
+            // Every candidate is its goal sample as drawn.
+            Targets::Unperturbed => PerturbConfig {
+                keep_prob: 1.0,
+                ..perturb
+            },
+        };
         Ok(ActorUpdate {
             opt: Adam::new(policy.trainable_vars(Mode::Rl)?, Default::default())?,
             log_temperature: config.temperature.ln(),
@@ -659,6 +681,7 @@ mod tests {
     use candle_core::Device;
     use xnavdp_policy::config::PolicyConfig;
     use xnavdp_policy::dataset::{Dataset, SCORE_CANDIDATES};
+    use xnavdp_policy::perturb::Chunk;
     use xnavdp_shm_protocol::{DEPTH_PIXELS, RecordHeader, RewardTerms};
 
     use crate::pretrain::{PretrainConfig, pretrain};
@@ -813,6 +836,39 @@ mod tests {
             terms: RewardTerms::default(),
             steps: 30,
         }
+    }
+
+    #[test]
+    fn unperturbed_targets_are_the_goal_samples_as_drawn() {
+        let policy = Policy::new(PolicyConfig::tiny(), &Device::Cpu).unwrap();
+        let config = GqrmConfig {
+            targets: Targets::Unperturbed,
+            ..GqrmConfig::default()
+        };
+        let update = ActorUpdate::new(&policy, config, PerturbConfig::default()).unwrap();
+        let goal: Vec<Chunk> = (0..4)
+            .map(|i| {
+                (1..=24)
+                    .map(|k| [0.1 * k as f64, 0.01 * i as f64])
+                    .collect()
+            })
+            .collect();
+        let nogoal: Vec<Chunk> = (0..4)
+            .map(|_| (1..=24).map(|k| [-0.1 * k as f64, 0.3]).collect())
+            .collect();
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let drawn = perturbed_candidates(
+            &[goal.clone()],
+            &[nogoal.clone()],
+            8,
+            &update.perturb,
+            &mut rng,
+        );
+        assert!(drawn[0].iter().enumerate().all(|(j, c)| *c == goal[j % 4]));
+        let explore =
+            ActorUpdate::new(&policy, GqrmConfig::default(), PerturbConfig::default()).unwrap();
+        let drawn = perturbed_candidates(&[goal.clone()], &[nogoal], 8, &explore.perturb, &mut rng);
+        assert!(drawn[0].iter().enumerate().any(|(j, c)| *c != goal[j % 4]));
     }
 
     #[test]

@@ -282,42 +282,28 @@ pub fn remap_depth(
     min_depth: f32,
     max_depth: f32,
 ) -> Vec<f32> {
-    let (sw, sh) = (from.width as usize, from.height as usize);
-    // The source pixel range whose centres lie in the target's [lo, hi) pixel span.
-    let span = |lo: f64, hi: f64, to_f: f64, to_c: f64, f: f64, c: f64, n: usize| {
-        let a = (lo - to_c) / to_f * f + c;
-        let b = (hi - to_c) / to_f * f + c;
-        let first = (a - 0.5).ceil().max(0.0);
-        let last = ((b - 0.5).ceil() - 1.0).min(n as f64 - 1.0);
+    // One image axis: the source pixel range whose centres lie in target pixel i's span.
+    let span = |i: u32, to_f: f64, to_c: f64, f: f64, c: f64, n: u32| {
+        let a = (f64::from(i) - to_c) / to_f * f + c;
+        let b = (f64::from(i) + 1.0 - to_c) / to_f * f + c;
+        let (first, last) = (
+            (a - 0.5).ceil().max(0.0),
+            ((b - 0.5).ceil() - 1.0).min(f64::from(n) - 1.0),
+        );
         if first <= last {
             Some((first as usize, last as usize))
         } else {
             let centre = ((a + b) / 2.0).floor();
-            (centre >= 0.0 && centre < n as f64).then_some((centre as usize, centre as usize))
+            (centre >= 0.0 && centre < f64::from(n)).then_some((centre as usize, centre as usize))
         }
     };
+    let sw = from.width as usize;
     let mut out = Vec::with_capacity(to.pixel_count());
     let mut window = Vec::new();
     for v in 0..to.height {
-        let rows = span(
-            f64::from(v),
-            f64::from(v) + 1.0,
-            to.fy,
-            to.cy,
-            from.fy,
-            from.cy,
-            sh,
-        );
+        let rows = span(v, to.fy, to.cy, from.fy, from.cy, from.height);
         for u in 0..to.width {
-            let cols = span(
-                f64::from(u),
-                f64::from(u) + 1.0,
-                to.fx,
-                to.cx,
-                from.fx,
-                from.cx,
-                sw,
-            );
+            let cols = span(u, to.fx, to.cx, from.fx, from.cx, from.width);
             let (Some((r0, r1)), Some((c0, c1))) = (rows, cols) else {
                 out.push(0.0);
                 continue;
