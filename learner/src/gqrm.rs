@@ -857,17 +857,12 @@ mod tests {
             .map(|_| (1..=24).map(|k| [-0.1 * k as f64, 0.3]).collect())
             .collect();
         let mut rng = ChaCha8Rng::seed_from_u64(1);
-        let drawn = perturbed_candidates(
-            &[goal.clone()],
-            &[nogoal.clone()],
-            8,
-            &update.perturb,
-            &mut rng,
-        );
+        let (goals, nogoals) = (std::slice::from_ref(&goal), std::slice::from_ref(&nogoal));
+        let drawn = perturbed_candidates(goals, nogoals, 8, &update.perturb, &mut rng);
         assert!(drawn[0].iter().enumerate().all(|(j, c)| *c == goal[j % 4]));
         let explore =
             ActorUpdate::new(&policy, GqrmConfig::default(), PerturbConfig::default()).unwrap();
-        let drawn = perturbed_candidates(&[goal.clone()], &[nogoal], 8, &explore.perturb, &mut rng);
+        let drawn = perturbed_candidates(goals, nogoals, 8, &explore.perturb, &mut rng);
         assert!(drawn[0].iter().enumerate().any(|(j, c)| *c != goal[j % 4]));
     }
 

@@ -21,31 +21,40 @@ pub struct Rate {
     pub p99_ms: f64,
 }
 
-fn rate(mut latencies: Vec<Duration>, wall: Duration) -> Rate {
+/// One closed-loop client: requests/s is the inverse of the mean latency.
+fn rate(mut latencies: Vec<Duration>) -> Rate {
     latencies.sort_unstable();
     let at = |q: f64| {
         let i = ((q * latencies.len() as f64).ceil() as usize).clamp(1, latencies.len()) - 1;
         latencies[i].as_secs_f64() * 1e3
     };
+    let total: f64 = latencies.iter().map(Duration::as_secs_f64).sum();
     Rate {
-        per_second: latencies.len() as f64 / wall.as_secs_f64(),
+        per_second: latencies.len() as f64 / total,
         p50_ms: at(0.5),
         p99_ms: at(0.99),
     }
 }
 
-/// Calls `f` for about `seconds` (at least 5 times) and times each call.
-fn timed(seconds: f64, mut f: impl FnMut() -> Result<(), String>) -> Result<Rate, String> {
-    f()?;
+/// Times each call of `f` for about `seconds` (at least 5 calls), adding to `latencies`.
+fn timed(
+    seconds: f64,
+    latencies: &mut Vec<Duration>,
+    mut f: impl FnMut() -> Result<(), String>,
+) -> Result<(), String> {
     let start = Instant::now();
-    let mut latencies = Vec::new();
-    while start.elapsed().as_secs_f64() < seconds || latencies.len() < 5 {
+    let mut calls = 0;
+    while start.elapsed().as_secs_f64() < seconds || calls < 5 {
         let t = Instant::now();
         f()?;
         latencies.push(t.elapsed());
+        calls += 1;
     }
-    Ok(rate(latencies, start.elapsed()))
+    Ok(())
 }
+
+/// Slices in which the two ways take turns, so that drifts of a shared machine hit both.
+const SLICES: usize = 6;
 
 /// (HTTP, in-process) rates at batch `batch` with the policy's own 64x48 camera.
 pub fn pointgoal_rates(policy: Policy, batch: usize, seconds: f64) -> Result<(Rate, Rate), String> {
@@ -55,6 +64,7 @@ pub fn pointgoal_rates(policy: Policy, batch: usize, seconds: f64) -> Result<(Ra
     };
     let candidates = config.candidates;
     let server = Arc::new(Server::new(policy, config).map_err(|e| e.to_string())?);
+    let policy = server.policy.clone();
     let k = Embodiment::builtin(RobotId::Dingo).intrinsics();
     let (w, h) = (k.width as usize, k.height as usize);
     let frames: Vec<Frame> = (0..batch)
@@ -80,20 +90,12 @@ pub fn pointgoal_rates(policy: Policy, batch: usize, seconds: f64) -> Result<(Ra
     let g = Tensor::from_vec(g, (batch, 2), &dev).map_err(|e| e.to_string())?;
     let ids = vec![0; batch];
     let mut seed = 0;
-    let direct = timed(seconds, || {
+    let mut direct = move || {
         seed += 1;
-        plan(
-            &server.policy,
-            &depth,
-            Some(&g),
-            &ids,
-            candidates,
-            seed,
-            None,
-        )
-        .map(|_| ())
-        .map_err(|e| e.to_string())
-    })?;
+        plan(&policy, &depth, Some(&g), &ids, candidates, seed, None)
+            .map(|_| ())
+            .map_err(|e| e.to_string())
+    };
 
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
@@ -111,26 +113,44 @@ pub fn pointgoal_rates(policy: Policy, batch: usize, seconds: f64) -> Result<(Ra
     let client = NavdpClient::new(addr);
     let intrinsic = [[k.fx, 0.0, k.cx], [0.0, k.fy, k.cy], [0.0, 0.0, 1.0]];
     let parts = step_parts(&frames, Some(&goals), None).map_err(|e| e.to_string())?;
-    let http = (|| {
+    let step = || {
+        let r = client
+            .post_multipart("/pointgoal_step", &parts)
+            .map_err(|e| e.to_string())?;
+        if r.status == 200 {
+            Ok(())
+        } else {
+            Err(format!("step: {:?}", r.body))
+        }
+    };
+    // Off the main thread, as the server's inference and the evaluator's are: on the main
+    // thread the in-process baseline measured 20–60 % slower than the same decision behind
+    // HTTP (cause not pinned down), which would flatter the server.
+    let measure = || {
         let reset = client.reset(intrinsic, batch).map_err(|e| e.to_string())?;
         if reset.status != 200 {
             return Err(format!("reset: {:?}", reset.body));
         }
-        timed(seconds, || {
-            let r = client
-                .post_multipart("/pointgoal_step", &parts)
-                .map_err(|e| e.to_string())?;
-            if r.status == 200 {
-                Ok(())
-            } else {
-                Err(format!("step: {:?}", r.body))
-            }
-        })
-    })();
+        direct()?;
+        step()?;
+        let (mut over_http, mut in_process) = (Vec::new(), Vec::new());
+        let slice = seconds / SLICES as f64;
+        for _ in 0..SLICES {
+            timed(slice, &mut in_process, &mut direct)?;
+            timed(slice, &mut over_http, step)?;
+        }
+        Ok((rate(over_http), rate(in_process)))
+    };
+    let measured = std::thread::scope(|scope| {
+        scope
+            .spawn(measure)
+            .join()
+            .unwrap_or_else(|_| Err("the measuring thread panicked".into()))
+    });
     let _ = stop.send(());
     let served: Result<Result<(), ServerError>, _> = runtime.block_on(serving);
     served
         .map_err(|e| e.to_string())?
         .map_err(|e| e.to_string())?;
-    Ok((http?, direct))
+    measured
 }

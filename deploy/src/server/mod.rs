@@ -124,6 +124,15 @@ pub struct StepReply {
     pub guided: Vec<bool>,
 }
 
+/// A step's input on the policy's side.
+struct Observation {
+    /// [B, 1, h, w] metres on the policy's camera.
+    depth: Tensor,
+    /// [B, 2] robot frame (zeros for a goal-agnostic step).
+    goals: Tensor,
+    poses: Vec<Option<Pose2>>,
+}
+
 /// The parts of a step request that we read.
 #[derive(Default)]
 struct Parts {
@@ -202,9 +211,14 @@ impl Server {
         Ok(json!({ "algo": "xnavdp", "env_id": r.env_id }))
     }
 
-    /// One planning decision for the batch in `parts` (blocking: decoding and inference).
-    fn step(&self, parts: Parts, goal_conditioned: bool) -> Result<StepReply, ApiError> {
-        let nav = lock(&self.navigator).clone().ok_or_else(not_reset)?;
+    /// The request's depth on the policy's camera, its goals and poses, checked against the
+    /// navigator's batch.
+    fn observation(
+        &self,
+        nav: &Navigator,
+        parts: Parts,
+        goal_conditioned: bool,
+    ) -> Result<Observation, ApiError> {
         let b = nav.reset.batch;
         let missing = |name: &str| ApiError::bad(format!("the multipart part `{name}` is missing"));
         let limit = self.config.max_pixels;
@@ -249,13 +263,30 @@ impl Server {
             })
             .collect();
         let device = self.policy.device();
-        let internal = |e: xnavdp_policy::config::PolicyError| ApiError::internal(e.to_string());
+        let internal = |e: candle_core::Error| ApiError::internal(e.to_string());
         let shape = (b, 1, target.height as usize, target.width as usize);
-        let depth_t = Tensor::from_vec(pixels, shape, device).map_err(|e| internal(e.into()))?;
+        let depth_t = Tensor::from_vec(pixels, shape, device).map_err(internal)?;
         let flat_goals: Vec<f32> = goals.iter().flatten().copied().collect();
-        let goals_t =
-            Tensor::from_vec(flat_goals, (b, 2), device).map_err(|e| internal(e.into()))?;
+        let goals_t = Tensor::from_vec(flat_goals, (b, 2), device).map_err(internal)?;
 
+        Ok(Observation {
+            depth: depth_t,
+            goals: goals_t,
+            poses,
+        })
+    }
+
+    /// One planning decision for the batch in `parts` (blocking: decoding and inference).
+    fn step(&self, parts: Parts, goal_conditioned: bool) -> Result<StepReply, ApiError> {
+        let nav = lock(&self.navigator).clone().ok_or_else(not_reset)?;
+        let b = nav.reset.batch;
+        let Observation {
+            depth: depth_t,
+            goals: goals_t,
+            poses,
+        } = self.observation(&nav, parts, goal_conditioned)?;
+        let device = self.policy.device();
+        let internal = |e: xnavdp_policy::config::PolicyError| ApiError::internal(e.to_string());
         let n = self.config.candidates;
         let mut memories: Vec<ChunkMemory> = nav.envs.iter().map(|e| e.0.clone()).collect();
         let rtc = self.config.rtc.as_ref().filter(|_| goal_conditioned);
