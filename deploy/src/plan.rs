@@ -68,16 +68,15 @@ pub fn plan(
         guidance,
     )?;
     let chunks = if goals.is_some() {
-        samples.goal
+        &samples.goal
     } else {
-        samples.nogoal
+        &samples.nogoal
     };
     let (_, _, h, a) = chunks.dims4()?;
-    let memory = policy.encode_observation(depth, Some(goal_tensor))?;
     let memory = if goals.is_some() {
-        memory
+        samples.memory
     } else {
-        memory.without_goal()?
+        samples.memory.without_goal()?
     };
     let flat = chunks.reshape((b * n, h, a))?;
     let net = waypoints_to_network(&flat, policy.config().action_scale)?;

@@ -19,6 +19,9 @@ pub struct Samples {
     pub goal: Tensor,
     /// Goal-agnostic candidates, [B, n_nogoal, H, 2].
     pub nogoal: Tensor,
+    /// The states' goal-conditioned encoding, one row per state (for scoring the candidates
+    /// without encoding the observations again).
+    pub memory: Memory,
 }
 
 /// A [N, H, C] tensor of standard normal noise from `rng`.
@@ -104,13 +107,13 @@ pub fn sample_guided(
     }
     let device = policy.device();
     // One encoding per state, shared by all its candidates.
-    let memory = policy.encode_observation(depth, Some(goals))?;
+    let states = policy.encode_observation(depth, Some(goals))?;
     let n_g = b * n_goal;
     let n_ng = b * n_nogoal;
     let mut parts = Vec::with_capacity(2);
     let mut ids = Vec::with_capacity(n_g + n_ng);
     if n_g > 0 {
-        parts.push(memory.repeat_interleave(n_goal)?);
+        parts.push(states.repeat_interleave(n_goal)?);
         ids.extend(
             embodiments
                 .iter()
@@ -118,7 +121,7 @@ pub fn sample_guided(
         );
     }
     if n_ng > 0 {
-        parts.push(memory.without_goal()?.repeat_interleave(n_nogoal)?);
+        parts.push(states.without_goal()?.repeat_interleave(n_nogoal)?);
         ids.extend(
             embodiments
                 .iter()
@@ -178,7 +181,11 @@ pub fn sample_guided(
     let shape = |n: usize| (b, n, c.horizon, c.action_dim);
     let goal = waypoints.narrow(0, 0, n_g)?.reshape(shape(n_goal))?;
     let nogoal = waypoints.narrow(0, n_g, n_ng)?.reshape(shape(n_nogoal))?;
-    Ok(Samples { goal, nogoal })
+    Ok(Samples {
+        goal,
+        nogoal,
+        memory: states,
+    })
 }
 
 /// Benchmark: planning decisions per second on the CPU for a freshly initialised policy with

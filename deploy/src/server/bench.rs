@@ -10,6 +10,7 @@ use xnavdp_policy::model::Policy;
 use xnavdp_scenes::RobotId;
 
 use super::client::{Frame, NavdpClient, step_parts};
+use super::metrics::quantile;
 use super::{Server, ServerConfig, ServerError, serve};
 use crate::plan::plan;
 
@@ -22,17 +23,14 @@ pub struct Rate {
 }
 
 /// One closed-loop client: requests/s is the inverse of the mean latency.
-fn rate(mut latencies: Vec<Duration>) -> Rate {
-    latencies.sort_unstable();
-    let at = |q: f64| {
-        let i = ((q * latencies.len() as f64).ceil() as usize).clamp(1, latencies.len()) - 1;
-        latencies[i].as_secs_f64() * 1e3
-    };
-    let total: f64 = latencies.iter().map(Duration::as_secs_f64).sum();
+fn rate(latencies: &[Duration]) -> Rate {
+    let mut ms: Vec<f64> = latencies.iter().map(|d| d.as_secs_f64() * 1e3).collect();
+    ms.sort_by(f64::total_cmp);
+    let total_s: f64 = ms.iter().sum::<f64>() / 1e3;
     Rate {
-        per_second: latencies.len() as f64 / total,
-        p50_ms: at(0.5),
-        p99_ms: at(0.99),
+        per_second: ms.len() as f64 / total_s,
+        p50_ms: quantile(&ms, 0.5),
+        p99_ms: quantile(&ms, 0.99),
     }
 }
 
@@ -139,7 +137,7 @@ pub fn pointgoal_rates(policy: Policy, batch: usize, seconds: f64) -> Result<(Ra
             timed(slice, &mut in_process, &mut direct)?;
             timed(slice, &mut over_http, step)?;
         }
-        Ok((rate(over_http), rate(in_process)))
+        Ok((rate(&over_http), rate(&in_process)))
     };
     let measured = std::thread::scope(|scope| {
         scope

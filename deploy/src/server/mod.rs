@@ -90,6 +90,8 @@ pub enum ServerError {
 struct Navigator {
     reset: Reset,
     embodiment: RobotId,
+    /// The embodiment's camera: what incoming depth is resampled onto.
+    camera: Intrinsics,
     /// Per env: its chunk memory and how often it was reset (a step's commit is dropped when
     /// the env was reset while it planned).
     envs: Vec<(ChunkMemory, u64)>,
@@ -183,6 +185,7 @@ impl Server {
         *lock(&self.navigator) = Some(Navigator {
             reset,
             embodiment,
+            camera: Embodiment::builtin(embodiment).intrinsics(),
             envs: vec![(ChunkMemory::default(), 0); batch],
             generation: self.resets.fetch_add(1, Ordering::Relaxed) + 1,
         });
@@ -249,7 +252,7 @@ impl Server {
             cx: c.cx,
             cy: c.cy,
         };
-        let target = Embodiment::builtin(nav.embodiment).intrinsics();
+        let target = nav.camera;
         let max_depth = self.policy.config().depth_max_m as f32;
         let pixels: Vec<f32> = (0..b)
             .flat_map(|i| {
