@@ -128,10 +128,19 @@ fn repeat_rows(t: &Tensor, n: usize) -> Result<Tensor, PolicyError> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::config::PolicyConfig;
     use candle_core::Device;
+
+    /// Uniform values in [lo, hi) from a seeded RNG (candle's own RNG is not seeded).
+    pub(crate) fn seeded(shape: &[usize], lo: f32, hi: f32, seed: u64) -> Tensor {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let n: usize = shape.iter().product();
+        let v: Vec<f32> = (0..n).map(|_| rng.random_range(lo..hi)).collect();
+        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+    }
 
     #[test]
     fn prefix_weights_hold_a_third_then_decay_to_zero_at_the_valid_length() {
@@ -155,7 +164,7 @@ mod tests {
         let policy = Policy::new(PolicyConfig::tiny(), &Device::Cpu).unwrap();
         let c = policy.config().clone();
         let dev = Device::Cpu;
-        let depth = Tensor::rand(0.5f32, 4.0, (1, 1, c.depth_height, c.depth_width), &dev).unwrap();
+        let depth = seeded(&[1, 1, c.depth_height, c.depth_width], 0.5, 4.0, 1);
         let goal = Tensor::new(&[[2f32, 1.0]], &dev).unwrap();
         let memory = policy
             .encode_observation(&depth, Some(&goal))
@@ -164,7 +173,7 @@ mod tests {
             .unwrap();
         let ids = Tensor::new(&[0u32, 0], &dev).unwrap();
         let guide = Guidance {
-            target: Tensor::rand(-0.5f32, 0.5, (1, 24, 2), &dev).unwrap(),
+            target: seeded(&[1, 24, 2], -0.5, 0.5, 2),
             weights: Tensor::new(prefix_weights(24, 18).as_slice(), &dev)
                 .unwrap()
                 .unsqueeze(0)
@@ -173,7 +182,7 @@ mod tests {
             steps: 6,
         };
         let k = 2;
-        let x = Tensor::randn(0f32, 1.0, (2, 24, 2), &dev).unwrap();
+        let x = seeded(&[2, 24, 2], -1.5, 1.5, 3);
         let (g, _) = guide.gradient(&policy, &x, k, &memory, &ids).unwrap();
         // f(x) = Σ r ⊙ x̂0(x) with r fixed at x: its directional derivative along v is g · v.
         let ab = policy.ddpm().alpha_bar(k).unwrap();
@@ -187,8 +196,8 @@ mod tests {
             .unsqueeze(2)
             .unwrap();
         let r = w.broadcast_mul(&(y - x0_of(&x)).unwrap()).unwrap();
-        let v = Tensor::randn(0f32, 1.0, (2, 24, 2), &dev).unwrap();
-        let h = 1e-2;
+        let v = seeded(&[2, 24, 2], -1.0, 1.0, 4);
+        let h = 2e-3;
         let f = |t: f64| -> f64 {
             let xt = (&x + (&v * t).unwrap()).unwrap();
             let s = (&r * x0_of(&xt)).unwrap().sum_all().unwrap();

@@ -242,6 +242,7 @@ mod tests {
     use super::*;
     use crate::diffusion::waypoints_to_network;
     use crate::guidance::prefix_weights;
+    use crate::guidance::tests::seeded;
     use crate::model::tests::max_abs_diff;
 
     fn setup(b: usize) -> (Policy, Tensor, Tensor, Vec<u32>) {
@@ -326,7 +327,7 @@ mod tests {
         let policy = Policy::new(PolicyConfig::tiny(), &Device::Cpu).unwrap();
         let c = policy.config().clone();
         let dev = Device::Cpu;
-        let depth = Tensor::rand(0.5f32, 4.0, (2, 1, c.depth_height, c.depth_width), &dev).unwrap();
+        let depth = seeded(&[2, 1, c.depth_height, c.depth_width], 0.5, 4.0, 5);
         let goals = Tensor::new(&[[3f32, 1.0], [2.0, -2.0]], &dev).unwrap();
         let ids = [0, 2];
         // A gentle left curve for state 0; state 1 has no previous chunk (zero weights).
