@@ -2,11 +2,14 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use clap::Args;
+use xnavdp_deploy::critic_probe::{self, ProbeConfig};
 use xnavdp_deploy::eval::{EvalConfig, OraclePlanner, Planner, evaluate};
 use xnavdp_deploy::policy_planner::PolicyPlanner;
 use xnavdp_deploy::rtc::RtcConfig;
+use xnavdp_policy::checkpoint;
+use xnavdp_policy::critic::TwinCritic;
 use xnavdp_policy::load::load_policy;
 use xnavdp_scenes::RobotId;
 
@@ -48,11 +51,7 @@ pub struct EvalArgs {
 }
 
 pub fn run(args: EvalArgs) -> Result<()> {
-    let robots = args
-        .robots
-        .split(',')
-        .map(|r| r.trim().parse::<RobotId>())
-        .collect::<Result<Vec<_>, _>>()?;
+    let robots = parse_robots(&args.robots)?;
     if !(args.latency.is_finite() && args.latency > 0.0) {
         bail!("--latency must be positive, got {}", args.latency);
     }
@@ -96,4 +95,90 @@ pub fn run(args: EvalArgs) -> Result<()> {
         write_file(&path, &table)?;
     }
     Ok(())
+}
+
+#[derive(Args)]
+pub struct ProbeArgs {
+    /// A training run's checkpoint (it must hold the `critic` part).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    #[arg(long, default_value = "train")]
+    split: String,
+    #[arg(long, default_value = "dingo,go2,g1")]
+    robots: String,
+    /// The first N scenes of each kind.
+    #[arg(long, default_value_t = 2)]
+    scenes: usize,
+    #[arg(long, default_value_t = 2)]
+    envs: usize,
+    /// Oracle decisions per env.
+    #[arg(long, default_value_t = 10)]
+    decisions: usize,
+    #[arg(long, default_value_t = 16)]
+    candidates: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+pub fn probe(args: ProbeArgs) -> Result<()> {
+    let policy = load_policy(&args.checkpoint)?;
+    let critic = TwinCritic::new(policy.config(), 0, policy.device())?;
+    checkpoint::load_parts_into(&args.checkpoint, critic.varmap(), &["critic"]).with_context(
+        || {
+            format!(
+                "{} has no trained critic (probe a training run's checkpoint)",
+                args.checkpoint.display()
+            )
+        },
+    )?;
+    let config = ProbeConfig {
+        split: args.split.parse().map_err(anyhow::Error::msg)?,
+        robots: parse_robots(&args.robots)?,
+        scenes: args.scenes,
+        envs: args.envs,
+        decisions: args.decisions,
+        candidates: args.candidates,
+        seed: args.seed,
+    };
+    eprintln!(
+        "probing the critic of {} on oracle rollouts: {} scenes of each kind x {} robots x {} envs x {} decisions…",
+        args.checkpoint.display(),
+        config.scenes,
+        config.robots.len(),
+        config.envs,
+        config.decisions
+    );
+    let r = critic_probe::probe(&policy, &critic, &config)?;
+    println!(
+        "{} states: Spearman ρ(progress, Q) {:.3}, ρ(progress, filtering score) {:.3}\n\
+         oracle chunk above the candidates by Q {:.3}, by filtering score {:.3}, by progress {:.3}\n\
+         progress Δ (0.1 m cells): candidates {:.2}, oracle {:.2}; candidates blocked {:.3}; Q spread {:.4}\n\
+         path length (m): candidates {:.2}, oracle {:.2}",
+        r.states,
+        r.rho_q,
+        r.rho_filter,
+        r.oracle_above_q,
+        r.oracle_above_filter,
+        r.oracle_above_progress,
+        r.progress_candidates,
+        r.progress_oracle,
+        r.blocked,
+        r.q_spread,
+        r.length_candidates,
+        r.length_oracle
+    );
+    if let Some(path) = args.json {
+        let value = serde_json::json!({ "config": config, "report": r });
+        write_file(&path, &serde_json::to_string_pretty(&value)?)?;
+    }
+    Ok(())
+}
+
+fn parse_robots(list: &str) -> Result<Vec<RobotId>> {
+    Ok(list
+        .split(',')
+        .map(|r| r.trim().parse::<RobotId>())
+        .collect::<Result<Vec<_>, _>>()?)
 }

@@ -45,6 +45,8 @@ enum Command {
     Learner(train_cmd::LearnerArgs),
     /// Closed-loop SR/SPL on held-out scenes for all three robots.
     Eval(eval_cmd::EvalArgs),
+    /// Does a run's critic rank chunks by their path progress? (oracle rollouts)
+    ProbeCritic(eval_cmd::ProbeArgs),
     /// Inspect MCAP replay dumps.
     #[command(subcommand)]
     Replay(replay_cmd::ReplayCommand),
@@ -68,6 +70,7 @@ fn main() -> ExitCode {
         Command::Actor(args) => train_cmd::actor(args),
         Command::Learner(args) => train_cmd::learner(args),
         Command::Eval(args) => eval_cmd::run(args),
+        Command::ProbeCritic(args) => eval_cmd::probe(args),
         Command::Replay(cmd) => replay_cmd::run(cmd),
         Command::Serve(args) => serve_cmd::run(args),
     };

@@ -221,7 +221,8 @@ fn windowed_rate(episodes: &[f32], successes: &[f32], window: usize) -> Vec<f32>
 /// episodes blue, training episodes orange, over windows of 10 rounds) and q (linear:
 /// replay Q blue, candidates' mean green, within-group spread orange, best-minus-mean red)
 /// and behind (linear: the share of candidates ending behind the robot, all blue, weighted
-/// orange).
+/// orange) and length (linear: the candidates' mean path length in metres, all blue,
+/// weighted orange).
 pub fn write_training_plots(metrics: &Path, out: &Path) -> Result<Vec<PathBuf>> {
     let text = std::fs::read_to_string(metrics)
         .with_context(|| format!("cannot read {}", metrics.display()))?;
@@ -276,6 +277,14 @@ pub fn write_training_plots(metrics: &Path, out: &Path) -> Result<Vec<PathBuf>> 
             vec![
                 (col(&["actor", "backward_all"]), BLUE),
                 (col(&["actor", "backward_kept"]), ORANGE),
+            ],
+        ),
+        (
+            "length",
+            Axis::Linear,
+            vec![
+                (col(&["actor", "length_all"]), BLUE),
+                (col(&["actor", "length_kept"]), ORANGE),
             ],
         ),
     ];

@@ -35,6 +35,9 @@ pub struct TrainConfig {
     pub seed: u64,
     /// The pretrained policy every process starts from.
     pub pretrained: PathBuf,
+    /// How the fine-tuned path sees the embodiment (the paper's ablation).
+    #[serde(default)]
+    pub embodiment_conditioning: Conditioning,
     /// Stop after this many critic updates / minutes (the first reached).
     pub max_updates: Option<u64>,
     pub max_minutes: Option<f64>,
@@ -42,6 +45,28 @@ pub struct TrainConfig {
     pub max_restarts: u32,
     pub actor: ActorConfig,
     pub learner: LearnerConfig,
+}
+
+/// The embodiment conditioning of the ft path that RL trains.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Conditioning {
+    /// z_e through the delta MLP on the action tokens and FiLM after the final norm, both
+    /// zero-initialised, so training starts from exactly the pretrained policy.
+    #[default]
+    Film,
+    /// "Soft-prompt concat": z_e as one extra memory token only. The untrained token changes
+    /// the ft path from the first step.
+    SoftPrompt,
+}
+
+/// The checkpoint a run's processes load: the pretrained one, or for the soft-prompt
+/// variant its conversion in the run folder (written when the run is created).
+fn start_checkpoint(dir: &Path, config: &TrainConfig) -> PathBuf {
+    match config.embodiment_conditioning {
+        Conditioning::Film => config.pretrained.clone(),
+        Conditioning::SoftPrompt => dir.join("start-soft-prompt.safetensors"),
+    }
 }
 
 /// The shipped pretrained checkpoint, relative to the repository.
@@ -56,6 +81,7 @@ impl TrainConfig {
             actors: 8,
             seed: 0,
             pretrained: SHIPPED_CHECKPOINT.into(),
+            embodiment_conditioning: Conditioning::Film,
             max_updates: Some(10_000),
             max_minutes: None,
             max_restarts: 10,
@@ -265,7 +291,7 @@ pub fn actor(args: ActorArgs) -> Result<()> {
         actor_id: args.actor_id,
         actors: config.actors,
         scene: entry.generate(),
-        checkpoint: &config.pretrained,
+        checkpoint: &start_checkpoint(&args.run_dir, &config),
         critic_seed: critic_seed(&config),
         seed: config
             .seed
@@ -299,7 +325,7 @@ pub fn learner(args: LearnerArgs) -> Result<()> {
         actors: config.actors,
         envs_per_actor: config.actor.env.envs as u32,
         round_steps: config.actor.round_steps,
-        pretrained: &config.pretrained,
+        pretrained: &start_checkpoint(&args.run_dir, &config),
         critic_seed: critic_seed(&config),
         seed: config.seed,
         run_dir: &args.run_dir,
@@ -398,7 +424,7 @@ fn status_line(m: &serde_json::Value) -> String {
     };
     let actor = &m["actor"];
     format!(
-        "round {:>4}  v{:<4} updates {:>5}  env steps/s {:>6.0}  replay {:>5}  critic loss {}  q {}  actor loss {}  λ {}  q spread {}  behind kept/all {}/{}  eval SR {eval}  ({:.0} s)",
+        "round {:>4}  v{:<4} updates {:>5}  env steps/s {:>6.0}  replay {:>5}  critic loss {}  q {}  actor loss {}  λ {}  q spread {}  behind kept/all {}/{}  length kept/all {}/{} m  eval SR {eval}  ({:.0} s)",
         f("round"),
         f("version"),
         f("updates"),
@@ -411,6 +437,8 @@ fn status_line(m: &serde_json::Value) -> String {
         num(&actor["q_spread"], 3),
         num(&actor["backward_kept"], 2),
         num(&actor["backward_all"], 2),
+        num(&actor["length_kept"], 2),
+        num(&actor["length_all"], 2),
         f("seconds"),
     )
 }
@@ -499,6 +527,11 @@ pub fn train(args: TrainArgs) -> Result<()> {
                 )
             })?;
             std::fs::create_dir_all(dir.join("logs"))?;
+            if config.embodiment_conditioning == Conditioning::SoftPrompt {
+                let start = start_checkpoint(dir, &config);
+                xnavdp_policy::load::write_soft_prompt_variant(&config.pretrained, &start)
+                    .with_context(|| format!("cannot write {}", start.display()))?;
+            }
             write_file(&dir.join("config.toml"), &toml::to_string(&config)?)?;
             let run_id = std::time::SystemTime::now()
                 .duration_since(std::time::UNIX_EPOCH)?

@@ -602,3 +602,59 @@ fn pretrain_writes_data_checkpoint_and_loss_curve_and_can_rerun_from_the_data() 
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("unknown preset"));
 }
+
+#[test]
+fn probe_critic_reports_a_deterministic_ranking_and_refuses_a_checkpoint_without_critic() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let trained = root.join("checkpoints/xnavdp-tiny-gqrm.safetensors");
+    let dir = tempfile::tempdir().unwrap();
+    let run = |json: &Path| {
+        let o = xnavdp(&[
+            "probe-critic",
+            "--checkpoint",
+            trained.to_str().unwrap(),
+            "--scenes",
+            "1",
+            "--robots",
+            "dingo",
+            "--envs",
+            "1",
+            "--decisions",
+            "3",
+            "--json",
+            json.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        std::fs::read_to_string(json).unwrap()
+    };
+    let (a, b) = (
+        run(&dir.path().join("a.json")),
+        run(&dir.path().join("b.json")),
+    );
+    assert_eq!(a, b, "same config, same probe");
+    let v: serde_json::Value = serde_json::from_str(&a).unwrap();
+    let r = &v["report"];
+    // One home and one commercial scene, one env, three oracle decisions each.
+    let states = r["states"].as_u64().unwrap();
+    assert!((1..=6).contains(&states), "{r}");
+    for key in ["rho_q", "rho_filter"] {
+        assert!(r[key].as_f64().unwrap().abs() <= 1.0, "{key}: {r}");
+    }
+    for key in ["oracle_above_q", "oracle_above_filter", "blocked"] {
+        assert!(
+            (0.0..=1.0).contains(&r[key].as_f64().unwrap()),
+            "{key}: {r}"
+        );
+    }
+    // The oracle follows the least-cost path: its chunks gain ground on the cost-to-go.
+    assert!(r["progress_oracle"].as_f64().unwrap() > 2.0, "{r}");
+
+    let pretrained = root.join("checkpoints/navdp-tiny.safetensors");
+    let o = xnavdp(&["probe-critic", "--checkpoint", pretrained.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("has no trained critic"),
+        "{}",
+        stderr(&o)
+    );
+}

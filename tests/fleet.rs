@@ -173,6 +173,11 @@ fn two_runs_at_once_each_deliver_every_transition_and_advance_the_weights() {
         assert!(first["updates"].as_u64().unwrap() > 4, "{first}");
         let temperature = first["actor"]["temperature"].as_f64().unwrap();
         assert!(temperature > 0.0 && temperature != 1.0, "{first}");
+        let (all, kept) = (
+            first["actor"]["length_all"].as_f64().unwrap(),
+            first["actor"]["length_kept"].as_f64().unwrap(),
+        );
+        assert!(all > 0.1 && all < 13.0 && kept >= 0.0, "{first}");
         for plot in [
             "critic_loss",
             "actor_loss",
@@ -180,6 +185,7 @@ fn two_runs_at_once_each_deliver_every_transition_and_advance_the_weights() {
             "success",
             "q",
             "behind",
+            "length",
         ] {
             assert!(dir.join(format!("plots/{plot}.png")).exists(), "{plot}");
         }

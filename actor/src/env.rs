@@ -341,7 +341,12 @@ impl VecEnv {
 
     /// The least-cost A* distance from an env's robot to its goal (progress field units).
     pub fn cost_to_goal(&self, env: usize) -> f64 {
-        let (p, _) = self.pose(env);
+        self.cost_to_goal_at(env, self.pose(env).0)
+    }
+
+    /// The progress field of env `i`'s episode at world point `p` (the value φ's Δ is
+    /// measured on); infinite in an obstacle or off the map.
+    pub fn cost_to_goal_at(&self, env: usize, p: [f64; 2]) -> f64 {
         let slot = &self.slots[env];
         let assets = &self.assets[&slot.robot.embodiment.id];
         field_value(&assets.map, &slot.progress_field, p)

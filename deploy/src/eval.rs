@@ -128,6 +128,10 @@ pub struct Failure {
     pub start: [f64; 2],
     pub goal: [f64; 2],
     pub hard: bool,
+    /// Metres the robot travelled (an immobile end after 0.3 m and after 8 m are different
+    /// failures) and the collisions it had.
+    pub path_m: f64,
+    pub collisions: usize,
 }
 
 /// The evaluation, laid out like the paper's tables.
@@ -151,6 +155,16 @@ pub fn kind_name(robot: RobotId) -> &'static str {
     }
 }
 
+/// The first `n` scenes of each kind of `split` (all without `n`), home before commercial.
+pub(crate) fn first_scenes(split: Split, n: Option<usize>) -> Vec<split::SceneEntry> {
+    let mut scenes = Vec::new();
+    for kind in [SceneKind::Home, SceneKind::Commercial] {
+        let of_kind = split::entries(split).into_iter().filter(|e| e.kind == kind);
+        scenes.extend(of_kind.take(n.unwrap_or(usize::MAX)));
+    }
+    scenes
+}
+
 /// Runs `planner` on every (scene, robot) of the config, scenes in parallel.
 pub fn evaluate(planner: &dyn Planner, config: &EvalConfig) -> Result<EvalReport, EnvError> {
     use rayon::prelude::*;
@@ -159,13 +173,7 @@ pub fn evaluate(planner: &dyn Planner, config: &EvalConfig) -> Result<EvalReport
             "evaluation needs at least one episode and robot".into(),
         ));
     }
-    let mut scenes = Vec::new();
-    for kind in [SceneKind::Home, SceneKind::Commercial] {
-        let of_kind = split::entries(config.split)
-            .into_iter()
-            .filter(|e| e.kind == kind);
-        scenes.extend(of_kind.take(config.scenes.unwrap_or(usize::MAX)));
-    }
+    let scenes = first_scenes(config.split, config.scenes);
     let jobs: Vec<(usize, RobotId)> = (0..scenes.len())
         .flat_map(|k| config.robots.iter().map(move |&r| (k, r)))
         .collect();
@@ -220,6 +228,8 @@ pub fn evaluate(planner: &dyn Planner, config: &EvalConfig) -> Result<EvalReport
                 start: o.episode.start,
                 goal: o.episode.goal,
                 hard: o.episode.hard,
+                path_m: o.path_length,
+                collisions: o.collisions,
             });
         }
     }
@@ -280,11 +290,11 @@ impl EvalReport {
             pct(self.hard.spl)
         );
         if !self.failures.is_empty() {
-            s.push_str("| Failed episode | Robot | Cause | Start | Goal | Hard |\n|---|---|---|---|---|---|\n");
+            s.push_str("| Failed episode | Robot | Cause | Start | Goal | Hard | Path (m) | Collisions |\n|---|---|---|---|---|---|---|---|\n");
             for f in &self.failures {
                 let _ = writeln!(
                     s,
-                    "| {} #{} | {} | {} | ({:.2}, {:.2}) | ({:.2}, {:.2}) | {} |",
+                    "| {} #{} | {} | {} | ({:.2}, {:.2}) | ({:.2}, {:.2}) | {} | {:.1} | {} |",
                     f.scene,
                     f.episode,
                     f.robot,
@@ -293,7 +303,9 @@ impl EvalReport {
                     f.start[1],
                     f.goal[0],
                     f.goal[1],
-                    f.hard
+                    f.hard,
+                    f.path_m,
+                    f.collisions
                 );
             }
         }

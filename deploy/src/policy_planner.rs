@@ -61,8 +61,36 @@ impl PolicyPlanner {
     }
 }
 
-fn env_err(e: impl std::fmt::Display) -> EnvError {
+pub(crate) fn env_err(e: impl std::fmt::Display) -> EnvError {
     EnvError::Config(format!("policy: {e}"))
+}
+
+/// The envs' current observations as the policy's batch: depth [B, 1, h, w], goals [B, 2]
+/// and embodiment ids; an error when a robot's camera is not the policy's.
+pub(crate) fn observation_batch(
+    policy: &Policy,
+    env: &VecEnv,
+) -> Result<(Tensor, Tensor, Vec<u32>), EnvError> {
+    let obs = env.observations();
+    let c = policy.config();
+    let (w, h) = (c.depth_width, c.depth_height);
+    if let Some(o) = obs
+        .iter()
+        .find(|o| (o.width as usize, o.height as usize) != (w, h))
+    {
+        return Err(env_err(format!(
+            "the robot's camera is {}x{}, the policy's {w}x{h}",
+            o.width, o.height
+        )));
+    }
+    let b = obs.len();
+    let depth: Vec<f32> = obs.iter().flat_map(|o| o.depth.iter().copied()).collect();
+    let goals: Vec<f32> = obs.iter().flat_map(|o| o.goal).collect();
+    let ids: Vec<u32> = obs.iter().map(|o| o.embodiment.index() as u32).collect();
+    let device = policy.device();
+    let depth = Tensor::from_vec(depth, (b, 1, h, w), device).map_err(env_err)?;
+    let goals = Tensor::from_vec(goals, (b, 2), device).map_err(env_err)?;
+    Ok((depth, goals, ids))
 }
 
 impl Planner for PolicyPlanner {
@@ -82,25 +110,9 @@ impl Planner for PolicyPlanner {
     }
 
     fn plan(&mut self, env: &VecEnv) -> Result<Vec<Vec<[f64; 2]>>, EnvError> {
-        let obs = env.observations();
+        let (depth, goals, ids) = observation_batch(&self.policy, env)?;
         let c = self.policy.config();
-        let (w, h) = (c.depth_width, c.depth_height);
-        if let Some(o) = obs
-            .iter()
-            .find(|o| (o.width as usize, o.height as usize) != (w, h))
-        {
-            return Err(env_err(format!(
-                "the robot's camera is {}x{}, the policy's {w}x{h}",
-                o.width, o.height
-            )));
-        }
-        let b = obs.len();
-        let depth: Vec<f32> = obs.iter().flat_map(|o| o.depth.iter().copied()).collect();
-        let goals: Vec<f32> = obs.iter().flat_map(|o| o.goal).collect();
-        let ids: Vec<u32> = obs.iter().map(|o| o.embodiment.index() as u32).collect();
         let device = self.policy.device().clone();
-        let depth = Tensor::from_vec(depth, (b, 1, h, w), &device).map_err(env_err)?;
-        let goals = Tensor::from_vec(goals, (b, 2), &device).map_err(env_err)?;
         self.calls += 1;
         let seed = self.seed.wrapping_mul(1_000_003).wrapping_add(self.calls);
         let scale = c.action_scale;

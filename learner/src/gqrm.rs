@@ -226,6 +226,10 @@ pub struct ActorStats {
     /// rate than the perturbation makes them.
     pub backward_all: f64,
     pub backward_kept: f64,
+    /// Mean path length (m) of the candidates, among all and among the weighted ones: a
+    /// critic that prefers short chunks shows here before the robot stops moving.
+    pub length_all: f64,
+    pub length_kept: f64,
 }
 
 impl ActorStats {
@@ -243,6 +247,8 @@ impl ActorStats {
         self.empty_states += o.empty_states;
         self.backward_all += o.backward_all;
         self.backward_kept += o.backward_kept;
+        self.length_all += o.length_all;
+        self.length_kept += o.length_kept;
     }
 
     /// The mean over the `updates` summed by [`ActorStats::add`].
@@ -261,6 +267,8 @@ impl ActorStats {
             empty_states: self.empty_states / n,
             backward_all: self.backward_all / n,
             backward_kept: self.backward_kept / n,
+            length_all: self.length_all / n,
+            length_kept: self.length_kept / n,
         }
     }
 }
@@ -358,6 +366,33 @@ pub fn temperature_dual(z: &[Vec<f64>], temperature: f64, kl_epsilon: f64) -> (f
     (value, lambda * (kl_epsilon + lse - expect))
 }
 
+/// What [`Groups::shapes`] measures of one candidate.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Shape {
+    pub behind: bool,
+    pub length_m: f64,
+    /// Straight-line distance (m) from the robot to the chunk's end.
+    pub reach_m: f64,
+}
+
+impl Shape {
+    /// The shape of one chunk of per-step deltas in network units.
+    pub fn of(deltas: &[Vec<f32>], scale: f64) -> Shape {
+        let end = deltas.iter().fold([0.0f64; 2], |e, d| {
+            [e[0] + f64::from(d[0]), e[1] + f64::from(d[1])]
+        });
+        Shape {
+            behind: end[0] < 0.0,
+            reach_m: end[0].hypot(end[1]) / scale,
+            length_m: deltas
+                .iter()
+                .map(|d| f64::from(d[0]).hypot(f64::from(d[1])))
+                .sum::<f64>()
+                / scale,
+        }
+    }
+}
+
 /// One shard's candidate groups: S states with N candidates each.
 pub struct Groups {
     /// The states' encoded observations (detached), S rows.
@@ -415,16 +450,14 @@ pub fn draw_groups(
 }
 
 impl Groups {
-    /// Whether each candidate ends behind the robot (its x deltas sum below zero), per state.
-    pub fn ends_behind(&self) -> Result<Vec<Vec<bool>>, PolicyError> {
+    /// Each candidate's shape, per state: whether it ends behind the robot (its x deltas
+    /// sum below zero) and its path length in metres (`scale` network units per metre).
+    pub fn shapes(&self, scale: f64) -> Result<Vec<Vec<Shape>>, PolicyError> {
         let x = self.x0.to_vec3::<f32>()?;
-        let behind: Vec<bool> = x
-            .iter()
-            .map(|c| c.iter().map(|d| d[0]).sum::<f32>() < 0.0)
-            .collect();
-        Ok(behind
+        let shapes: Vec<Shape> = x.iter().map(|c| Shape::of(c, scale)).collect();
+        Ok(shapes
             .chunks(self.candidates)
-            .map(<[bool]>::to_vec)
+            .map(<[Shape]>::to_vec)
             .collect())
     }
 
@@ -519,7 +552,7 @@ struct ShardPart {
     loss: f64,
     q: Vec<Vec<f32>>,
     weights: Vec<Vec<f64>>,
-    behind: Vec<Vec<bool>>,
+    shapes: Vec<Vec<Shape>>,
 }
 
 impl ActorUpdate {
@@ -613,7 +646,7 @@ impl ActorUpdate {
                 Ok(ShardPart {
                     grads,
                     loss,
-                    behind: s.groups.ends_behind()?,
+                    shapes: s.groups.shapes(policy.config().action_scale)?,
                     q: s.q,
                     weights: s.weights,
                 })
@@ -629,15 +662,18 @@ impl ActorUpdate {
         let shards_n = parts.len().max(1) as f64;
         let mut groups_n = 0usize;
         let (mut all_n, mut kept_n, mut behind_all, mut behind_kept) = (0usize, 0usize, 0, 0);
+        let (mut length_all, mut length_kept) = (0.0, 0.0);
         let mut grads = Vec::new();
         for p in parts {
             stats.loss += p.loss / shards_n;
-            for (w, b) in p.weights.iter().flatten().zip(p.behind.iter().flatten()) {
+            for (w, shape) in p.weights.iter().flatten().zip(p.shapes.iter().flatten()) {
                 all_n += 1;
-                behind_all += usize::from(*b);
+                behind_all += usize::from(shape.behind);
+                length_all += shape.length_m;
                 if *w > 0.0 {
                     kept_n += 1;
-                    behind_kept += usize::from(*b);
+                    behind_kept += usize::from(shape.behind);
+                    length_kept += shape.length_m;
                 }
             }
             for (q, w) in p.q.iter().zip(&p.weights) {
@@ -665,6 +701,8 @@ impl ActorUpdate {
         }
         stats.backward_all = behind_all as f64 / all_n.max(1) as f64;
         stats.backward_kept = behind_kept as f64 / kept_n.max(1) as f64;
+        stats.length_all = length_all / all_n.max(1) as f64;
+        stats.length_kept = length_kept / kept_n.max(1) as f64;
         if !grads.is_empty() {
             let mut grads = mean_gradients(grads, &vars)?;
             stats.grad_norm = clip_grad_norm(&mut grads, &vars, c.grad_clip)?;
@@ -747,6 +785,24 @@ mod tests {
                 1.5 / batch_std,
             ],
         );
+    }
+
+    #[test]
+    fn a_chunks_shape_is_its_direction_and_metric_length() {
+        // Two steps of (3, 4) network units at 4 units per metre: 2 × 5 / 4 = 2.5 m ahead.
+        let ahead = Shape::of(&[vec![3.0, 4.0], vec![3.0, -4.0]], 4.0);
+        assert_eq!(
+            ahead,
+            Shape {
+                behind: false,
+                length_m: 2.5,
+                reach_m: 1.5
+            }
+        );
+        // Forward then further back: ends behind, and the length counts both legs.
+        let back = Shape::of(&[vec![1.0, 0.0], vec![-2.0, 0.0]], 4.0);
+        assert!(back.behind && (back.length_m - 0.75).abs() < 1e-12);
+        assert!((back.reach_m - 0.25).abs() < 1e-12);
     }
 
     #[test]

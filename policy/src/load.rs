@@ -52,10 +52,94 @@ pub fn load_policy(path: &Path) -> Result<Policy, LoadError> {
     Ok(policy)
 }
 
+/// Writes `src` as the "soft-prompt concat" variant of the paper's embodiment ablation to
+/// `dst`: the same encoder, decoders, goal and time layers, z_e and memory-token projection,
+/// no delta MLP and no FiLM, and the memory token switched on (it is the variant's only
+/// embodiment input). Only the policy's parts are written.
+pub fn write_soft_prompt_variant(src: &Path, dst: &Path) -> Result<(), LoadError> {
+    let meta = checkpoint::read_meta(src)?;
+    let config: PolicyConfig =
+        serde_json::from_str(&meta.model_config).map_err(|source| LoadError::Config {
+            path: src.to_path_buf(),
+            source,
+        })?;
+    let config = PolicyConfig {
+        soft_prompt_only: true,
+        ..config
+    };
+    let policy = Policy::new(config.clone(), &Device::Cpu)?;
+    let (_, tensors) = checkpoint::load(src, &Device::Cpu)?;
+    let by_name: std::collections::HashMap<&str, &candle_core::Tensor> =
+        tensors.iter().map(|(n, t)| (n.as_str(), t)).collect();
+    {
+        let vars = policy
+            .varmap()
+            .data()
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        for (name, var) in vars.iter() {
+            let tensor = by_name
+                .get(name.as_str())
+                .ok_or_else(|| CheckpointError::Malformed {
+                    path: src.to_path_buf(),
+                    reason: format!("has no tensor {name:?}"),
+                })?;
+            var.set(tensor).map_err(|e| CheckpointError::Malformed {
+                path: src.to_path_buf(),
+                reason: format!("tensor {name:?}: {e}"),
+            })?;
+        }
+    }
+    let json = serde_json::to_string(&config).map_err(|source| LoadError::Config {
+        path: src.to_path_buf(),
+        source,
+    })?;
+    let extra =
+        std::collections::BTreeMap::from([(EMBODIMENT_TOKEN_KEY.to_string(), "on".to_string())]);
+    checkpoint::save_varmap(dst, policy.varmap(), &json, &extra)?;
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use std::collections::BTreeMap;
+
+    #[test]
+    fn the_soft_prompt_variant_keeps_every_shared_tensor_and_drops_delta_and_film() {
+        let config = PolicyConfig::tiny();
+        let full = Policy::new(config.clone(), &Device::Cpu).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let (src, dst) = (
+            dir.path().join("full.safetensors"),
+            dir.path().join("soft.safetensors"),
+        );
+        let json = serde_json::to_string(&config).unwrap();
+        checkpoint::save_varmap(&src, full.varmap(), &json, &BTreeMap::new()).unwrap();
+        write_soft_prompt_variant(&src, &dst).unwrap();
+        let soft = load_policy(&dst).unwrap();
+        assert!(soft.config().soft_prompt_only && soft.embodiment_token());
+        let (_, a) = checkpoint::load(&src, &Device::Cpu).unwrap();
+        let (_, b) = checkpoint::load(&dst, &Device::Cpu).unwrap();
+        let a: BTreeMap<_, _> = a.into_iter().collect();
+        assert!(a.keys().any(|k| k.starts_with("embodiment.film")));
+        assert_eq!(
+            b.len() + 3 * 2,
+            a.len(),
+            "delta fc1, fc2 and film, weight and bias each"
+        );
+        for (name, t) in &b {
+            assert!(!name.starts_with("embodiment.film") && !name.starts_with("embodiment.delta"));
+            let diff = (t - &a[name]).unwrap().abs().unwrap().sum_all().unwrap();
+            assert_eq!(diff.to_scalar::<f32>().unwrap(), 0.0, "{name}");
+        }
+        let broken = dir.path().join("broken.safetensors");
+        std::fs::write(&broken, b"not a checkpoint").unwrap();
+        let e = write_soft_prompt_variant(&broken, &dst)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("broken.safetensors"), "{e}");
+    }
 
     #[test]
     fn the_embodiment_token_is_off_unless_the_checkpoint_turns_it_on() {

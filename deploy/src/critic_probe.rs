@@ -1,0 +1,388 @@
+//! Does a critic rank chunks by the progress they make? The A* oracle drives the robots (so
+//! the states are ones a good policy visits); at every decision the policy's N
+//! goal-conditioned candidates and the oracle's own chunk are scored by min(Q1, Q2) and by
+//! the policy's filtering head, and each candidate's path progress is measured on the
+//! episode's cost-to-go field: Δ = cost-to-go now − cost-to-go at the point the robot would
+//! reach in one macro step at full speed (the Δ of REFERENCE §5's φ, without the physics).
+//! A critic that knows where the goal is ranks the candidates like Δ (Spearman ρ near 1);
+//! one that does not gives ρ near 0. The filtering head is the baseline on the same states.
+
+use candle_core::Tensor;
+use rayon::prelude::*;
+use serde::Serialize;
+use xnavdp_actor::embodiment::Embodiment;
+use xnavdp_actor::env::{EnvConfig, EnvError, VecEnv};
+use xnavdp_actor::oracle::Oracle;
+use xnavdp_policy::critic::TwinCritic;
+use xnavdp_policy::model::Policy;
+use xnavdp_policy::perturb::network_units;
+use xnavdp_scenes::RobotId;
+use xnavdp_scenes::split::Split;
+
+use crate::eval::first_scenes;
+use crate::plan::plan;
+use crate::policy_planner::{env_err, observation_batch};
+
+const H: usize = xnavdp_actor::oracle::CHUNK_LEN;
+
+/// What to probe.
+#[derive(Clone, Debug, Serialize)]
+pub struct ProbeConfig {
+    pub split: Split,
+    pub robots: Vec<RobotId>,
+    /// The first N scenes of each kind.
+    pub scenes: usize,
+    /// Envs per (scene, robot) and decisions each.
+    pub envs: usize,
+    pub decisions: usize,
+    /// Policy candidates per state.
+    pub candidates: usize,
+    pub seed: u64,
+}
+
+/// Means over the probed states (each statistic over the states where it is defined).
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct ProbeReport {
+    pub states: usize,
+    /// Spearman ρ between the candidates' progress Δ and their min(Q1, Q2), and their
+    /// filtering score.
+    pub rho_q: f64,
+    pub rho_filter: f64,
+    /// Share of the policy's candidates whose Q (filtering score) is below the oracle
+    /// chunk's: 1 = the oracle's chunk always ranks first.
+    pub oracle_above_q: f64,
+    pub oracle_above_filter: f64,
+    /// The same share measured by Δ itself: how much better the oracle's chunk really is.
+    pub oracle_above_progress: f64,
+    /// Mean progress Δ (cost units, 0.1 m cells) of the candidates that stay in free space
+    /// and of the oracle chunk, and the share of candidates that do not.
+    pub progress_candidates: f64,
+    pub progress_oracle: f64,
+    pub blocked: f64,
+    /// Mean path length (m) of the candidates and of the oracle's chunk.
+    pub length_candidates: f64,
+    pub length_oracle: f64,
+    /// Mean within-state std of Q over the candidates.
+    pub q_spread: f64,
+}
+
+/// Average ranks (ties share their mean rank).
+fn ranks(v: &[f64]) -> Vec<f64> {
+    let mut order: Vec<usize> = (0..v.len()).collect();
+    order.sort_by(|&a, &b| v[a].total_cmp(&v[b]));
+    let mut r = vec![0.0; v.len()];
+    let mut i = 0;
+    while i < order.len() {
+        let mut j = i;
+        while j + 1 < order.len() && v[order[j + 1]] == v[order[i]] {
+            j += 1;
+        }
+        for &k in &order[i..=j] {
+            r[k] = (i + j) as f64 / 2.0;
+        }
+        i = j + 1;
+    }
+    r
+}
+
+/// Spearman's ρ, `None` when either side is constant.
+pub fn spearman(a: &[f64], b: &[f64]) -> Option<f64> {
+    let (ra, rb) = (ranks(a), ranks(b));
+    let n = ra.len() as f64;
+    let (ma, mb) = (ra.iter().sum::<f64>() / n, rb.iter().sum::<f64>() / n);
+    let cov: f64 = ra.iter().zip(&rb).map(|(x, y)| (x - ma) * (y - mb)).sum();
+    let va: f64 = ra.iter().map(|x| (x - ma).powi(2)).sum();
+    let vb: f64 = rb.iter().map(|y| (y - mb).powi(2)).sum();
+    (va > 0.0 && vb > 0.0).then(|| cov / (va * vb).sqrt())
+}
+
+/// The share of `others` strictly below `x` (ties count half).
+fn share_below(x: f64, others: &[f64]) -> f64 {
+    let score: f64 = others
+        .iter()
+        .map(|&o| match o.total_cmp(&x) {
+            std::cmp::Ordering::Less => 1.0,
+            std::cmp::Ordering::Equal => 0.5,
+            std::cmp::Ordering::Greater => 0.0,
+        })
+        .sum();
+    score / others.len().max(1) as f64
+}
+
+/// The point of a robot-frame chunk at arc length `reach` (its end if shorter).
+pub fn point_at(chunk: &[[f64; 2]], reach: f64) -> [f64; 2] {
+    let mut prev = [0.0, 0.0];
+    let mut travelled = 0.0;
+    for &p in chunk {
+        let step = (p[0] - prev[0]).hypot(p[1] - prev[1]);
+        if travelled + step >= reach && step > 0.0 {
+            let t = (reach - travelled) / step;
+            return [
+                prev[0] + t * (p[0] - prev[0]),
+                prev[1] + t * (p[1] - prev[1]),
+            ];
+        }
+        travelled += step;
+        prev = p;
+    }
+    prev
+}
+
+/// The length (m) of a robot-frame chunk's polyline from the robot.
+pub fn path_length(chunk: &[[f64; 2]]) -> f64 {
+    let mut prev = [0.0, 0.0];
+    let mut total = 0.0;
+    for &p in chunk {
+        total += (p[0] - prev[0]).hypot(p[1] - prev[1]);
+        prev = p;
+    }
+    total
+}
+
+/// Per-state statistics, summed.
+#[derive(Default)]
+struct Sums {
+    states: usize,
+    rho_q: (f64, usize),
+    rho_filter: (f64, usize),
+    oracle_above_q: f64,
+    oracle_above_filter: f64,
+    oracle_above_progress: f64,
+    progress_candidates: f64,
+    progress_oracle: f64,
+    blocked: f64,
+    length_candidates: f64,
+    length_oracle: f64,
+    q_spread: f64,
+}
+
+impl Sums {
+    fn add(&mut self, o: Sums) {
+        self.states += o.states;
+        self.rho_q = (self.rho_q.0 + o.rho_q.0, self.rho_q.1 + o.rho_q.1);
+        self.rho_filter = (
+            self.rho_filter.0 + o.rho_filter.0,
+            self.rho_filter.1 + o.rho_filter.1,
+        );
+        self.oracle_above_q += o.oracle_above_q;
+        self.oracle_above_filter += o.oracle_above_filter;
+        self.oracle_above_progress += o.oracle_above_progress;
+        self.progress_candidates += o.progress_candidates;
+        self.progress_oracle += o.progress_oracle;
+        self.blocked += o.blocked;
+        self.length_candidates += o.length_candidates;
+        self.length_oracle += o.length_oracle;
+        self.q_spread += o.q_spread;
+    }
+
+    fn report(&self) -> ProbeReport {
+        let n = self.states.max(1) as f64;
+        ProbeReport {
+            states: self.states,
+            rho_q: self.rho_q.0 / self.rho_q.1.max(1) as f64,
+            rho_filter: self.rho_filter.0 / self.rho_filter.1.max(1) as f64,
+            oracle_above_q: self.oracle_above_q / n,
+            oracle_above_filter: self.oracle_above_filter / n,
+            oracle_above_progress: self.oracle_above_progress / n,
+            progress_candidates: self.progress_candidates / n,
+            progress_oracle: self.progress_oracle / n,
+            blocked: self.blocked / n,
+            length_candidates: self.length_candidates / n,
+            length_oracle: self.length_oracle / n,
+            q_spread: self.q_spread / n,
+        }
+    }
+}
+
+/// Probes `critic` (and `policy`'s filtering head) on the states of oracle rollouts.
+/// Deterministic for a config: the oracle, the scenes and the sampling seeds are fixed.
+pub fn probe(
+    policy: &Policy,
+    critic: &TwinCritic,
+    config: &ProbeConfig,
+) -> Result<ProbeReport, EnvError> {
+    if config.envs == 0 || config.decisions == 0 || config.candidates < 2 {
+        return Err(EnvError::Config(
+            "probe: needs envs, decisions and at least 2 candidates".into(),
+        ));
+    }
+    let scenes = first_scenes(config.split, Some(config.scenes));
+    let jobs: Vec<(usize, RobotId)> = (0..scenes.len())
+        .flat_map(|k| config.robots.iter().map(move |&r| (k, r)))
+        .collect();
+    let sums = jobs
+        .into_par_iter()
+        .map(|(k, robot)| {
+            let env_config = EnvConfig {
+                envs: config.envs,
+                render_depth: true,
+                seed: config.seed.wrapping_mul(7919).wrapping_add(k as u64),
+                ..EnvConfig::default()
+            };
+            let embodiment = Embodiment::builtin(robot);
+            let mut env = VecEnv::new(scenes[k].generate(), env_config, &[embodiment])?;
+            probe_env(policy, critic, config, &mut env, k as u64)
+        })
+        .collect::<Result<Vec<Sums>, EnvError>>()?;
+    let mut total = Sums::default();
+    for s in sums {
+        total.add(s);
+    }
+    Ok(total.report())
+}
+
+fn probe_env(
+    policy: &Policy,
+    critic: &TwinCritic,
+    config: &ProbeConfig,
+    env: &mut VecEnv,
+    job: u64,
+) -> Result<Sums, EnvError> {
+    let c = policy.config();
+    let device = policy.device().clone();
+    let mut oracle = Oracle::new();
+    let mut sums = Sums::default();
+    for decision in 0..config.decisions {
+        let (depth, goals, ids) = observation_batch(policy, env)?;
+        let b = ids.len();
+        let seed = config.seed ^ (job << 32) ^ decision as u64;
+        let decided = plan(
+            policy,
+            &depth,
+            Some(&goals),
+            &ids,
+            config.candidates,
+            seed,
+            None,
+        )
+        .map_err(env_err)?;
+        let oracle_chunks: Vec<Vec<[f64; 2]>> = (0..b).map(|i| oracle.chunk(env, i)).collect();
+        // Per state: the N candidates then the oracle's chunk, robot frame, metres.
+        let chunks: Vec<Vec<Vec<[f64; 2]>>> = decided
+            .candidates
+            .iter()
+            .zip(&oracle_chunks)
+            .map(|(cands, o)| {
+                let mut all: Vec<Vec<[f64; 2]>> = cands
+                    .iter()
+                    .map(|ch| {
+                        ch.iter()
+                            .map(|p| [f64::from(p[0]), f64::from(p[1])])
+                            .collect()
+                    })
+                    .collect();
+                all.push(o.clone());
+                all
+            })
+            .collect();
+        let per_state = config.candidates + 1;
+        let flat: Vec<f32> = chunks
+            .iter()
+            .flatten()
+            .flat_map(|ch| network_units::<H>(ch, c.action_scale))
+            .flatten()
+            .collect();
+        let x = Tensor::from_vec(flat, (b * per_state, H, 2), &device).map_err(env_err)?;
+        let memory = policy
+            .encode_observation(&depth, Some(&goals))
+            .and_then(|m| m.repeat_interleave(per_state))
+            .map_err(env_err)?;
+        let q = critic
+            .q_min(&memory, &x)
+            .and_then(|t| Ok(t.to_vec1::<f32>()?))
+            .map_err(env_err)?;
+        let filter = policy
+            .score(&memory, &x)
+            .and_then(|t| Ok(t.to_vec1::<f32>()?))
+            .map_err(env_err)?;
+        let reach = env.config().chunk.v_max * env.config().macro_step_s;
+        for i in 0..b {
+            let (xy, yaw) = env.pose(i);
+            let now = env.cost_to_goal(i);
+            let progress: Vec<f64> = chunks[i]
+                .iter()
+                .map(|ch| {
+                    let p = point_at(ch, reach);
+                    let world = [
+                        xy[0] + p[0] * yaw.cos() - p[1] * yaw.sin(),
+                        xy[1] + p[0] * yaw.sin() + p[1] * yaw.cos(),
+                    ];
+                    // Into an obstacle or off the map: as bad as any chunk can be.
+                    let after = env.cost_to_goal_at(i, world);
+                    if after.is_finite() && now.is_finite() {
+                        now - after
+                    } else {
+                        f64::NEG_INFINITY
+                    }
+                })
+                .collect();
+            let of_state = |v: &[f32]| -> Vec<f64> {
+                v[i * per_state..(i + 1) * per_state]
+                    .iter()
+                    .map(|&x| f64::from(x))
+                    .collect()
+            };
+            let (qs, fs) = (of_state(&q), of_state(&filter));
+            let n = config.candidates;
+            let (cand_progress, oracle_progress) = (&progress[..n], progress[n]);
+            if !now.is_finite() || !oracle_progress.is_finite() {
+                continue;
+            }
+            sums.states += 1;
+            if let Some(r) = spearman(cand_progress, &qs[..n]) {
+                sums.rho_q = (sums.rho_q.0 + r, sums.rho_q.1 + 1);
+            }
+            if let Some(r) = spearman(cand_progress, &fs[..n]) {
+                sums.rho_filter = (sums.rho_filter.0 + r, sums.rho_filter.1 + 1);
+            }
+            sums.oracle_above_q += share_below(qs[n], &qs[..n]);
+            sums.oracle_above_filter += share_below(fs[n], &fs[..n]);
+            sums.oracle_above_progress += share_below(oracle_progress, cand_progress);
+            let finite: Vec<f64> = cand_progress
+                .iter()
+                .copied()
+                .filter(|d| d.is_finite())
+                .collect();
+            sums.progress_candidates += finite.iter().sum::<f64>() / finite.len().max(1) as f64;
+            sums.blocked += (n - finite.len()) as f64 / n as f64;
+            sums.progress_oracle += oracle_progress;
+            let lengths: Vec<f64> = chunks[i].iter().map(|ch| path_length(ch)).collect();
+            sums.length_candidates += lengths[..n].iter().sum::<f64>() / n as f64;
+            sums.length_oracle += lengths[n];
+            let mean = qs[..n].iter().sum::<f64>() / n as f64;
+            sums.q_spread +=
+                (qs[..n].iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n as f64).sqrt();
+        }
+        env.step(&oracle_chunks)?;
+    }
+    Ok(sums)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn spearman_of_monotone_reversed_and_tied_rankings() {
+        let a = [1.0, 2.0, 3.0, 4.0];
+        assert_eq!(spearman(&a, &[10.0, 20.0, 30.0, 40.0]), Some(1.0));
+        assert_eq!(spearman(&a, &[4.0, 3.0, 2.0, 1.0]), Some(-1.0));
+        assert_eq!(spearman(&a, &[5.0; 4]), None);
+        // Ties share their mean rank: ranks (0, 1.5, 1.5, 3) against (0, 1, 2, 3).
+        let r = spearman(&a, &[0.0, 1.0, 1.0, 2.0]).unwrap();
+        assert!((r - 0.9486832980505138).abs() < 1e-12, "{r}");
+        // −∞ (a chunk into an obstacle) ranks last.
+        let r = spearman(&[f64::NEG_INFINITY, 1.0, 2.0], &[0.0, 1.0, 2.0]).unwrap();
+        assert_eq!(r, 1.0);
+    }
+
+    #[test]
+    fn points_along_a_chunk_by_arc_length() {
+        let chunk = [[1.0, 0.0], [1.0, 1.0], [1.0, 2.0]];
+        assert_eq!(point_at(&chunk, 0.5), [0.5, 0.0]);
+        assert_eq!(point_at(&chunk, 1.5), [1.0, 0.5]);
+        assert_eq!(point_at(&chunk, 10.0), [1.0, 2.0]);
+        assert_eq!(path_length(&chunk), 3.0);
+        assert_eq!(share_below(2.0, &[1.0, 2.0, 3.0, 0.0]), 0.625);
+    }
+}
