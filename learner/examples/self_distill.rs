@@ -10,7 +10,10 @@
 //! of the policy's samples on a fixed set of states. With lr 0 they stay put (the baseline).
 //!
 //!   cargo run --release -p xnavdp-learner --example self_distill -- \
-//!       checkpoints/navdp-tiny.safetensors runs/quick/replay/shard-0.mcap sft|goal [updates] [lr]
+//!       checkpoints/navdp-tiny.safetensors runs/quick/replay/shard-0.mcap sft|goal \
+//!       [updates] [lr] [rl|ft|embodiment]
+//!
+//! The last argument restricts which of the RL-trainable variables change.
 
 use anyhow::{Context, Result, bail};
 use candle_core::Var;
@@ -53,7 +56,9 @@ fn goal_gain(groups: &Groups, states: &[&Transition], scale: f64) -> Result<Vec<
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().collect();
     let [_, checkpoint, dump, mode, rest @ ..] = args.as_slice() else {
-        bail!("usage: self_distill CHECKPOINT SHARD.mcap sft|goal [updates] [lr]");
+        bail!(
+            "usage: self_distill CHECKPOINT SHARD.mcap sft|goal [updates] [lr] [rl|ft|embodiment]"
+        );
     };
     let method = match mode.as_str() {
         "sft" => Method::Sft,
@@ -83,7 +88,27 @@ fn main() -> Result<()> {
         ..GqrmConfig::default()
     };
     let none = PerturbConfig::named("none").context("the `none` exploration")?;
-    let vars: Vec<Var> = policy.trainable_vars(Mode::Rl)?;
+    // Which of the RL-trainable variables the update may change: all of them (`rl`), the
+    // fine-tuned decoder only (`ft`) or the embodiment modules only (`embodiment`).
+    let trained = rest.get(2).map_or("rl", String::as_str);
+    let vars: Vec<Var> = match trained {
+        "rl" => policy.trainable_vars(Mode::Rl)?,
+        "ft" | "embodiment" => {
+            let prefix = format!("{trained}.");
+            let data = policy
+                .varmap()
+                .data()
+                .lock()
+                .map_err(|_| anyhow::anyhow!("variable map lock poisoned"))?;
+            let mut named: Vec<_> = data
+                .iter()
+                .filter(|(n, _)| n.starts_with(&prefix))
+                .collect();
+            named.sort_by(|a, b| a.0.cmp(b.0));
+            named.into_iter().map(|(_, v)| v.clone()).collect()
+        }
+        other => bail!("unknown variable set {other:?} (rl, ft or embodiment)"),
+    };
     let mut opt = Adam::new(vars.clone(), Default::default())?;
     let probe: Vec<&Transition> = shard.iter().step_by(7).take(32).collect();
     let scale = policy.config().action_scale;
