@@ -15,12 +15,12 @@ use xnavdp_actor::env::{EnvConfig, EnvError, VecEnv};
 use xnavdp_actor::oracle::Oracle;
 use xnavdp_policy::critic::TwinCritic;
 use xnavdp_policy::model::Policy;
-use xnavdp_policy::perturb::network_units;
+use xnavdp_policy::perturb::{chunks_of, network_units};
+use xnavdp_policy::sample::sample;
 use xnavdp_scenes::RobotId;
 use xnavdp_scenes::split::Split;
 
 use crate::eval::first_scenes;
-use crate::plan::plan;
 use crate::policy_planner::{env_err, observation_batch};
 
 const H: usize = xnavdp_actor::oracle::CHUNK_LEN;
@@ -139,12 +139,10 @@ pub fn path_length(chunk: &[[f64; 2]]) -> f64 {
     total
 }
 
-/// Per-state statistics, summed.
-#[derive(Default)]
-struct Sums {
-    states: usize,
-    rho_q: (f64, usize),
-    rho_filter: (f64, usize),
+/// What one probed state gives; ρ is undefined where a side is constant.
+struct StateStats {
+    rho_q: Option<f64>,
+    rho_filter: Option<f64>,
     oracle_above_q: f64,
     oracle_above_filter: f64,
     oracle_above_progress: f64,
@@ -156,41 +154,27 @@ struct Sums {
     q_spread: f64,
 }
 
-impl Sums {
-    fn add(&mut self, o: Sums) {
-        self.states += o.states;
-        self.rho_q = (self.rho_q.0 + o.rho_q.0, self.rho_q.1 + o.rho_q.1);
-        self.rho_filter = (
-            self.rho_filter.0 + o.rho_filter.0,
-            self.rho_filter.1 + o.rho_filter.1,
-        );
-        self.oracle_above_q += o.oracle_above_q;
-        self.oracle_above_filter += o.oracle_above_filter;
-        self.oracle_above_progress += o.oracle_above_progress;
-        self.progress_candidates += o.progress_candidates;
-        self.progress_oracle += o.progress_oracle;
-        self.blocked += o.blocked;
-        self.length_candidates += o.length_candidates;
-        self.length_oracle += o.length_oracle;
-        self.q_spread += o.q_spread;
-    }
-
-    fn report(&self) -> ProbeReport {
-        let n = self.states.max(1) as f64;
-        ProbeReport {
-            states: self.states,
-            rho_q: self.rho_q.0 / self.rho_q.1.max(1) as f64,
-            rho_filter: self.rho_filter.0 / self.rho_filter.1.max(1) as f64,
-            oracle_above_q: self.oracle_above_q / n,
-            oracle_above_filter: self.oracle_above_filter / n,
-            oracle_above_progress: self.oracle_above_progress / n,
-            progress_candidates: self.progress_candidates / n,
-            progress_oracle: self.progress_oracle / n,
-            blocked: self.blocked / n,
-            length_candidates: self.length_candidates / n,
-            length_oracle: self.length_oracle / n,
-            q_spread: self.q_spread / n,
-        }
+/// Means over the states (ρ over the states where it is defined).
+fn report(states: &[StateStats]) -> ProbeReport {
+    let n = states.len().max(1) as f64;
+    let mean = |f: fn(&StateStats) -> f64| states.iter().map(f).sum::<f64>() / n;
+    let mean_defined = |f: fn(&StateStats) -> Option<f64>| {
+        let v: Vec<f64> = states.iter().filter_map(f).collect();
+        v.iter().sum::<f64>() / v.len().max(1) as f64
+    };
+    ProbeReport {
+        states: states.len(),
+        rho_q: mean_defined(|s| s.rho_q),
+        rho_filter: mean_defined(|s| s.rho_filter),
+        oracle_above_q: mean(|s| s.oracle_above_q),
+        oracle_above_filter: mean(|s| s.oracle_above_filter),
+        oracle_above_progress: mean(|s| s.oracle_above_progress),
+        progress_candidates: mean(|s| s.progress_candidates),
+        progress_oracle: mean(|s| s.progress_oracle),
+        blocked: mean(|s| s.blocked),
+        length_candidates: mean(|s| s.length_candidates),
+        length_oracle: mean(|s| s.length_oracle),
+        q_spread: mean(|s| s.q_spread),
     }
 }
 
@@ -210,7 +194,7 @@ pub fn probe(
     let jobs: Vec<(usize, RobotId)> = (0..scenes.len())
         .flat_map(|k| config.robots.iter().map(move |&r| (k, r)))
         .collect();
-    let sums = jobs
+    let per_job = jobs
         .into_par_iter()
         .map(|(k, robot)| {
             let env_config = EnvConfig {
@@ -223,12 +207,8 @@ pub fn probe(
             let mut env = VecEnv::new(scenes[k].generate(), env_config, &[embodiment])?;
             probe_env(policy, critic, config, &mut env, k as u64)
         })
-        .collect::<Result<Vec<Sums>, EnvError>>()?;
-    let mut total = Sums::default();
-    for s in sums {
-        total.add(s);
-    }
-    Ok(total.report())
+        .collect::<Result<Vec<Vec<StateStats>>, EnvError>>()?;
+    Ok(report(&per_job.into_iter().flatten().collect::<Vec<_>>()))
 }
 
 fn probe_env(
@@ -237,40 +217,26 @@ fn probe_env(
     config: &ProbeConfig,
     env: &mut VecEnv,
     job: u64,
-) -> Result<Sums, EnvError> {
+) -> Result<Vec<StateStats>, EnvError> {
     let c = policy.config();
     let device = policy.device().clone();
     let mut oracle = Oracle::new();
-    let mut sums = Sums::default();
+    let mut stats = Vec::new();
     for decision in 0..config.decisions {
         let (depth, goals, ids) = observation_batch(policy, env)?;
         let b = ids.len();
         let seed = config.seed ^ (job << 32) ^ decision as u64;
-        let decided = plan(
-            policy,
-            &depth,
-            Some(&goals),
-            &ids,
-            config.candidates,
-            seed,
-            None,
-        )
-        .map_err(env_err)?;
+        // The candidates `plan` would choose among (same seed, same samples), with the
+        // states' encoding that sampling made.
+        let samples =
+            sample(policy, &depth, &goals, &ids, config.candidates, 0, seed).map_err(env_err)?;
         let oracle_chunks: Vec<Vec<[f64; 2]>> = (0..b).map(|i| oracle.chunk(env, i)).collect();
         // Per state: the N candidates then the oracle's chunk, robot frame, metres.
-        let chunks: Vec<Vec<Vec<[f64; 2]>>> = decided
-            .candidates
-            .iter()
+        let chunks: Vec<Vec<Vec<[f64; 2]>>> = chunks_of(&samples.goal)
+            .map_err(env_err)?
+            .into_iter()
             .zip(&oracle_chunks)
-            .map(|(cands, o)| {
-                let mut all: Vec<Vec<[f64; 2]>> = cands
-                    .iter()
-                    .map(|ch| {
-                        ch.iter()
-                            .map(|p| [f64::from(p[0]), f64::from(p[1])])
-                            .collect()
-                    })
-                    .collect();
+            .map(|(mut all, o)| {
                 all.push(o.clone());
                 all
             })
@@ -283,9 +249,9 @@ fn probe_env(
             .flatten()
             .collect();
         let x = Tensor::from_vec(flat, (b * per_state, H, 2), &device).map_err(env_err)?;
-        let memory = policy
-            .encode_observation(&depth, Some(&goals))
-            .and_then(|m| m.repeat_interleave(per_state))
+        let memory = samples
+            .memory
+            .repeat_interleave(per_state)
             .map_err(env_err)?;
         let q = critic
             .q_min(&memory, &x)
@@ -328,34 +294,31 @@ fn probe_env(
             if !now.is_finite() || !oracle_progress.is_finite() {
                 continue;
             }
-            sums.states += 1;
-            if let Some(r) = spearman(cand_progress, &qs[..n]) {
-                sums.rho_q = (sums.rho_q.0 + r, sums.rho_q.1 + 1);
-            }
-            if let Some(r) = spearman(cand_progress, &fs[..n]) {
-                sums.rho_filter = (sums.rho_filter.0 + r, sums.rho_filter.1 + 1);
-            }
-            sums.oracle_above_q += share_below(qs[n], &qs[..n]);
-            sums.oracle_above_filter += share_below(fs[n], &fs[..n]);
-            sums.oracle_above_progress += share_below(oracle_progress, cand_progress);
             let finite: Vec<f64> = cand_progress
                 .iter()
                 .copied()
                 .filter(|d| d.is_finite())
                 .collect();
-            sums.progress_candidates += finite.iter().sum::<f64>() / finite.len().max(1) as f64;
-            sums.blocked += (n - finite.len()) as f64 / n as f64;
-            sums.progress_oracle += oracle_progress;
             let lengths: Vec<f64> = chunks[i].iter().map(|ch| path_length(ch)).collect();
-            sums.length_candidates += lengths[..n].iter().sum::<f64>() / n as f64;
-            sums.length_oracle += lengths[n];
-            let mean = qs[..n].iter().sum::<f64>() / n as f64;
-            sums.q_spread +=
-                (qs[..n].iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n as f64).sqrt();
+            let q_mean = qs[..n].iter().sum::<f64>() / n as f64;
+            stats.push(StateStats {
+                rho_q: spearman(cand_progress, &qs[..n]),
+                rho_filter: spearman(cand_progress, &fs[..n]),
+                oracle_above_q: share_below(qs[n], &qs[..n]),
+                oracle_above_filter: share_below(fs[n], &fs[..n]),
+                oracle_above_progress: share_below(oracle_progress, cand_progress),
+                progress_candidates: finite.iter().sum::<f64>() / finite.len().max(1) as f64,
+                progress_oracle: oracle_progress,
+                blocked: (n - finite.len()) as f64 / n as f64,
+                length_candidates: lengths[..n].iter().sum::<f64>() / n as f64,
+                length_oracle: lengths[n],
+                q_spread: (qs[..n].iter().map(|v| (v - q_mean).powi(2)).sum::<f64>() / n as f64)
+                    .sqrt(),
+            });
         }
         env.step(&oracle_chunks)?;
     }
-    Ok(sums)
+    Ok(stats)
 }
 
 #[cfg(test)]

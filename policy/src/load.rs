@@ -24,6 +24,16 @@ pub enum LoadError {
 /// The checkpoint metadata key that switches the ft path's embodiment memory token on.
 pub const EMBODIMENT_TOKEN_KEY: &str = "embodiment_token";
 
+/// A checkpoint's metadata and the model config it names.
+fn model_config(path: &Path) -> Result<(checkpoint::CheckpointMeta, PolicyConfig), LoadError> {
+    let meta = checkpoint::read_meta(path)?;
+    let config = serde_json::from_str(&meta.model_config).map_err(|source| LoadError::Config {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    Ok((meta, config))
+}
+
 /// Builds the policy a checkpoint describes on the CPU and loads its policy tensors (every
 /// part of the model must be present; other parts such as `critic` are left to their owners).
 ///
@@ -32,12 +42,7 @@ pub const EMBODIMENT_TOKEN_KEY: &str = "embodiment_token";
 /// base only without it), and on the shipped checkpoint it moves the samples' end points
 /// 1.18 m from the labels instead of 0.76 m. RL training that learns the token turns it on.
 pub fn load_policy(path: &Path) -> Result<Policy, LoadError> {
-    let meta = checkpoint::read_meta(path)?;
-    let config: PolicyConfig =
-        serde_json::from_str(&meta.model_config).map_err(|source| LoadError::Config {
-            path: path.to_path_buf(),
-            source,
-        })?;
+    let (meta, config) = model_config(path)?;
     let mut policy = Policy::new(config, &Device::Cpu)?;
     policy.set_embodiment_token(
         meta.extra
@@ -57,12 +62,7 @@ pub fn load_policy(path: &Path) -> Result<Policy, LoadError> {
 /// no delta MLP and no FiLM, and the memory token switched on (it is the variant's only
 /// embodiment input). Only the policy's parts are written.
 pub fn write_soft_prompt_variant(src: &Path, dst: &Path) -> Result<(), LoadError> {
-    let meta = checkpoint::read_meta(src)?;
-    let config: PolicyConfig =
-        serde_json::from_str(&meta.model_config).map_err(|source| LoadError::Config {
-            path: src.to_path_buf(),
-            source,
-        })?;
+    let (_, config) = model_config(src)?;
     let config = PolicyConfig {
         soft_prompt_only: true,
         ..config
