@@ -99,7 +99,8 @@ pub fn run(args: EvalArgs) -> Result<()> {
 
 #[derive(Args)]
 pub struct ProbeArgs {
-    /// A training run's checkpoint (it must hold the `critic` part).
+    /// A checkpoint: a training run's (critic and filtering score) or a pretrained base
+    /// (filtering score only).
     #[arg(long)]
     checkpoint: PathBuf,
     #[arg(long, default_value = "train")]
@@ -124,15 +125,18 @@ pub struct ProbeArgs {
 
 pub fn probe(args: ProbeArgs) -> Result<()> {
     let policy = load_policy(&args.checkpoint)?;
-    let critic = TwinCritic::new(policy.config(), 0, policy.device())?;
-    checkpoint::load_parts_into(&args.checkpoint, critic.varmap(), &["critic"]).with_context(
-        || {
-            format!(
-                "{} has no trained critic (probe a training run's checkpoint)",
-                args.checkpoint.display()
-            )
-        },
-    )?;
+    let has_critic = checkpoint::read_meta(&args.checkpoint)?
+        .parts
+        .iter()
+        .any(|p| p == "critic");
+    let critic = if has_critic {
+        let critic = TwinCritic::new(policy.config(), 0, policy.device())?;
+        checkpoint::load_parts_into(&args.checkpoint, critic.varmap(), &["critic"])
+            .with_context(|| format!("cannot load the critic of {}", args.checkpoint.display()))?;
+        Some(critic)
+    } else {
+        None
+    };
     let config = ProbeConfig {
         split: args.split.parse().map_err(anyhow::Error::msg)?,
         robots: parse_robots(&args.robots)?,
@@ -143,29 +147,36 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
         seed: args.seed,
     };
     eprintln!(
-        "probing the critic of {} on oracle rollouts: {} scenes of each kind x {} robots x {} envs x {} decisions…",
+        "probing {} of {} on oracle rollouts: {} scenes of each kind x {} robots x {} envs x {} decisions…",
+        if has_critic {
+            "the critic and the filtering score"
+        } else {
+            "the filtering score (no critic in this checkpoint)"
+        },
         args.checkpoint.display(),
         config.scenes,
         config.robots.len(),
         config.envs,
         config.decisions
     );
-    let r = critic_probe::probe(&policy, &critic, &config)?;
+    let r = critic_probe::probe(&policy, critic.as_ref(), &config)?;
+    let opt =
+        |v: Option<f64>, digits: usize| v.map_or("n/a".to_string(), |v| format!("{v:.digits$}"));
     println!(
-        "{} states: Spearman ρ(progress, Q) {:.3}, ρ(progress, filtering score) {:.3}\n\
-         oracle chunk above the candidates by Q {:.3}, by filtering score {:.3}, by progress {:.3}\n\
-         progress Δ (0.1 m cells): candidates {:.2}, oracle {:.2}; candidates blocked {:.3}; Q spread {:.4}\n\
+        "{} states: Spearman ρ(progress, Q) {}, ρ(progress, filtering score) {:.3}\n\
+         oracle chunk above the candidates by Q {}, by filtering score {:.3}, by progress {:.3}\n\
+         progress Δ (0.1 m cells): candidates {:.2}, oracle {:.2}; candidates blocked {:.3}; Q spread {}\n\
          path length (m): candidates {:.2}, oracle {:.2}",
         r.states,
-        r.rho_q,
+        opt(r.rho_q, 3),
         r.rho_filter,
-        r.oracle_above_q,
+        opt(r.oracle_above_q, 3),
         r.oracle_above_filter,
         r.oracle_above_progress,
         r.progress_candidates,
         r.progress_oracle,
         r.blocked,
-        r.q_spread,
+        opt(r.q_spread, 4),
         r.length_candidates,
         r.length_oracle
     );

@@ -1,44 +1,96 @@
-//! `xnavdp pretrain`: imitation pretraining from the A* oracle (nominal robot only).
+//! `xnavdp pretrain`: imitation pretraining from the A* oracle (nominal robot only), then
+//! optional DAgger rounds (docs/METHOD.md, "DAgger"), resumable at round boundaries.
 
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
 use xnavdp_actor::dataset::{DatasetConfig, generate};
-use xnavdp_learner::pretrain::{PretrainConfig, pretrain};
+use xnavdp_deploy::dagger::{self, DaggerConfig, RoundStats};
+use xnavdp_deploy::eval::{EvalConfig, evaluate_on};
+use xnavdp_deploy::policy_planner::PolicyPlanner;
+use xnavdp_learner::pretrain::{PretrainConfig, Pretrainer, StepLoss};
 use xnavdp_policy::config::PolicyConfig;
+use xnavdp_policy::dataset::Dataset;
+use xnavdp_policy::load::load_policy;
 use xnavdp_policy::model::Policy;
 use xnavdp_policy::{checkpoint, dataset};
+use xnavdp_scenes::RobotId;
 
 use crate::plot::{self, Series};
 use crate::scenes_cmd::write_file;
 
 #[derive(Args)]
 pub struct PretrainArgs {
-    /// `quick` (a few train scenes, minutes on a laptop) or `paper` (all 56 train scenes).
+    /// `quick` (a few train scenes, minutes on a laptop) or `paper` (all 56 train scenes
+    /// but the held-out ones, 10× the expert data, DAgger rounds).
     #[arg(long, default_value = "quick")]
     preset: String,
-    /// Where the checkpoint goes; the data is kept beside it as OUT.data.safetensors and
-    /// the loss curves as OUT.loss.csv and OUT.loss.png (denoising blue, score orange).
+    /// Where the checkpoint goes; the expert data is kept beside it as OUT.data.safetensors,
+    /// the loss curves as OUT.loss.csv and OUT.loss.png, the SR per round as OUT.rounds.csv
+    /// and OUT.rounds.png, and the rounds' data shards and checkpoints in OUT.pretrain/.
     #[arg(long)]
     out: PathBuf,
-    /// Train on this dataset instead of generating one.
+    /// Train on this expert dataset instead of generating one.
     #[arg(long)]
     data: Option<PathBuf>,
-    /// Override the preset's optimiser steps.
+    /// Continue the run of `--out` after its last finished round, with its own config,
+    /// checkpoint, optimiser state and data (`--dagger-rounds` may raise the round count).
+    #[arg(long)]
+    resume: bool,
+    /// Override the preset's optimiser steps on the expert data (round 0).
     #[arg(long)]
     steps: Option<usize>,
     /// Override the preset's number of train scenes.
     #[arg(long)]
     max_scenes: Option<usize>,
+    /// Override the preset's expert episodes per train scene.
+    #[arg(long)]
+    episodes_per_scene: Option<usize>,
+    /// Override the preset's number of DAgger rounds after the expert round.
+    #[arg(long)]
+    dagger_rounds: Option<usize>,
+    /// Override the preset's optimiser steps after each DAgger round.
+    #[arg(long)]
+    steps_per_round: Option<usize>,
+    /// Override the preset's envs per train scene in a DAgger round.
+    #[arg(long)]
+    dagger_envs: Option<usize>,
+    /// Override the preset's β of DAgger round 1 (the oracle's share of decisions).
+    #[arg(long)]
+    beta: Option<f64>,
     #[arg(long, default_value_t = 0)]
     seed: u64,
 }
 
-pub fn run(args: PretrainArgs) -> Result<()> {
-    let (mut data_config, mut train) = match args.preset.as_str() {
+/// Everything a run is made of, kept in OUT.pretrain/state.json so `--resume` continues it.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RunConfig {
+    data: DatasetConfig,
+    train: PretrainConfig,
+    dagger: DaggerConfig,
+    policy: PolicyConfig,
+    /// Episodes per held-out train scene in the SR after each round (0: none).
+    eval_episodes_per_scene: usize,
+    /// The expert data, when given with `--data` rather than generated.
+    expert_data: Option<PathBuf>,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RunState {
+    config: RunConfig,
+    /// Rounds finished (0 = the expert round), each with its checkpoint and data shard.
+    rounds_done: usize,
+}
+
+fn preset(name: &str) -> Result<RunConfig> {
+    let (data, train, dagger, eval) = match name {
         "quick" => (
             DatasetConfig {
                 max_scenes: Some(12),
@@ -50,124 +102,458 @@ pub fn run(args: PretrainArgs) -> Result<()> {
                 batch: 16,
                 ..PretrainConfig::default()
             },
+            DaggerConfig::default(),
+            0,
         ),
         "paper" => (
-            DatasetConfig::default(),
+            DatasetConfig {
+                episodes_per_scene: 130,
+                hold_out_every: Some(8),
+                ..DatasetConfig::default()
+            },
             PretrainConfig {
-                steps: 20_000,
+                steps: 5000,
                 ..PretrainConfig::default()
             },
+            DaggerConfig {
+                rounds: 3,
+                steps_per_round: 1500,
+                ..DaggerConfig::default()
+            },
+            4,
         ),
         other => bail!("unknown preset `{other}` (expected quick or paper)"),
     };
-    data_config.seed = args.seed;
-    train.seed = args.seed;
-    if let Some(n) = args.max_scenes {
-        data_config.max_scenes = Some(n);
+    Ok(RunConfig {
+        data,
+        train,
+        dagger,
+        policy: PolicyConfig::pretrain(),
+        eval_episodes_per_scene: eval,
+        expert_data: None,
+    })
+}
+
+/// The files of a run whose checkpoint is `out`.
+struct RunFiles {
+    out: PathBuf,
+    work: PathBuf,
+}
+
+impl RunFiles {
+    fn new(out: &Path) -> RunFiles {
+        RunFiles {
+            out: out.to_path_buf(),
+            work: out.with_extension("pretrain"),
+        }
     }
-    if let Some(s) = args.steps {
-        train.steps = s;
+    fn state(&self) -> PathBuf {
+        self.work.join("state.json")
     }
-    let data = match &args.data {
-        Some(path) => dataset::load(path)?,
-        None => {
+    fn expert_data(&self) -> PathBuf {
+        self.out.with_extension("data.safetensors")
+    }
+    fn shard(&self, round: usize) -> PathBuf {
+        self.work.join(format!("data-{round:03}.safetensors"))
+    }
+    fn checkpoint(&self, round: usize) -> PathBuf {
+        self.work.join(format!("round-{round:03}.safetensors"))
+    }
+    fn optimiser(&self, round: usize) -> PathBuf {
+        self.work
+            .join(format!("round-{round:03}.optim.safetensors"))
+    }
+    fn losses(&self) -> PathBuf {
+        self.out.with_extension("loss.csv")
+    }
+    fn rounds(&self) -> PathBuf {
+        self.out.with_extension("rounds.csv")
+    }
+}
+
+const ROUNDS_HEADER: &str = "round,beta,samples_added,samples_total,rollout_episodes,\
+rollout_sr,expert_share,in_contact_share,heldout_episodes,heldout_sr,steps_total,seconds";
+
+pub fn run(args: PretrainArgs) -> Result<()> {
+    let files = RunFiles::new(&args.out);
+    let (mut config, rounds_done) = if args.resume {
+        let path = files.state();
+        let text = std::fs::read_to_string(&path).with_context(|| {
+            format!(
+                "nothing to resume for {}: cannot read {}",
+                args.out.display(),
+                path.display()
+            )
+        })?;
+        let state: RunState = serde_json::from_str(&text)
+            .with_context(|| format!("{} is not a pretraining state", path.display()))?;
+        (state.config, Some(state.rounds_done))
+    } else {
+        let mut c = preset(&args.preset)?;
+        c.data.seed = args.seed;
+        c.train.seed = args.seed;
+        c.policy.seed = args.seed;
+        if let Some(n) = args.max_scenes {
+            c.data.max_scenes = Some(n);
+        }
+        if let Some(n) = args.episodes_per_scene {
+            c.data.episodes_per_scene = n;
+        }
+        if let Some(s) = args.steps {
+            c.train.steps = s;
+        }
+        if let Some(s) = args.steps_per_round {
+            c.dagger.steps_per_round = s;
+        }
+        if let Some(n) = args.dagger_envs {
+            c.dagger.envs_per_scene = n;
+        }
+        if let Some(b) = args.beta {
+            c.dagger.beta = b;
+        }
+        c.expert_data = args.data.clone();
+        (c, None)
+    };
+    if let Some(r) = args.dagger_rounds {
+        config.dagger.rounds = r;
+    }
+    if config.dagger.rounds > 0 {
+        config.dagger.validate().map_err(anyhow::Error::msg)?;
+    }
+    std::fs::create_dir_all(&files.work)
+        .with_context(|| format!("cannot create {}", files.work.display()))?;
+
+    // The schedule spans every round's steps.
+    let round0_steps = config.train.steps;
+    let mut schedule = config.train.clone();
+    schedule.steps = round0_steps + config.dagger.rounds * config.dagger.steps_per_round;
+
+    // The expert data (round 0's shard) and, on resume, the rounds' shards.
+    let mut data = match (&config.expert_data, rounds_done) {
+        (Some(path), _) => dataset::load(path)?,
+        (None, Some(_)) => dataset::load(&files.expert_data())?,
+        (None, None) => {
             eprintln!(
-                "generating imitation data from the oracle ({:?} train scenes)…",
-                data_config.max_scenes
+                "generating imitation data from the oracle ({} train scenes, {} episodes each)…",
+                config.data.data_scenes().len(),
+                config.data.episodes_per_scene
             );
-            let data = generate(&data_config)?;
-            let path = args.out.with_extension("data.safetensors");
-            dataset::save(&data, &path)?;
-            eprintln!("wrote {} samples to {}", data.len(), path.display());
+            let t = Instant::now();
+            let data = generate(&config.data)?;
+            dataset::save(&data, &files.expert_data())?;
+            eprintln!(
+                "wrote {} samples to {} ({:.0} s)",
+                data.len(),
+                files.expert_data().display(),
+                t.elapsed().as_secs_f64()
+            );
             data
         }
     };
-    let config = PolicyConfig {
-        seed: args.seed,
-        ..PolicyConfig::default()
+    let expert_samples = data.len();
+    for r in 1..=rounds_done.unwrap_or(0) {
+        data.extend(dataset::load(&files.shard(r))?);
+    }
+
+    let policy = Policy::new(config.policy.clone(), &candle_core::Device::Cpu)?;
+    let mut trainer = Pretrainer::new(&policy, schedule.clone())?;
+    let first = match rounds_done {
+        Some(done) => {
+            let ckpt = files.checkpoint(done);
+            checkpoint::load_into(&ckpt, policy.varmap(), &[])
+                .with_context(|| format!("cannot resume from {}", ckpt.display()))?;
+            let optim = files.optimiser(done);
+            let (meta, tensors) = checkpoint::load(&optim, &candle_core::Device::Cpu)
+                .with_context(|| format!("cannot resume from {}", optim.display()))?;
+            let number = |key: &str| -> Result<u64> {
+                meta.extra
+                    .get(key)
+                    .and_then(|v| v.parse().ok())
+                    .with_context(|| format!("{} has no {key}", optim.display()))
+            };
+            trainer.load_state(&tensors, number("adam_t")?, number("step")? as usize)?;
+            eprintln!(
+                "resuming after round {done} (step {}, {} samples)",
+                trainer.steps_taken(),
+                data.len()
+            );
+            done + 1
+        }
+        None => {
+            write_file(&files.losses(), "step,denoise,score\n")?;
+            write_file(&files.rounds(), &format!("{ROUNDS_HEADER}\n"))?;
+            0
+        }
     };
-    let policy = Policy::new(config.clone(), &candle_core::Device::Cpu)?;
+    if first > config.dagger.rounds {
+        eprintln!("every round of this run is done");
+    }
     eprintln!(
-        "training {} parameters for {} steps on {} samples…",
+        "training {} parameters, {} steps in all; {} expert samples",
         policy.parameter_count(),
-        train.steps,
-        data.len()
+        schedule.steps,
+        expert_samples
     );
-    let start = std::time::Instant::now();
-    let bar = ProgressBar::new(train.steps as u64).with_style(ProgressStyle::with_template(
+    let start = Instant::now();
+    let held_out = config.data.held_out_scenes();
+    for round in first..=config.dagger.rounds {
+        let beta = config.dagger.beta_at(round);
+        let mut stats = RoundStats::default();
+        let mut added = if round == 0 { data.len() } else { 0 };
+        if round > 0 {
+            let t = Instant::now();
+            let current = load_policy(&files.checkpoint(round - 1))?;
+            let (shard, s) = dagger::collect(
+                &current,
+                &config.data.data_scenes(),
+                beta,
+                &config.dagger,
+                config.data.seed.wrapping_add(round as u64),
+            )?;
+            dataset::save(&shard, &files.shard(round))?;
+            eprintln!(
+                "round {round}: β {beta:.3}, {} samples ({} touching an obstacle) from {} episodes \
+                 ({} reached the goal), {:.0} s",
+                shard.len(),
+                s.in_contact,
+                s.episodes,
+                s.successes,
+                t.elapsed().as_secs_f64()
+            );
+            added = shard.len();
+            data.extend(shard);
+            stats = s;
+        }
+        let steps = if round == 0 {
+            round0_steps
+        } else {
+            config.dagger.steps_per_round
+        };
+        let losses = train_round(&mut trainer, &data, steps, &config, round, start)?;
+        append_losses(&files.losses(), trainer.steps_taken() - steps, &losses)?;
+        policy.sync_ft_from_base()?;
+        save_round(&files, round, &policy, &trainer, &config, data.len())?;
+        let heldout = if config.eval_episodes_per_scene > 0 && !held_out.is_empty() {
+            let t = Instant::now();
+            let planner = PolicyPlanner::new(load_policy(&files.checkpoint(round))?, 8, 0);
+            let report = evaluate_on(
+                &planner,
+                &held_out,
+                &EvalConfig {
+                    robots: vec![RobotId::Dingo],
+                    episodes_per_scene: config.eval_episodes_per_scene,
+                    ..EvalConfig::default()
+                },
+            )?;
+            eprintln!(
+                "round {round}: SR {:.1} % ({} of {}) on the {} held-out train scenes, {:.0} s",
+                100.0 * report.overall.sr,
+                report.overall.successes,
+                report.overall.episodes,
+                held_out.len(),
+                t.elapsed().as_secs_f64()
+            );
+            Some(report.overall)
+        } else {
+            None
+        };
+        let decisions = (stats.expert_decisions + stats.policy_decisions).max(1) as f64;
+        let row = format!(
+            "{round},{beta},{added},{},{},{},{},{},{},{},{},{:.0}\n",
+            data.len(),
+            stats.episodes,
+            stats.successes as f64 / stats.episodes.max(1) as f64,
+            stats.expert_decisions as f64 / decisions,
+            stats.in_contact as f64 / stats.samples.max(1) as f64,
+            heldout.as_ref().map_or(0, |r| r.episodes),
+            heldout.as_ref().map_or(f64::NAN, |r| r.sr),
+            trainer.steps_taken(),
+            start.elapsed().as_secs_f64()
+        );
+        append(&files.rounds(), &row)?;
+        let state = RunState {
+            config: config.clone(),
+            rounds_done: round,
+        };
+        write_file(&files.state(), &serde_json::to_string_pretty(&state)?)?;
+    }
+
+    let last = config.dagger.rounds.max(first.saturating_sub(1));
+    std::fs::copy(files.checkpoint(last), &files.out)
+        .with_context(|| format!("cannot write {}", files.out.display()))?;
+    write_plots(&files)?;
+    println!(
+        "wrote {} (round {last}, {} samples, {} steps), {:.0} s",
+        files.out.display(),
+        data.len(),
+        trainer.steps_taken(),
+        start.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+fn train_round(
+    trainer: &mut Pretrainer<'_>,
+    data: &Dataset,
+    steps: usize,
+    config: &RunConfig,
+    round: usize,
+    start: Instant,
+) -> Result<Vec<StepLoss>> {
+    let bar = ProgressBar::new(steps as u64).with_style(ProgressStyle::with_template(
         "{bar:30} {pos}/{len} steps  {msg}  [{elapsed_precise} < {eta_precise}]",
     )?);
     // Without a terminal the bar is hidden: print a line every 5 % for logs instead.
-    let every = (train.steps / 20).max(1);
-    let losses = pretrain(&policy, &data, &train, |step, loss| {
-        bar.set_position(step as u64 + 1);
-        if bar.is_hidden() && ((step + 1) % every == 0 || step + 1 == train.steps) {
+    let every = (steps / 20).max(1);
+    let offset = trainer.steps_taken();
+    let total = config.train.steps + config.dagger.rounds * config.dagger.steps_per_round;
+    let schedule = PretrainConfig {
+        steps: total,
+        ..config.train.clone()
+    };
+    let seed = config
+        .train
+        .seed
+        .wrapping_mul(1_000_003)
+        .wrapping_add(round as u64);
+    let losses = trainer.train(data, steps, seed, |step, loss| {
+        let done = step + 1 - offset;
+        bar.set_position(done as u64);
+        if bar.is_hidden() && (done.is_multiple_of(every) || done == steps) {
             eprintln!(
-                "step {:>6}/{}  denoise {:.4}  score {:.4}  lr {:.2e}  {:.0} s",
+                "round {round} step {:>6}/{total}  denoise {:.4}  score {:.4}  lr {:.2e}  {:.0} s",
                 step + 1,
-                train.steps,
                 loss.denoise,
                 loss.score,
-                train.lr_at(step),
+                schedule.lr_at(step),
                 start.elapsed().as_secs_f64()
             );
         }
         if step % 10 == 0 {
             bar.set_message(format!(
-                "denoise {:.4}  score {:.4}  lr {:.2e}",
+                "round {round}  denoise {:.4}  score {:.4}  lr {:.2e}",
                 loss.denoise,
                 loss.score,
-                train.lr_at(step)
+                schedule.lr_at(step)
             ));
         }
     })?;
-    bar.finish();
-    let mut csv = String::from("step,denoise,score\n");
+    bar.finish_and_clear();
+    Ok(losses)
+}
+
+fn append(path: &Path, text: &str) -> Result<()> {
+    use std::io::Write;
+    let mut f = std::fs::OpenOptions::new()
+        .append(true)
+        .create(true)
+        .open(path)
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    f.write_all(text.as_bytes())
+        .with_context(|| format!("cannot write {}", path.display()))
+}
+
+fn append_losses(path: &Path, first_step: usize, losses: &[StepLoss]) -> Result<()> {
+    let mut csv = String::new();
     for (i, l) in losses.iter().enumerate() {
-        csv.push_str(&format!("{i},{},{}\n", l.denoise, l.score));
+        csv.push_str(&format!("{},{},{}\n", first_step + i, l.denoise, l.score));
     }
-    write_file(&args.out.with_extension("loss.csv"), &csv)?;
-    let denoise: Vec<f32> = losses.iter().map(|l| l.denoise).collect();
-    let score: Vec<f32> = losses.iter().map(|l| l.score).collect();
-    let png = args.out.with_extension("loss.png");
+    append(path, &csv)
+}
+
+/// The policy after `round` (loadable by `eval`) and the optimiser state `--resume` needs.
+fn save_round(
+    files: &RunFiles,
+    round: usize,
+    policy: &Policy,
+    trainer: &Pretrainer<'_>,
+    config: &RunConfig,
+    samples: usize,
+) -> Result<()> {
+    let extra = BTreeMap::from([
+        (
+            "pretrain_steps".to_string(),
+            trainer.steps_taken().to_string(),
+        ),
+        ("pretrain_samples".to_string(), samples.to_string()),
+        ("pretrain_round".to_string(), round.to_string()),
+        (
+            "pretrain_config".to_string(),
+            serde_json::to_string(&config.train)?,
+        ),
+        (
+            "dataset_config".to_string(),
+            serde_json::to_string(&config.data)?,
+        ),
+        (
+            "dagger_config".to_string(),
+            serde_json::to_string(&config.dagger)?,
+        ),
+    ]);
+    let model_config = serde_json::to_string(&config.policy)?;
+    let path = files.checkpoint(round);
+    checkpoint::save_varmap(&path, policy.varmap(), &model_config, &extra)
+        .with_context(|| format!("cannot save {}", path.display()))?;
+    let (tensors, t, step) = trainer.state();
+    let extra = BTreeMap::from([
+        ("adam_t".to_string(), t.to_string()),
+        ("step".to_string(), step.to_string()),
+    ]);
+    let path = files.optimiser(round);
+    checkpoint::save(&path, &tensors, &model_config, &extra)
+        .with_context(|| format!("cannot save {}", path.display()))?;
+    Ok(())
+}
+
+/// OUT.loss.png (denoising blue, score orange) and OUT.rounds.png (held-out SR blue, rollout
+/// SR orange, per round), from the CSVs so a resumed run plots its whole history.
+fn write_plots(files: &RunFiles) -> Result<()> {
+    let read = |path: &Path| -> Result<Vec<Vec<f32>>> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        Ok(text
+            .lines()
+            .skip(1)
+            .map(|l| {
+                l.split(',')
+                    .map(|v| v.parse().unwrap_or(f32::NAN))
+                    .collect()
+            })
+            .collect())
+    };
+    let col = |rows: &[Vec<f32>], i: usize| -> Vec<f32> {
+        rows.iter()
+            .map(|r| r.get(i).copied().unwrap_or(f32::NAN))
+            .collect()
+    };
+    let losses = read(&files.losses())?;
     plot::write_loss_png(
-        &png,
+        &files.out.with_extension("loss.png"),
         &[
             Series {
-                values: &denoise,
+                values: &col(&losses, 1),
                 color: [31, 119, 180],
             },
             Series {
-                values: &score,
+                values: &col(&losses, 2),
                 color: [255, 127, 14],
             },
         ],
     )?;
-    let extra = BTreeMap::from([
-        ("pretrain_steps".to_string(), train.steps.to_string()),
-        ("pretrain_samples".to_string(), data.len().to_string()),
-        (
-            "pretrain_config".to_string(),
-            serde_json::to_string(&train)?,
-        ),
-        ("dataset_config".to_string(), data.config.clone()),
-    ]);
-    let model_config = serde_json::to_string(&config)?;
-    checkpoint::save_varmap(&args.out, policy.varmap(), &model_config, &extra)
-        .with_context(|| format!("cannot save {}", args.out.display()))?;
-    let mean = |s: &[f32]| s.iter().sum::<f32>() / s.len().max(1) as f32;
-    let head = |s: &[f32]| mean(&s[..s.len().min(50)]);
-    let tail = |s: &[f32]| mean(&s[s.len().saturating_sub(50)..]);
-    println!(
-        "wrote {}: denoising loss {:.4} -> {:.4}, score loss {:.4} -> {:.4} (mean of the first \
-         and last 50 steps), {:.0} s, {:.1} samples/s",
-        args.out.display(),
-        head(&denoise),
-        tail(&denoise),
-        head(&score),
-        tail(&score),
-        start.elapsed().as_secs_f64(),
-        (train.steps * train.batch) as f64 / start.elapsed().as_secs_f64()
-    );
+    let rounds = read(&files.rounds())?;
+    plot::write_curves_png(
+        &files.out.with_extension("rounds.png"),
+        &[
+            Series {
+                values: &col(&rounds, 9),
+                color: [31, 119, 180],
+            },
+            Series {
+                values: &col(&rounds, 5),
+                color: [255, 127, 14],
+            },
+        ],
+        plot::Axis::Linear,
+    )?;
     Ok(())
 }

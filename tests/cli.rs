@@ -604,7 +604,83 @@ fn pretrain_writes_data_checkpoint_and_loss_curve_and_can_rerun_from_the_data() 
 }
 
 #[test]
-fn probe_critic_reports_a_deterministic_ranking_and_refuses_a_checkpoint_without_critic() {
+fn pretrain_runs_dagger_rounds_and_resumes_after_the_last_finished_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("d.safetensors");
+    let out_s = out.to_str().unwrap();
+    let o = xnavdp(&["pretrain", "--out", out_s, "--resume"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("nothing to resume"), "{}", stderr(&o));
+    let o = xnavdp(&[
+        "pretrain",
+        "--out",
+        out_s,
+        "--steps",
+        "3",
+        "--max-scenes",
+        "1",
+        "--episodes-per-scene",
+        "1",
+        "--dagger-rounds",
+        "1",
+        "--dagger-envs",
+        "1",
+        "--steps-per-round",
+        "2",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("round 1: β 0.500"), "{}", stderr(&o));
+    let work = dir.path().join("d.pretrain");
+    let shard = work.join("data-001.safetensors");
+    assert!(shard.exists() && work.join("round-001.safetensors").exists());
+    // Two more rounds from where it stopped, with the run's own config.
+    let o = xnavdp(&[
+        "pretrain",
+        "--out",
+        out_s,
+        "--resume",
+        "--dagger-rounds",
+        "2",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("resuming after round 1 (step 5"),
+        "{}",
+        stderr(&o)
+    );
+    let rounds = std::fs::read_to_string(dir.path().join("d.rounds.csv")).unwrap();
+    let ids: Vec<&str> = rounds
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').next().unwrap())
+        .collect();
+    assert_eq!(ids, ["0", "1", "2"]);
+    let losses = std::fs::read_to_string(dir.path().join("d.loss.csv")).unwrap();
+    assert_eq!(losses.lines().count(), 1 + 3 + 2 + 2);
+    assert_eq!(losses.lines().last().unwrap().split(',').next(), Some("6"));
+    let png = std::fs::read(dir.path().join("d.rounds.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+    // A damaged shard stops a resume with its name.
+    let bytes = std::fs::read(&shard).unwrap();
+    std::fs::write(&shard, &bytes[..bytes.len() / 2]).unwrap();
+    let o = xnavdp(&[
+        "pretrain",
+        "--out",
+        out_s,
+        "--resume",
+        "--dagger-rounds",
+        "3",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("data-001.safetensors"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+#[test]
+fn probe_critic_reports_a_deterministic_ranking_and_the_filtering_score_alone_of_a_base() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let trained = root.join("checkpoints/xnavdp-tiny-gqrm.safetensors");
     let dir = tempfile::tempdir().unwrap();
@@ -649,12 +725,33 @@ fn probe_critic_reports_a_deterministic_ranking_and_refuses_a_checkpoint_without
     // The oracle follows the least-cost path: its chunks gain ground on the cost-to-go.
     assert!(r["progress_oracle"].as_f64().unwrap() > 2.0, "{r}");
 
+    // A base checkpoint has no critic: the filtering score's figures only.
     let pretrained = root.join("checkpoints/navdp-tiny.safetensors");
-    let o = xnavdp(&["probe-critic", "--checkpoint", pretrained.to_str().unwrap()]);
-    assert_eq!(o.status.code(), Some(1));
+    let json = dir.path().join("base.json");
+    let o = xnavdp(&[
+        "probe-critic",
+        "--checkpoint",
+        pretrained.to_str().unwrap(),
+        "--scenes",
+        "1",
+        "--robots",
+        "dingo",
+        "--envs",
+        "1",
+        "--decisions",
+        "2",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
     assert!(
-        stderr(&o).contains("has no trained critic"),
+        stderr(&o).contains("no critic in this checkpoint"),
         "{}",
         stderr(&o)
     );
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let r = &v["report"];
+    assert!(r["rho_q"].is_null() && r["q_spread"].is_null(), "{r}");
+    assert!(r["rho_filter"].as_f64().unwrap().abs() <= 1.0, "{r}");
 }

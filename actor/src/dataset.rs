@@ -19,7 +19,7 @@ use xnavdp_scenes::{RobotId, RobotMap, SceneError};
 
 use crate::embodiment::Embodiment;
 use crate::locomotion::gaussian;
-use crate::oracle::{CHUNK_LEN, descend, expert_grid, local_path, path_chunk};
+use crate::oracle::{CHUNK_LEN, descend, expert_chunk_at, expert_grid, turn_sweep};
 
 /// How the data is drawn.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -37,6 +37,9 @@ pub struct DatasetConfig {
     /// (rad): "near expert paths".
     pub position_noise_m: f64,
     pub heading_noise_rad: f64,
+    /// Keep every n-th scene of the split (indices n−1, 2n−1, …) out of the data, for
+    /// choosing configurations on train scenes the policy never saw; `None` uses them all.
+    pub hold_out_every: Option<usize>,
     pub seed: u64,
 }
 
@@ -48,8 +51,9 @@ impl Default for DatasetConfig {
             robot: RobotId::Dingo,
             episodes_per_scene: 8,
             stride_m: 0.5,
-            position_noise_m: 0.1,
-            heading_noise_rad: 0.3,
+            position_noise_m: 0.15,
+            heading_noise_rad: 0.5,
+            hold_out_every: None,
             seed: 0,
         }
     }
@@ -62,21 +66,44 @@ pub enum DatasetError {
     Scene(#[from] SceneError),
 }
 
+impl DatasetConfig {
+    /// Whether scene `k` of the split is held out of the data.
+    fn held_out(&self, k: usize) -> bool {
+        self.hold_out_every.is_some_and(|n| n > 0 && k % n == n - 1)
+    }
+
+    /// The scenes the data comes from, with their index in the split.
+    pub fn data_scenes(&self) -> Vec<(usize, split::SceneEntry)> {
+        let mut entries: Vec<_> = split::entries(self.split).into_iter().enumerate().collect();
+        entries.truncate(self.max_scenes.unwrap_or(entries.len()));
+        entries.retain(|(k, _)| !self.held_out(*k));
+        entries
+    }
+
+    /// The split's scenes kept out of the data (empty without `hold_out_every`).
+    pub fn held_out_scenes(&self) -> Vec<split::SceneEntry> {
+        split::entries(self.split)
+            .into_iter()
+            .enumerate()
+            .filter(|(k, _)| self.held_out(*k))
+            .map(|(_, e)| e)
+            .collect()
+    }
+}
+
 /// Runs the expert over the split's scenes, scenes in parallel, in a fixed order.
 pub fn generate(config: &DatasetConfig) -> Result<Dataset, DatasetError> {
     use rayon::prelude::*;
     let embodiment = Embodiment::builtin(config.robot);
-    let mut entries = split::entries(config.split);
-    entries.truncate(config.max_scenes.unwrap_or(entries.len()));
-    let parts: Vec<Dataset> = entries
+    let parts: Vec<Dataset> = config
+        .data_scenes()
         .par_iter()
-        .enumerate()
         .map(|(k, e)| {
             scene_samples(
                 &e.generate(),
                 &embodiment,
                 config,
-                config.seed.wrapping_add(k as u64),
+                config.seed.wrapping_add(*k as u64),
             )
         })
         .collect::<Result<_, _>>()?;
@@ -190,6 +217,7 @@ fn scene_samples(
 ) -> Result<Dataset, DatasetError> {
     let map = RobotMap::build(spec, embodiment.body);
     let grid = expert_grid(&map);
+    let sweep = turn_sweep(embodiment.locomotion.collider_half_extents);
     let caster = SceneRaycaster::new(spec)?;
     let camera = DepthCamera::new(embodiment.intrinsics());
     let episodes = sample_episodes(
@@ -225,7 +253,8 @@ fn scene_samples(
             if !g.cell_at(p).is_some_and(|c| map.is_free(c)) {
                 continue;
             }
-            let label = path_chunk(&local_path(&map, &grid, &field, p, yaw));
+            // The oracle's own action there (no contact: poses are in free space).
+            let label = expert_chunk_at(&map, &grid, &field, sweep, p, yaw, [0.0; 2]);
             let mut scored = Vec::with_capacity(SCORE_CANDIDATES);
             for chunk in score_candidates(&label, &mut rng) {
                 match chunk_score(&map, &field, p, yaw, &chunk) {
@@ -271,6 +300,101 @@ mod tests {
             seed: 3,
             ..DatasetConfig::default()
         }
+    }
+
+    /// A 6 m × 4 m room with a wall across x = 3 m from y = 0 to y = 2.5 m: the way to the
+    /// far side goes round its end.
+    fn walled_room() -> RobotMap {
+        use xnavdp_scenes::{GridGeometry, OccupancyGrid};
+        let geometry = GridGeometry {
+            origin: [0.0, 0.0],
+            resolution: 0.1,
+            width: 60,
+            height: 40,
+        };
+        let mut occupied = vec![false; geometry.len()];
+        for j in 0..25 {
+            occupied[geometry.index((30, j))] = true;
+        }
+        RobotMap::from_obstacles(OccupancyGrid { geometry, occupied }, RobotId::Dingo.body())
+    }
+
+    fn field_to(map: &RobotMap, goal: [f64; 2]) -> (xnavdp_scenes::astar::CostGrid, CostToGo) {
+        let grid = expert_grid(map);
+        let cell = map.geometry().cell_at(goal).unwrap();
+        let field = CostToGo::from_goal(&grid, cell);
+        (grid, field)
+    }
+
+    fn dingo_sweep() -> f64 {
+        let body = Embodiment::builtin(RobotId::Dingo).locomotion;
+        turn_sweep(body.collider_half_extents)
+    }
+
+    fn arc(kappa: f64) -> Vec<[f64; 2]> {
+        (1..=CHUNK_LEN)
+            .map(|k| {
+                let s = 0.08 * k as f64;
+                [(kappa * s).sin() / kappa, (1.0 - (kappa * s).cos()) / kappa]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_filtering_label_prefers_the_path_to_the_wall_and_the_goal_side_to_the_other() {
+        let map = walled_room();
+        let (grid, field) = field_to(&map, [5.0, 1.0]);
+        let sweep = dingo_sweep();
+        // 1.2 m before the wall, facing it: straight on runs into it, the oracle's chunk
+        // heads for the wall's open end.
+        let (p, yaw) = ([1.8, 1.0], 0.0);
+        let straight: Vec<[f64; 2]> = (1..=CHUNK_LEN).map(|k| [0.1 * k as f64, 0.0]).collect();
+        let along = expert_chunk_at(&map, &grid, &field, sweep, p, yaw, [0.0; 2]);
+        let into_wall = chunk_score(&map, &field, p, yaw, &straight).unwrap();
+        let on_path = chunk_score(&map, &field, p, yaw, &along).unwrap();
+        assert!(into_wall < -1.5, "into the wall {into_wall}");
+        assert!(on_path > into_wall + 2.0, "along the path {on_path}");
+        // In the open with the goal to the left: turning left beats turning right.
+        let (_, field) = field_to(&map, [1.5, 3.5]);
+        let (p, yaw) = ([1.5, 1.0], 0.0);
+        let left = chunk_score(&map, &field, p, yaw, &arc(0.8)).unwrap();
+        let right = chunk_score(&map, &field, p, yaw, &arc(-0.8)).unwrap();
+        assert!(left > right + 0.3, "left {left}, right {right}");
+        assert!(chunk_score(&map, &field, [-1.0, 1.0], 0.0, &arc(0.8)).is_none());
+    }
+
+    #[test]
+    fn a_pose_off_the_expert_path_is_labelled_with_the_oracles_chunk_from_there() {
+        let map = walled_room();
+        let (grid, field) = field_to(&map, [5.0, 1.0]);
+        let sweep = dingo_sweep();
+        let label = |p: [f64; 2], yaw: f64, contact: [f64; 2]| {
+            expert_chunk_at(&map, &grid, &field, sweep, p, yaw, contact)
+        };
+        // Off the path, 0.6 m before the wall and facing it: the label turns left towards
+        // the wall's open end instead of driving on into it; the same pose gives the same
+        // label.
+        let (p, yaw) = ([2.4, 0.6], 0.0);
+        let chunk = label(p, yaw, [0.0; 2]);
+        assert_eq!(chunk, label(p, yaw, [0.0; 2]));
+        assert_eq!(chunk.len(), CHUNK_LEN);
+        let end = chunk[CHUNK_LEN - 1];
+        assert!(end[1] > 0.2 && end[0] < 0.5, "{end:?}");
+        let straight: Vec<[f64; 2]> = (1..=CHUNK_LEN).map(|k| [0.1 * k as f64, 0.0]).collect();
+        let turned = chunk_score(&map, &field, p, yaw, &chunk).unwrap();
+        assert!(turned > chunk_score(&map, &field, p, yaw, &straight).unwrap() + 1.0);
+        // Further back on the same side the path itself is the label, and it gains ground.
+        let (p, yaw) = ([1.0, 1.2], 0.6);
+        let path = label(p, yaw, [0.0; 2]);
+        let gain = chunk_score(&map, &field, p, yaw, &path).unwrap();
+        assert!(gain > 0.3, "{gain}: {path:?}");
+        // Facing away from the path: a short turning arc, not the path behind the robot.
+        let turn = label([1.0, 1.5], std::f64::consts::PI, [0.0; 2]);
+        let reach = turn[CHUNK_LEN - 1][0].hypot(turn[CHUNK_LEN - 1][1]);
+        assert!(reach < 0.5, "turning arc reaches {reach} m");
+        // Pressed against an obstacle ahead (the push points backwards): a reverse.
+        let back = label([2.6, 1.0], 0.0, [-50.0, 0.0]);
+        assert!(back.iter().all(|q| q[0] < 0.0), "{back:?}");
     }
 
     #[test]

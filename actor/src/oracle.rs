@@ -6,6 +6,7 @@ use std::collections::HashMap;
 use xnavdp_scenes::astar::{CostGrid, CostToGo};
 use xnavdp_scenes::{Cell, RobotId, RobotMap};
 
+use crate::dataset::chunk_score;
 use crate::env::{VecEnv, nearest_reachable};
 use crate::rollout::{EpisodeOutcome, run_first_episodes};
 
@@ -50,6 +51,32 @@ impl Oracle {
     /// driven forwards; when the path lies far to the side or behind, a tight forward arc
     /// towards it; when the robot is pressed against an obstacle ahead, a short reverse.
     pub fn chunk(&mut self, env: &VecEnv, i: usize) -> Vec<[f64; 2]> {
+        let (map, grid, field) = self.plan_inputs(env, i);
+        expert_chunk(env, i, map, grid, field)
+    }
+
+    /// The filtering-score label ([`chunk_score`]) of robot-frame `chunks` driven from env
+    /// `i`'s pose, on this oracle's cost-to-go field; `None` off the map.
+    pub fn score_chunks(
+        &mut self,
+        env: &VecEnv,
+        i: usize,
+        chunks: &[Vec<[f64; 2]>],
+    ) -> Option<Vec<f32>> {
+        let (p, yaw) = env.pose(i);
+        let (map, _, field) = self.plan_inputs(env, i);
+        chunks
+            .iter()
+            .map(|c| chunk_score(map, field, p, yaw, c))
+            .collect()
+    }
+
+    /// Env `i`'s map, the oracle's grid for its robot and the cost-to-go field to its goal.
+    fn plan_inputs<'a>(
+        &'a mut self,
+        env: &'a VecEnv,
+        i: usize,
+    ) -> (&'a RobotMap, &'a CostGrid, &'a CostToGo) {
         let (map, _, progress) = env.planning(i);
         let id = env.embodiment(i).id;
         let goal = progress.goal;
@@ -61,7 +88,7 @@ impl Oracle {
             .fields
             .entry((id, goal))
             .or_insert_with(|| CostToGo::from_goal(grid, goal));
-        expert_chunk(env, i, map, grid, field)
+        (map, grid, field)
     }
 }
 
@@ -108,9 +135,30 @@ fn expert_chunk(
     field: &CostToGo,
 ) -> Vec<[f64; 2]> {
     let (p, yaw) = env.pose(i);
+    let sweep = turn_sweep(env.embodiment(i).locomotion.collider_half_extents);
+    expert_chunk_at(map, grid, field, sweep, p, yaw, env.contact_force(i))
+}
+
+/// The radius a turning body with these collider half extents sweeps (through its corners).
+pub fn turn_sweep([hx, hy]: [f64; 2]) -> f64 {
+    0.9 * hx.hypot(hy)
+}
+
+/// The oracle's chunk from pose `(p, yaw)` with planar contact force `contact` (world frame,
+/// N): what it executes there, and the imitation label of that state. Pressed against an
+/// obstacle ahead: a short reverse along the push; the path far to the side or behind: a
+/// tight turning arc that stays clear of obstacles by `sweep`; otherwise the path itself.
+pub fn expert_chunk_at(
+    map: &RobotMap,
+    grid: &CostGrid,
+    field: &CostToGo,
+    sweep: f64,
+    p: [f64; 2],
+    yaw: f64,
+    contact: [f64; 2],
+) -> Vec<[f64; 2]> {
     let (s, c) = yaw.sin_cos();
-    // Pressed against an obstacle ahead: back out along the push it feels, then replan.
-    let f = env.contact_force(i);
+    let f = contact;
     let norm = f[0].hypot(f[1]);
     let push = [
         (c * f[0] + s * f[1]) / norm.max(1e-9),
@@ -133,7 +181,7 @@ fn expert_chunk(
     {
         let bearing = ahead[1].atan2(ahead[0]);
         if bearing.abs() > TURN_FIRST {
-            return clear_turn(env, i, map, p, yaw, bearing);
+            return clear_turn(map, sweep, p, yaw, bearing);
         }
     }
     path_chunk(&line)
@@ -142,17 +190,7 @@ fn expert_chunk(
 /// The first turning arc towards `bearing` that stays in free space: forwards on the near
 /// side, backwards with the same turn, then the long way round; the near forward arc when
 /// none is clear.
-fn clear_turn(
-    env: &VecEnv,
-    i: usize,
-    map: &RobotMap,
-    p: [f64; 2],
-    yaw: f64,
-    bearing: f64,
-) -> Vec<[f64; 2]> {
-    // A turning body sweeps the circle through its corners.
-    let [hx, hy] = env.embodiment(i).locomotion.collider_half_extents;
-    let sweep = 0.9 * hx.hypot(hy);
+fn clear_turn(map: &RobotMap, sweep: f64, p: [f64; 2], yaw: f64, bearing: f64) -> Vec<[f64; 2]> {
     let side = bearing.signum();
     let angle = bearing.abs();
     let long_way = std::f64::consts::TAU - angle;

@@ -5,7 +5,8 @@
 //! episode's cost-to-go field: Δ = cost-to-go now − cost-to-go at the point the robot would
 //! reach in one macro step at full speed (the Δ of REFERENCE §5's φ, without the physics).
 //! A critic that knows where the goal is ranks the candidates like Δ (Spearman ρ near 1);
-//! one that does not gives ρ near 0. The filtering head is the baseline on the same states.
+//! one that does not gives ρ near 0. The filtering head is the baseline on the same states;
+//! without a critic (a pretrained base checkpoint) it is all the probe reports.
 
 use candle_core::Tensor;
 use rayon::prelude::*;
@@ -44,13 +45,13 @@ pub struct ProbeConfig {
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
 pub struct ProbeReport {
     pub states: usize,
-    /// Spearman ρ between the candidates' progress Δ and their min(Q1, Q2), and their
-    /// filtering score.
-    pub rho_q: f64,
+    /// Spearman ρ between the candidates' progress Δ and their min(Q1, Q2) (`None`
+    /// without a critic), and their filtering score.
+    pub rho_q: Option<f64>,
     pub rho_filter: f64,
     /// Share of the policy's candidates whose Q (filtering score) is below the oracle
     /// chunk's: 1 = the oracle's chunk always ranks first.
-    pub oracle_above_q: f64,
+    pub oracle_above_q: Option<f64>,
     pub oracle_above_filter: f64,
     /// The same share measured by Δ itself: how much better the oracle's chunk really is.
     pub oracle_above_progress: f64,
@@ -63,7 +64,7 @@ pub struct ProbeReport {
     pub length_candidates: f64,
     pub length_oracle: f64,
     /// Mean within-state std of Q over the candidates.
-    pub q_spread: f64,
+    pub q_spread: Option<f64>,
 }
 
 /// Average ranks (ties share their mean rank).
@@ -143,7 +144,7 @@ pub fn path_length(chunk: &[[f64; 2]]) -> f64 {
 struct StateStats {
     rho_q: Option<f64>,
     rho_filter: Option<f64>,
-    oracle_above_q: f64,
+    oracle_above_q: Option<f64>,
     oracle_above_filter: f64,
     oracle_above_progress: f64,
     progress_candidates: f64,
@@ -151,11 +152,12 @@ struct StateStats {
     blocked: f64,
     length_candidates: f64,
     length_oracle: f64,
-    q_spread: f64,
+    q_spread: Option<f64>,
 }
 
-/// Means over the states (ρ over the states where it is defined).
-fn report(states: &[StateStats]) -> ProbeReport {
+/// Means over the states (ρ over the states where it is defined; the Q figures `None`
+/// without a critic).
+fn report(states: &[StateStats], with_critic: bool) -> ProbeReport {
     let n = states.len().max(1) as f64;
     let mean = |f: fn(&StateStats) -> f64| states.iter().map(f).sum::<f64>() / n;
     let mean_defined = |f: fn(&StateStats) -> Option<f64>| {
@@ -164,9 +166,9 @@ fn report(states: &[StateStats]) -> ProbeReport {
     };
     ProbeReport {
         states: states.len(),
-        rho_q: mean_defined(|s| s.rho_q),
+        rho_q: with_critic.then(|| mean_defined(|s| s.rho_q)),
         rho_filter: mean_defined(|s| s.rho_filter),
-        oracle_above_q: mean(|s| s.oracle_above_q),
+        oracle_above_q: with_critic.then(|| mean_defined(|s| s.oracle_above_q)),
         oracle_above_filter: mean(|s| s.oracle_above_filter),
         oracle_above_progress: mean(|s| s.oracle_above_progress),
         progress_candidates: mean(|s| s.progress_candidates),
@@ -174,15 +176,16 @@ fn report(states: &[StateStats]) -> ProbeReport {
         blocked: mean(|s| s.blocked),
         length_candidates: mean(|s| s.length_candidates),
         length_oracle: mean(|s| s.length_oracle),
-        q_spread: mean(|s| s.q_spread),
+        q_spread: with_critic.then(|| mean_defined(|s| s.q_spread)),
     }
 }
 
-/// Probes `critic` (and `policy`'s filtering head) on the states of oracle rollouts.
-/// Deterministic for a config: the oracle, the scenes and the sampling seeds are fixed.
+/// Probes `critic` (when there is one) and `policy`'s filtering head on the states of oracle
+/// rollouts. Deterministic for a config: the oracle, the scenes and the sampling seeds are
+/// fixed.
 pub fn probe(
     policy: &Policy,
-    critic: &TwinCritic,
+    critic: Option<&TwinCritic>,
     config: &ProbeConfig,
 ) -> Result<ProbeReport, EnvError> {
     if config.envs == 0 || config.decisions == 0 || config.candidates < 2 {
@@ -208,12 +211,15 @@ pub fn probe(
             probe_env(policy, critic, config, &mut env, k as u64)
         })
         .collect::<Result<Vec<Vec<StateStats>>, EnvError>>()?;
-    Ok(report(&per_job.into_iter().flatten().collect::<Vec<_>>()))
+    Ok(report(
+        &per_job.into_iter().flatten().collect::<Vec<_>>(),
+        critic.is_some(),
+    ))
 }
 
 fn probe_env(
     policy: &Policy,
-    critic: &TwinCritic,
+    critic: Option<&TwinCritic>,
     config: &ProbeConfig,
     env: &mut VecEnv,
     job: u64,
@@ -254,9 +260,13 @@ fn probe_env(
             .repeat_interleave(per_state)
             .map_err(env_err)?;
         let q = critic
-            .q_min(&memory, &x)
-            .and_then(|t| Ok(t.to_vec1::<f32>()?))
-            .map_err(env_err)?;
+            .map(|critic| {
+                critic
+                    .q_min(&memory, &x)
+                    .and_then(|t| Ok(t.to_vec1::<f32>()?))
+                    .map_err(env_err)
+            })
+            .transpose()?;
         let filter = policy
             .score(&memory, &x)
             .and_then(|t| Ok(t.to_vec1::<f32>()?))
@@ -288,7 +298,7 @@ fn probe_env(
                     .map(|&x| f64::from(x))
                     .collect()
             };
-            let (qs, fs) = (of_state(&q), of_state(&filter));
+            let (qs, fs) = (q.as_deref().map(of_state), of_state(&filter));
             let n = config.candidates;
             let (cand_progress, oracle_progress) = (&progress[..n], progress[n]);
             if !now.is_finite() || !oracle_progress.is_finite() {
@@ -300,11 +310,10 @@ fn probe_env(
                 .filter(|d| d.is_finite())
                 .collect();
             let lengths: Vec<f64> = chunks[i].iter().map(|ch| path_length(ch)).collect();
-            let q_mean = qs[..n].iter().sum::<f64>() / n as f64;
             stats.push(StateStats {
-                rho_q: spearman(cand_progress, &qs[..n]),
+                rho_q: qs.as_ref().and_then(|qs| spearman(cand_progress, &qs[..n])),
                 rho_filter: spearman(cand_progress, &fs[..n]),
-                oracle_above_q: share_below(qs[n], &qs[..n]),
+                oracle_above_q: qs.as_ref().map(|qs| share_below(qs[n], &qs[..n])),
                 oracle_above_filter: share_below(fs[n], &fs[..n]),
                 oracle_above_progress: share_below(oracle_progress, cand_progress),
                 progress_candidates: finite.iter().sum::<f64>() / finite.len().max(1) as f64,
@@ -312,8 +321,10 @@ fn probe_env(
                 blocked: (n - finite.len()) as f64 / n as f64,
                 length_candidates: lengths[..n].iter().sum::<f64>() / n as f64,
                 length_oracle: lengths[n],
-                q_spread: (qs[..n].iter().map(|v| (v - q_mean).powi(2)).sum::<f64>() / n as f64)
-                    .sqrt(),
+                q_spread: qs.as_ref().map(|qs| {
+                    let q_mean = qs[..n].iter().sum::<f64>() / n as f64;
+                    (qs[..n].iter().map(|v| (v - q_mean).powi(2)).sum::<f64>() / n as f64).sqrt()
+                }),
             });
         }
         env.step(&oracle_chunks)?;

@@ -167,13 +167,22 @@ pub(crate) fn first_scenes(split: Split, n: Option<usize>) -> Vec<split::SceneEn
 
 /// Runs `planner` on every (scene, robot) of the config, scenes in parallel.
 pub fn evaluate(planner: &dyn Planner, config: &EvalConfig) -> Result<EvalReport, EnvError> {
+    evaluate_on(planner, &first_scenes(config.split, config.scenes), config)
+}
+
+/// Like [`evaluate`] on the given scenes (the config's split and scene count unused): the
+/// held-out train scenes of pretraining, for example.
+pub fn evaluate_on(
+    planner: &dyn Planner,
+    scenes: &[split::SceneEntry],
+    config: &EvalConfig,
+) -> Result<EvalReport, EnvError> {
     use rayon::prelude::*;
-    if config.episodes_per_scene == 0 || config.robots.is_empty() {
+    if config.episodes_per_scene == 0 || config.robots.is_empty() || scenes.is_empty() {
         return Err(EnvError::Config(
-            "evaluation needs at least one episode and robot".into(),
+            "evaluation needs at least one episode, robot and scene".into(),
         ));
     }
-    let scenes = first_scenes(config.split, config.scenes);
     let jobs: Vec<(usize, RobotId)> = (0..scenes.len())
         .flat_map(|k| config.robots.iter().map(move |&r| (k, r)))
         .collect();

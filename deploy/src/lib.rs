@@ -1,6 +1,8 @@
-//! Closed-loop evaluation with optional RTC guidance, and the NavDP-compatible HTTP server.
+//! Closed-loop evaluation with optional RTC guidance, DAgger rollouts for pretraining, and the
+//! NavDP-compatible HTTP server.
 
 pub mod critic_probe;
+pub mod dagger;
 pub mod eval;
 pub mod plan;
 pub mod policy_planner;

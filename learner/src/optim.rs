@@ -62,8 +62,12 @@ impl Adam {
             let Some(g) = grads.get(var.as_tensor()) else {
                 continue;
             };
-            *m = ((&*m * beta1)? + (g * (1.0 - beta1))?)?;
-            *v = ((&*v * beta2)? + (g.sqr()? * (1.0 - beta2))?)?;
+            // Gradients carry their backward graph (they are computed from tracked
+            // variables); detached moments keep one step's graph from holding every
+            // earlier one alive (it grew by ~5 MB per pretraining step).
+            let g = g.detach();
+            *m = ((&*m * beta1)? + (&g * (1.0 - beta1))?)?.detach();
+            *v = ((&*v * beta2)? + (g.sqr()? * (1.0 - beta2))?)?.detach();
             let update = ((&*m / c1)? / ((&*v / c2)?.sqrt()? + eps)?)?;
             var.set(&(var.as_tensor() - (update * lr)?)?)?;
         }

@@ -143,62 +143,135 @@ pub fn pretrain(
     policy: &Policy,
     data: &Dataset,
     config: &PretrainConfig,
-    mut progress: impl FnMut(usize, StepLoss),
+    progress: impl FnMut(usize, StepLoss),
 ) -> Result<Vec<StepLoss>, PretrainError> {
-    let c = policy.config();
-    if data.is_empty() || config.batch == 0 {
-        return Err(PretrainError::Data(
-            "pretraining needs a non-empty dataset and batch".into(),
-        ));
-    }
-    if (data.width as usize, data.height as usize) != (c.depth_width, c.depth_height) {
-        return Err(PretrainError::Data(format!(
-            "the dataset's depth is {}x{}, the policy's camera {}x{}",
-            data.width, data.height, c.depth_width, c.depth_height
-        )));
-    }
-    let device = policy.device().clone();
-    let vars = policy.trainable_vars(Mode::Pretrain)?;
-    let mut opt = Adam::new(vars.clone(), AdamConfig::default())?;
-    let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
-    // The nominal robot: pretraining data is embodiment-blind (REFERENCE §1).
-    let ids = Tensor::zeros(config.batch, candle_core::DType::U32, &device)?;
-    let mut losses = Vec::with_capacity(config.steps);
-    for step in 0..config.steps {
-        let index: Vec<usize> = (0..config.batch)
-            .map(|_| rng.random_range(0..data.len()))
-            .collect();
-        let batch = minibatch(data, &index, c.action_scale, &device)?;
-        let k = rng.random_range(0..c.diffusion_steps);
-        let noise: Vec<f32> = (0..batch.x0.elem_count())
-            .map(|_| standard_normal(&mut rng) as f32)
-            .collect();
-        let eps = Tensor::from_vec(noise, batch.x0.shape(), &device)?;
-        let x_k = policy.ddpm().add_noise(&batch.x0, &eps, k)?;
-        let memory = policy.encode_observation(&batch.depth, Some(&batch.goal))?;
-        let with_goal = policy.epsilon(&x_k, k, &memory, &ids, false)?;
-        let no_goal = policy.epsilon(&x_k, k, &memory.without_goal()?, &ids, false)?;
-        // Eq. L_dp for both branches on the same samples.
-        let denoise =
-            ((with_goal - &eps)?.sqr()?.mean_all()? + (no_goal - &eps)?.sqr()?.mean_all()?)?;
-        let predicted = policy.score(
-            &memory.repeat_interleave(SCORE_CANDIDATES)?,
-            &batch.candidates,
-        )?;
-        let score = (predicted - &batch.scores)?.sqr()?.mean_all()?;
-        let loss = (&denoise + (&score * config.score_weight)?)?;
-        let mut grads = loss.backward()?;
-        clip_grad_norm(&mut grads, &vars, config.grad_clip)?;
-        opt.step(&grads, config.lr_at(step))?;
-        let value = StepLoss {
-            denoise: denoise.to_scalar::<f32>()?,
-            score: score.to_scalar::<f32>()?,
-        };
-        losses.push(value);
-        progress(step, value);
-    }
+    let mut trainer = Pretrainer::new(policy, config.clone())?;
+    let losses = trainer.train(data, config.steps, config.seed, progress)?;
     policy.sync_ft_from_base()?;
     Ok(losses)
+}
+
+/// Pretraining in stages (the expert round, then DAgger rounds on a growing aggregate): one
+/// optimiser and one learning-rate schedule over `config.steps` steps in all.
+pub struct Pretrainer<'a> {
+    policy: &'a Policy,
+    vars: Vec<candle_core::Var>,
+    opt: Adam,
+    config: PretrainConfig,
+    /// Steps taken so far (the schedule's position).
+    step: usize,
+}
+
+impl<'a> Pretrainer<'a> {
+    pub fn new(
+        policy: &'a Policy,
+        config: PretrainConfig,
+    ) -> Result<Pretrainer<'a>, PretrainError> {
+        if config.batch == 0 {
+            return Err(PretrainError::Data(
+                "pretraining needs a batch of at least 1".into(),
+            ));
+        }
+        let vars = policy.trainable_vars(Mode::Pretrain)?;
+        let opt = Adam::new(vars.clone(), AdamConfig::default())?;
+        Ok(Pretrainer {
+            policy,
+            vars,
+            opt,
+            config,
+            step: 0,
+        })
+    }
+
+    /// Steps taken so far.
+    pub fn steps_taken(&self) -> usize {
+        self.step
+    }
+
+    /// The optimiser's moments and the schedule position, for resuming.
+    pub fn state(&self) -> (Vec<(String, Tensor)>, u64, usize) {
+        let (tensors, t) = self.opt.state("adam.");
+        (tensors, t, self.step)
+    }
+
+    /// Restores [`Pretrainer::state`].
+    pub fn load_state(
+        &mut self,
+        tensors: &[(String, Tensor)],
+        t: u64,
+        step: usize,
+    ) -> Result<(), PretrainError> {
+        self.opt
+            .load_state(tensors, "adam.", t)
+            .map_err(PretrainError::Data)?;
+        self.step = step;
+        Ok(())
+    }
+
+    /// `steps` more optimiser steps on `data`, minibatches, diffusion steps and noise drawn
+    /// from `seed`; calls `progress(step, loss)` with the global step after each. The ft
+    /// decoder is not synced (call [`Policy::sync_ft_from_base`] before using the policy).
+    pub fn train(
+        &mut self,
+        data: &Dataset,
+        steps: usize,
+        seed: u64,
+        mut progress: impl FnMut(usize, StepLoss),
+    ) -> Result<Vec<StepLoss>, PretrainError> {
+        let (policy, config) = (self.policy, &self.config);
+        let c = policy.config();
+        if data.is_empty() {
+            return Err(PretrainError::Data(
+                "pretraining needs a non-empty dataset".into(),
+            ));
+        }
+        if (data.width as usize, data.height as usize) != (c.depth_width, c.depth_height) {
+            return Err(PretrainError::Data(format!(
+                "the dataset's depth is {}x{}, the policy's camera {}x{}",
+                data.width, data.height, c.depth_width, c.depth_height
+            )));
+        }
+        let device = policy.device().clone();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        // The nominal robot: pretraining data is embodiment-blind (REFERENCE §1).
+        let ids = Tensor::zeros(config.batch, candle_core::DType::U32, &device)?;
+        let mut losses = Vec::with_capacity(steps);
+        for _ in 0..steps {
+            let index: Vec<usize> = (0..config.batch)
+                .map(|_| rng.random_range(0..data.len()))
+                .collect();
+            let batch = minibatch(data, &index, c.action_scale, &device)?;
+            let k = rng.random_range(0..c.diffusion_steps);
+            let noise: Vec<f32> = (0..batch.x0.elem_count())
+                .map(|_| standard_normal(&mut rng) as f32)
+                .collect();
+            let eps = Tensor::from_vec(noise, batch.x0.shape(), &device)?;
+            let x_k = policy.ddpm().add_noise(&batch.x0, &eps, k)?;
+            let memory = policy.encode_observation(&batch.depth, Some(&batch.goal))?;
+            let with_goal = policy.epsilon(&x_k, k, &memory, &ids, false)?;
+            let no_goal = policy.epsilon(&x_k, k, &memory.without_goal()?, &ids, false)?;
+            // Eq. L_dp for both branches on the same samples.
+            let denoise =
+                ((with_goal - &eps)?.sqr()?.mean_all()? + (no_goal - &eps)?.sqr()?.mean_all()?)?;
+            let predicted = policy.score(
+                &memory.repeat_interleave(SCORE_CANDIDATES)?,
+                &batch.candidates,
+            )?;
+            let score = (predicted - &batch.scores)?.sqr()?.mean_all()?;
+            let loss = (&denoise + (&score * config.score_weight)?)?;
+            let mut grads = loss.backward()?;
+            clip_grad_norm(&mut grads, &self.vars, config.grad_clip)?;
+            self.opt.step(&grads, config.lr_at(self.step))?;
+            let value = StepLoss {
+                denoise: denoise.to_scalar::<f32>()?,
+                score: score.to_scalar::<f32>()?,
+            };
+            losses.push(value);
+            progress(self.step, value);
+            self.step += 1;
+        }
+        Ok(losses)
+    }
 }
 
 #[cfg(test)]

@@ -140,6 +140,16 @@ impl PolicyConfig {
         }
     }
 
+    /// What `xnavdp pretrain` trains: the default shapes with the goal in units of 5 m, so
+    /// the goal encoder's input spans ±5 instead of the unit disc and the goal token varies
+    /// as much as the observation tokens do (docs/RESULTS.md, "A base worth post-training").
+    pub fn pretrain() -> PolicyConfig {
+        PolicyConfig {
+            goal_scale_m: 5.0,
+            ..PolicyConfig::default()
+        }
+    }
+
     /// Checks that every size is usable and the sizes agree with each other.
     pub fn validate(&self) -> Result<(), PolicyError> {
         let bad = |msg: String| Err(PolicyError::InvalidConfig(msg));

@@ -1,0 +1,347 @@
+//! DAgger rounds of imitation pretraining (docs/METHOD.md, "DAgger"): closed-loop rollouts
+//! of the current policy on the train scenes with the nominal robot, executed as the
+//! evaluator executes them (a new chunk every `latency_s`), every visited state labelled with
+//! the oracle's chunk from the pose the robot reached — pressed against a wall, facing away
+//! from the goal, in a dead end — and, with probability β per decision, the oracle's chunk
+//! executed instead of the policy's (β-mixing, Ross et al. 2011). Beside each label the
+//! policy's own samples are scored ([`xnavdp_actor::dataset::chunk_score`]), so the filtering
+//! score learns to rank what it ranks at inference.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use xnavdp_actor::embodiment::Embodiment;
+use xnavdp_actor::env::{EnvConfig, EnvError, VecEnv};
+use xnavdp_actor::oracle::Oracle;
+use xnavdp_actor::rollout::run_first_episodes;
+use xnavdp_policy::dataset::{CHUNK_LEN, Dataset, SCORE_CANDIDATES};
+use xnavdp_policy::model::Policy;
+use xnavdp_scenes::RobotId;
+use xnavdp_scenes::split::SceneEntry;
+
+use crate::plan::plan;
+use crate::policy_planner::{env_err, observation_batch};
+
+/// How the DAgger rounds run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DaggerConfig {
+    /// Rounds after the expert-data round.
+    pub rounds: usize,
+    /// β of round 1, the probability that the oracle drives a decision; round r uses
+    /// β₁ · decay^(r − 1).
+    pub beta: f64,
+    pub beta_decay: f64,
+    /// Envs per scene in a round (each runs at least one episode).
+    pub envs_per_scene: usize,
+    /// The policy's samples per decision: the best by its filtering score is executed, as
+    /// in evaluation, and the first [`SCORE_CANDIDATES`] − 1 are scored as candidates.
+    pub candidates: usize,
+    /// Record every n-th decision of an env (consecutive decisions 0.4 s apart are near
+    /// duplicates).
+    pub record_every: usize,
+    /// Seconds each chunk runs before the next replaces it (the evaluator's latency).
+    pub latency_s: f64,
+    /// Optimiser steps on the aggregate after each round.
+    pub steps_per_round: usize,
+}
+
+impl Default for DaggerConfig {
+    fn default() -> Self {
+        DaggerConfig {
+            rounds: 0,
+            beta: 0.5,
+            beta_decay: 0.5,
+            envs_per_scene: 3,
+            candidates: 4,
+            record_every: 2,
+            latency_s: 0.4,
+            steps_per_round: 2000,
+        }
+    }
+}
+
+impl DaggerConfig {
+    /// β of round `r` (1-based); round 0 is the expert's data (β = 1).
+    pub fn beta_at(&self, r: usize) -> f64 {
+        if r == 0 {
+            return 1.0;
+        }
+        (self.beta * self.beta_decay.powi(r as i32 - 1)).clamp(0.0, 1.0)
+    }
+
+    /// A clear message for values no round can run with.
+    pub fn validate(&self) -> Result<(), String> {
+        let unit = |x: f64| (0.0..=1.0).contains(&x);
+        if !unit(self.beta) || !unit(self.beta_decay) {
+            return Err(format!(
+                "dagger beta {} and beta_decay {} must lie in [0, 1]",
+                self.beta, self.beta_decay
+            ));
+        }
+        if self.envs_per_scene == 0 || self.record_every == 0 {
+            return Err("dagger envs_per_scene and record_every must be at least 1".into());
+        }
+        if self.candidates < SCORE_CANDIDATES - 1 {
+            return Err(format!(
+                "dagger candidates must be at least {} (the scored samples)",
+                SCORE_CANDIDATES - 1
+            ));
+        }
+        if self.latency_s.is_nan() || self.latency_s <= 0.0 {
+            return Err(format!("dagger latency_s {} must be > 0", self.latency_s));
+        }
+        Ok(())
+    }
+}
+
+/// What one round's rollouts did.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct RoundStats {
+    /// First episodes of every env, and how many reached the goal (under β-mixing).
+    pub episodes: usize,
+    pub successes: usize,
+    /// Decisions the oracle and the policy drove.
+    pub expert_decisions: usize,
+    pub policy_decisions: usize,
+    /// Samples recorded, and how many of them the robot was touching an obstacle in.
+    pub samples: usize,
+    pub in_contact: usize,
+}
+
+impl RoundStats {
+    fn add(&mut self, o: &RoundStats) {
+        self.episodes += o.episodes;
+        self.successes += o.successes;
+        self.expert_decisions += o.expert_decisions;
+        self.policy_decisions += o.policy_decisions;
+        self.samples += o.samples;
+        self.in_contact += o.in_contact;
+    }
+}
+
+fn to_f32<T: Copy + Into<f64>>(chunk: &[[T; 2]]) -> [[f32; 2]; CHUNK_LEN] {
+    let mut wp = [[0.0f32; 2]; CHUNK_LEN];
+    for (dst, src) in wp.iter_mut().zip(chunk) {
+        *dst = [src[0].into() as f32, src[1].into() as f32];
+    }
+    wp
+}
+
+/// One round on `scenes` (index in the split, entry) with the oracle driving with
+/// probability `beta`: the labelled states and what the rollouts did. Deterministic in
+/// (`seed`, the scenes, the policy).
+pub fn collect(
+    policy: &Policy,
+    scenes: &[(usize, SceneEntry)],
+    beta: f64,
+    config: &DaggerConfig,
+    seed: u64,
+) -> Result<(Dataset, RoundStats), EnvError> {
+    use rayon::prelude::*;
+    config.validate().map_err(EnvError::Config)?;
+    let parts: Vec<(Dataset, RoundStats)> = scenes
+        .par_iter()
+        .map(|(k, entry)| {
+            let scene_seed = seed.wrapping_mul(1_000_003).wrapping_add(*k as u64);
+            scene_round(policy, entry, beta, config, scene_seed)
+        })
+        .collect::<Result<_, _>>()?;
+    let c = policy.config();
+    let mut data = Dataset::new(c.depth_width as u32, c.depth_height as u32);
+    let mut stats = RoundStats::default();
+    for (d, s) in parts {
+        data.extend(d);
+        stats.add(&s);
+    }
+    Ok((data, stats))
+}
+
+fn scene_round(
+    policy: &Policy,
+    entry: &SceneEntry,
+    beta: f64,
+    config: &DaggerConfig,
+    seed: u64,
+) -> Result<(Dataset, RoundStats), EnvError> {
+    let env_config = EnvConfig {
+        envs: config.envs_per_scene,
+        render_depth: true,
+        seed,
+        ..EnvConfig::default()
+    };
+    let mut env = VecEnv::new(
+        entry.generate(),
+        env_config,
+        &[Embodiment::builtin(RobotId::Dingo)],
+    )?;
+    let mut oracle = Oracle::new();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xda66e7);
+    let c = policy.config();
+    let mut data = Dataset::new(c.depth_width as u32, c.depth_height as u32);
+    let mut stats = RoundStats::default();
+    let mut decision = 0usize;
+    let outcomes = run_first_episodes(&mut env, config.latency_s, |env| {
+        let (depth, goals, ids) = observation_batch(policy, env)?;
+        let call_seed = rng.random::<u64>();
+        let decided = plan(
+            policy,
+            &depth,
+            Some(&goals),
+            &ids,
+            config.candidates,
+            call_seed,
+            None,
+        )
+        .map_err(env_err)?;
+        let chosen = decided.chosen();
+        let record = decision.is_multiple_of(config.record_every);
+        decision += 1;
+        let observations = env.observations();
+        let mut chunks = Vec::with_capacity(env.len());
+        for (i, policy_chunk) in chosen.into_iter().enumerate() {
+            let expert = oracle.chunk(env, i);
+            if record {
+                let own = decided.candidates[i]
+                    .iter()
+                    .take(SCORE_CANDIDATES - 1)
+                    .map(|c| {
+                        c.iter()
+                            .map(|q| [f64::from(q[0]), f64::from(q[1])])
+                            .collect()
+                    });
+                let scored: Vec<Vec<[f64; 2]>> =
+                    std::iter::once(expert.clone()).chain(own).collect();
+                if let Some(scores) = oracle.score_chunks(env, i, &scored) {
+                    let o = observations[i];
+                    data.depth_mm.extend(
+                        o.depth
+                            .iter()
+                            .map(|&d| (d * 1000.0).round().clamp(0.0, 65535.0) as u16),
+                    );
+                    data.goals.push(o.goal);
+                    data.waypoints.push(to_f32(&expert));
+                    for (chunk, score) in scored.iter().zip(scores) {
+                        data.candidates.push(to_f32(chunk));
+                        data.scores.push(score);
+                    }
+                    stats.samples += 1;
+                    let f = env.contact_force(i);
+                    stats.in_contact += usize::from(f[0].hypot(f[1]) > 1e-6);
+                }
+            }
+            if rng.random_bool(beta) {
+                stats.expert_decisions += 1;
+                chunks.push(expert);
+            } else {
+                stats.policy_decisions += 1;
+                chunks.push(policy_chunk);
+            }
+        }
+        Ok(chunks)
+    })?;
+    stats.episodes = outcomes.len();
+    stats.successes = outcomes.iter().filter(|o| o.success).count();
+    Ok((data, stats))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+    use xnavdp_actor::dataset::{DatasetConfig, generate};
+    use xnavdp_policy::config::PolicyConfig;
+    use xnavdp_scenes::split::{self, Split};
+
+    #[test]
+    fn beta_decays_per_round_and_bad_configs_are_refused() {
+        let c = DaggerConfig {
+            beta: 0.6,
+            beta_decay: 0.5,
+            ..DaggerConfig::default()
+        };
+        assert_eq!(c.beta_at(0), 1.0);
+        assert!((c.beta_at(1) - 0.6).abs() < 1e-12);
+        assert!((c.beta_at(3) - 0.15).abs() < 1e-12);
+        assert!(c.validate().is_ok());
+        let bad = [
+            DaggerConfig {
+                beta: 1.5,
+                ..c.clone()
+            },
+            DaggerConfig {
+                envs_per_scene: 0,
+                ..c.clone()
+            },
+            DaggerConfig {
+                candidates: 1,
+                ..c.clone()
+            },
+            DaggerConfig {
+                latency_s: f64::NAN,
+                ..c.clone()
+            },
+        ];
+        for b in bad {
+            assert!(b.validate().is_err(), "{b:?}");
+        }
+    }
+
+    /// The nearest valid depth reading of sample `i` (m).
+    fn nearest(data: &Dataset, i: usize) -> f32 {
+        let n = (data.width * data.height) as usize;
+        data.depth_mm[i * n..(i + 1) * n]
+            .iter()
+            .filter(|&&d| d > 0)
+            .map(|&d| f32::from(d) / 1000.0)
+            .fold(f32::INFINITY, f32::min)
+    }
+
+    #[test]
+    fn a_round_on_one_scene_is_seeded_and_adds_states_the_expert_data_lacks() {
+        let policy = Policy::new(PolicyConfig::tiny(), &Device::Cpu).unwrap();
+        let scene = split::entries(Split::Train).remove(0);
+        let config = DaggerConfig {
+            envs_per_scene: 2,
+            ..DaggerConfig::default()
+        };
+        let scenes = [(0, scene)];
+        let (data, stats) = collect(&policy, &scenes, 0.3, &config, 7).unwrap();
+        assert_eq!(stats.episodes, 2);
+        assert_eq!(stats.samples, data.len());
+        assert!(stats.policy_decisions > stats.expert_decisions);
+        assert_eq!(data.candidates.len(), data.len() * SCORE_CANDIDATES);
+        let (again, _) = collect(&policy, &scenes, 0.3, &config, 7).unwrap();
+        assert_eq!(data, again);
+        // The expert's data on the same scene keeps to the passages; the untrained policy
+        // drives where it never goes.
+        let expert = generate(&DatasetConfig {
+            max_scenes: Some(1),
+            ..DatasetConfig::default()
+        })
+        .unwrap();
+        let closest = (0..expert.len())
+            .map(|i| nearest(&expert, i))
+            .fold(f32::INFINITY, f32::min);
+        let closer = (0..data.len())
+            .filter(|&i| nearest(&data, i) < closest)
+            .count();
+        assert!(
+            closer > 0,
+            "no state nearer an obstacle than the expert's {closest} m"
+        );
+        // Every state is labelled with the oracle's chunk, which scores first among the
+        // scored candidates on most states.
+        let best = (0..data.len())
+            .filter(|&i| {
+                let (_, s) = data.scored(i);
+                s[1..].iter().all(|&x| s[0] >= x)
+            })
+            .count();
+        assert!(
+            best * 2 > data.len(),
+            "expert best on {best} of {}",
+            data.len()
+        );
+    }
+}
