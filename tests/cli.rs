@@ -684,11 +684,12 @@ fn probe_critic_reports_a_deterministic_ranking_and_the_filtering_score_alone_of
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let trained = root.join("checkpoints/xnavdp-tiny-gqrm.safetensors");
     let dir = tempfile::tempdir().unwrap();
-    let run = |json: &Path| {
-        let o = xnavdp(&[
+    // One home and one commercial scene, Dingo, one env.
+    let probe = |checkpoint: &Path, decisions: &str, json: &Path| {
+        xnavdp(&[
             "probe-critic",
             "--checkpoint",
-            trained.to_str().unwrap(),
+            checkpoint.to_str().unwrap(),
             "--scenes",
             "1",
             "--robots",
@@ -696,10 +697,13 @@ fn probe_critic_reports_a_deterministic_ranking_and_the_filtering_score_alone_of
             "--envs",
             "1",
             "--decisions",
-            "3",
+            decisions,
             "--json",
             json.to_str().unwrap(),
-        ]);
+        ])
+    };
+    let run = |json: &Path| {
+        let o = probe(&trained, "3", json);
         assert!(o.status.success(), "{}", stderr(&o));
         std::fs::read_to_string(json).unwrap()
     };
@@ -728,21 +732,7 @@ fn probe_critic_reports_a_deterministic_ranking_and_the_filtering_score_alone_of
     // A base checkpoint has no critic: the filtering score's figures only.
     let pretrained = root.join("checkpoints/navdp-tiny.safetensors");
     let json = dir.path().join("base.json");
-    let o = xnavdp(&[
-        "probe-critic",
-        "--checkpoint",
-        pretrained.to_str().unwrap(),
-        "--scenes",
-        "1",
-        "--robots",
-        "dingo",
-        "--envs",
-        "1",
-        "--decisions",
-        "2",
-        "--json",
-        json.to_str().unwrap(),
-    ]);
+    let o = probe(&pretrained, "2", &json);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(
         stderr(&o).contains("no critic in this checkpoint"),
