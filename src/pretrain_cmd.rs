@@ -329,7 +329,12 @@ pub fn run(args: PretrainArgs) -> Result<()> {
         } else {
             config.dagger.steps_per_round
         };
-        let losses = train_round(&mut trainer, &data, steps, &config, round, start)?;
+        let seed = config
+            .train
+            .seed
+            .wrapping_mul(1_000_003)
+            .wrapping_add(round as u64);
+        let losses = train_round(&mut trainer, &data, steps, &schedule, seed, round, start)?;
         append_losses(&files.losses(), trainer.steps_taken() - steps, &losses)?;
         policy.sync_ft_from_base()?;
         save_round(&files, round, &policy, &trainer, &config, data.len())?;
@@ -392,11 +397,13 @@ pub fn run(args: PretrainArgs) -> Result<()> {
     Ok(())
 }
 
+/// One round's `steps` on `data` with progress output; `schedule` is the whole run's.
 fn train_round(
     trainer: &mut Pretrainer<'_>,
     data: &Dataset,
     steps: usize,
-    config: &RunConfig,
+    schedule: &PretrainConfig,
+    seed: u64,
     round: usize,
     start: Instant,
 ) -> Result<Vec<StepLoss>> {
@@ -406,16 +413,7 @@ fn train_round(
     // Without a terminal the bar is hidden: print a line every 5 % for logs instead.
     let every = (steps / 20).max(1);
     let offset = trainer.steps_taken();
-    let total = config.train.steps + config.dagger.rounds * config.dagger.steps_per_round;
-    let schedule = PretrainConfig {
-        steps: total,
-        ..config.train.clone()
-    };
-    let seed = config
-        .train
-        .seed
-        .wrapping_mul(1_000_003)
-        .wrapping_add(round as u64);
+    let total = schedule.steps;
     let losses = trainer.train(data, steps, seed, |step, loss| {
         let done = step + 1 - offset;
         bar.set_position(done as u64);

@@ -201,7 +201,8 @@ fn score_candidates(expert: &[[f64; 2]], rng: &mut ChaCha8Rng) -> Vec<Vec<[f64; 
     out
 }
 
-fn to_f32(chunk: &[[f64; 2]]) -> [[f32; 2]; CHUNK_LEN] {
+/// A robot-frame chunk as the dataset stores it (the first [`CHUNK_LEN`] waypoints, f32).
+pub fn to_f32(chunk: &[[f64; 2]]) -> [[f32; 2]; CHUNK_LEN] {
     let mut wp = [[0.0f32; 2]; CHUNK_LEN];
     for (dst, src) in wp.iter_mut().zip(chunk) {
         *dst = [src[0] as f32, src[1] as f32];
@@ -270,11 +271,7 @@ fn scene_samples(
                 &CameraPose::mounted(&embodiment.body, p[0], p[1], yaw),
                 &mut image,
             )?;
-            out.depth_mm.extend(
-                image
-                    .iter()
-                    .map(|&d| (d * 1000.0).round().clamp(0.0, 65535.0) as u16),
-            );
+            out.push_depth_m(&image);
             let (s, c) = yaw.sin_cos();
             let (dx, dy) = (episode.goal[0] - p[0], episode.goal[1] - p[1]);
             out.goals

@@ -10,11 +10,12 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
+use xnavdp_actor::dataset::to_f32;
 use xnavdp_actor::embodiment::Embodiment;
 use xnavdp_actor::env::{EnvConfig, EnvError, VecEnv};
 use xnavdp_actor::oracle::Oracle;
 use xnavdp_actor::rollout::run_first_episodes;
-use xnavdp_policy::dataset::{CHUNK_LEN, Dataset, SCORE_CANDIDATES};
+use xnavdp_policy::dataset::{Dataset, SCORE_CANDIDATES};
 use xnavdp_policy::model::Policy;
 use xnavdp_scenes::RobotId;
 use xnavdp_scenes::split::SceneEntry;
@@ -120,14 +121,6 @@ impl RoundStats {
     }
 }
 
-fn to_f32<T: Copy + Into<f64>>(chunk: &[[T; 2]]) -> [[f32; 2]; CHUNK_LEN] {
-    let mut wp = [[0.0f32; 2]; CHUNK_LEN];
-    for (dst, src) in wp.iter_mut().zip(chunk) {
-        *dst = [src[0].into() as f32, src[1].into() as f32];
-    }
-    wp
-}
-
 /// One round on `scenes` (index in the split, entry) with the oracle driving with
 /// probability `beta`: the labelled states and what the rollouts did. Deterministic in
 /// (`seed`, the scenes, the policy).
@@ -214,11 +207,7 @@ fn scene_round(
                     std::iter::once(expert.clone()).chain(own).collect();
                 if let Some(scores) = oracle.score_chunks(env, i, &scored) {
                     let o = observations[i];
-                    data.depth_mm.extend(
-                        o.depth
-                            .iter()
-                            .map(|&d| (d * 1000.0).round().clamp(0.0, 65535.0) as u16),
-                    );
+                    data.push_depth_m(&o.depth);
                     data.goals.push(o.goal);
                     data.waypoints.push(to_f32(&expert));
                     for (chunk, score) in scored.iter().zip(scores) {

@@ -85,6 +85,15 @@ impl Dataset {
         self.scores.extend(other.scores);
     }
 
+    /// Appends one depth image given in metres (stored in millimetres, 0 = no reading).
+    pub fn push_depth_m(&mut self, depth: &[f32]) {
+        self.depth_mm.extend(
+            depth
+                .iter()
+                .map(|&d| (d * 1000.0).round().clamp(0.0, 65535.0) as u16),
+        );
+    }
+
     /// Sample `i`'s depth image in metres.
     pub fn depth_m(&self, i: usize) -> Vec<f32> {
         let n = (self.width * self.height) as usize;
