@@ -6,7 +6,7 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use xnavdp_deploy::critic_probe::{self, ProbeConfig};
 use xnavdp_deploy::eval::{EvalConfig, OraclePlanner, Planner, evaluate};
-use xnavdp_deploy::policy_planner::PolicyPlanner;
+use xnavdp_deploy::policy_planner::{Pick, PolicyPlanner};
 use xnavdp_deploy::rtc::RtcConfig;
 use xnavdp_policy::checkpoint;
 use xnavdp_policy::critic::TwinCritic;
@@ -44,6 +44,11 @@ pub struct EvalArgs {
     /// RTC guidance toward the previous chunk (REFERENCE §6, the reference's η and steps).
     #[arg(long, conflicts_with = "oracle")]
     rtc: bool,
+    /// Which candidate runs: `filter` (the policy's filtering score, as deployed),
+    /// `progress` (the oracle's label on the map: privileged, how good the candidates are
+    /// under a perfect selector) or `first` (no selection).
+    #[arg(long, default_value = "filter", conflicts_with = "oracle")]
+    pick: String,
     #[arg(long)]
     json: Option<PathBuf>,
     #[arg(long)]
@@ -66,12 +71,22 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let (planner, method): (Box<dyn Planner>, String) = match &args.checkpoint {
         Some(path) => {
             let policy = load_policy(path)?;
-            let mut planner = PolicyPlanner::new(policy, CANDIDATES, args.seed);
+            let pick: Pick = args.pick.parse().map_err(anyhow::Error::msg)?;
+            let mut planner = PolicyPlanner::new(policy, CANDIDATES, args.seed).with_pick(pick);
             if args.rtc {
                 planner = planner.with_rtc(RtcConfig::default());
             }
+            let selection = match pick {
+                Pick::Filter => format!("best of {CANDIDATES} samples by its filtering score"),
+                Pick::Progress => {
+                    format!(
+                        "best of {CANDIDATES} samples by the oracle's progress label: privileged"
+                    )
+                }
+                Pick::First => "the first sample".to_string(),
+            };
             let method = format!(
-                "policy {}{} (best of {CANDIDATES} samples by its filtering score)",
+                "policy {}{} ({selection})",
                 path.display(),
                 if args.rtc { " + RTC" } else { "" }
             );

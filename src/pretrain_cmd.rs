@@ -13,7 +13,7 @@ use xnavdp_actor::dataset::{DatasetConfig, generate};
 use xnavdp_deploy::dagger::{self, DaggerConfig, RoundStats};
 use xnavdp_deploy::eval::{EvalConfig, evaluate_on};
 use xnavdp_deploy::policy_planner::PolicyPlanner;
-use xnavdp_learner::pretrain::{PretrainConfig, Pretrainer, StepLoss};
+use xnavdp_learner::pretrain::{Draw, PretrainConfig, Pretrainer, StepLoss};
 use xnavdp_policy::config::PolicyConfig;
 use xnavdp_policy::dataset::Dataset;
 use xnavdp_policy::load::load_policy;
@@ -63,6 +63,9 @@ pub struct PretrainArgs {
     /// Override the preset's β of DAgger round 1 (the oracle's share of decisions).
     #[arg(long)]
     beta: Option<f64>,
+    /// Override the preset's share of every minibatch drawn from the DAgger rounds' states.
+    #[arg(long)]
+    dagger_share: Option<f64>,
     #[arg(long, default_value_t = 0)]
     seed: u64,
 }
@@ -202,20 +205,24 @@ pub fn run(args: PretrainArgs) -> Result<()> {
         if let Some(s) = args.steps {
             c.train.steps = s;
         }
-        if let Some(s) = args.steps_per_round {
-            c.dagger.steps_per_round = s;
-        }
-        if let Some(n) = args.dagger_envs {
-            c.dagger.envs_per_scene = n;
-        }
         if let Some(b) = args.beta {
             c.dagger.beta = b;
         }
         c.expert_data = args.data.clone();
         (c, None)
     };
+    // How the rounds still to come run may change on resume; what is done stays as it was.
     if let Some(r) = args.dagger_rounds {
         config.dagger.rounds = r;
+    }
+    if let Some(s) = args.steps_per_round {
+        config.dagger.steps_per_round = s;
+    }
+    if let Some(n) = args.dagger_envs {
+        config.dagger.envs_per_scene = n;
+    }
+    if let Some(s) = args.dagger_share {
+        config.dagger.share = s;
     }
     if config.dagger.rounds > 0 {
         config.dagger.validate().map_err(anyhow::Error::msg)?;
@@ -329,12 +336,11 @@ pub fn run(args: PretrainArgs) -> Result<()> {
         } else {
             config.dagger.steps_per_round
         };
-        let seed = config
-            .train
-            .seed
-            .wrapping_mul(1_000_003)
-            .wrapping_add(round as u64);
-        let losses = train_round(&mut trainer, &data, steps, &schedule, seed, round, start)?;
+        let draw = Draw {
+            from: expert_samples,
+            share: config.dagger.share,
+        };
+        let losses = train_round(&mut trainer, &data, draw, steps, &schedule, round, start)?;
         append_losses(&files.losses(), trainer.steps_taken() - steps, &losses)?;
         policy.sync_ft_from_base()?;
         save_round(&files, round, &policy, &trainer, &config, data.len())?;
@@ -401,12 +407,16 @@ pub fn run(args: PretrainArgs) -> Result<()> {
 fn train_round(
     trainer: &mut Pretrainer<'_>,
     data: &Dataset,
+    draw: Draw,
     steps: usize,
     schedule: &PretrainConfig,
-    seed: u64,
     round: usize,
     start: Instant,
 ) -> Result<Vec<StepLoss>> {
+    let seed = schedule
+        .seed
+        .wrapping_mul(1_000_003)
+        .wrapping_add(round as u64);
     let bar = ProgressBar::new(steps as u64).with_style(ProgressStyle::with_template(
         "{bar:30} {pos}/{len} steps  {msg}  [{elapsed_precise} < {eta_precise}]",
     )?);
@@ -414,7 +424,7 @@ fn train_round(
     let every = (steps / 20).max(1);
     let offset = trainer.steps_taken();
     let total = schedule.steps;
-    let losses = trainer.train(data, steps, seed, |step, loss| {
+    let losses = trainer.train(data, draw, steps, seed, |step, loss| {
         let done = step + 1 - offset;
         bar.set_position(done as u64);
         if bar.is_hidden() && (done.is_multiple_of(every) || done == steps) {

@@ -45,6 +45,9 @@ pub struct DaggerConfig {
     pub latency_s: f64,
     /// Optimiser steps on the aggregate after each round.
     pub steps_per_round: usize,
+    /// The share of every minibatch after round 1 drawn from the rounds' states (they are a
+    /// few percent of the aggregate: drawn uniformly, the policy would barely see them).
+    pub share: f64,
 }
 
 impl Default for DaggerConfig {
@@ -58,6 +61,7 @@ impl Default for DaggerConfig {
             record_every: 2,
             latency_s: 0.4,
             steps_per_round: 2000,
+            share: 0.5,
         }
     }
 }
@@ -74,10 +78,10 @@ impl DaggerConfig {
     /// A clear message for values no round can run with.
     pub fn validate(&self) -> Result<(), String> {
         let unit = |x: f64| (0.0..=1.0).contains(&x);
-        if !unit(self.beta) || !unit(self.beta_decay) {
+        if !unit(self.beta) || !unit(self.beta_decay) || !unit(self.share) {
             return Err(format!(
-                "dagger beta {} and beta_decay {} must lie in [0, 1]",
-                self.beta, self.beta_decay
+                "dagger beta {}, beta_decay {} and share {} must lie in [0, 1]",
+                self.beta, self.beta_decay, self.share
             ));
         }
         if self.envs_per_scene == 0 || self.record_every == 0 {
@@ -260,6 +264,10 @@ mod tests {
             },
             DaggerConfig {
                 envs_per_scene: 0,
+                ..c.clone()
+            },
+            DaggerConfig {
+                share: -0.1,
                 ..c.clone()
             },
             DaggerConfig {

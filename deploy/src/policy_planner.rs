@@ -5,21 +5,50 @@ use std::sync::Arc;
 
 use candle_core::Tensor;
 use xnavdp_actor::env::{EnvError, VecEnv};
+use xnavdp_actor::oracle::Oracle;
 use xnavdp_policy::model::Policy;
 
 use crate::eval::Planner;
 use crate::plan::plan;
 use crate::rtc::{ChunkMemory, Pose2, RtcConfig, guidance};
 
+/// Which of a decision's candidates is executed.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Pick {
+    /// The policy's filtering score's best (NavDP's selection; what deployment does).
+    #[default]
+    Filter,
+    /// The best by the oracle's filtering label (geodesic progress and safety on the map):
+    /// privileged, a diagnostic only — how far the candidates carry a perfect selector.
+    Progress,
+    /// The first sample: no selection at all.
+    First,
+}
+
+impl std::str::FromStr for Pick {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Pick, String> {
+        match s {
+            "filter" => Ok(Pick::Filter),
+            "progress" => Ok(Pick::Progress),
+            "first" => Ok(Pick::First),
+            other => Err(format!("unknown pick {other:?}: filter, progress or first")),
+        }
+    }
+}
+
 /// Samples `candidates` goal-conditioned chunks per env and executes the one the policy's
-/// filtering score rates highest (NavDP's selection among its own samples); with `rtc`, the
-/// candidates are guided toward what is left of each env's previous chunk.
+/// filtering score rates highest (NavDP's selection among its own samples; see [`Pick`] for
+/// the diagnostic alternatives); with `rtc`, the candidates are guided toward what is left
+/// of each env's previous chunk.
 pub struct PolicyPlanner {
     policy: Arc<Policy>,
     candidates: usize,
     seed: u64,
     calls: u64,
     rtc: Option<RtcConfig>,
+    pick: Pick,
+    oracle: Oracle,
     /// Per env: the episode it is in (start, goal) and its chunk memory.
     memories: Vec<([f64; 2], [f64; 2], ChunkMemory)>,
 }
@@ -32,8 +61,30 @@ impl PolicyPlanner {
             seed,
             calls: 0,
             rtc: None,
+            pick: Pick::Filter,
+            oracle: Oracle::new(),
             memories: Vec::new(),
         }
+    }
+
+    /// A fresh fork (see [`Planner::fork`]) executing the candidate `pick` chooses.
+    fn fork_with(&self, pick: Pick) -> PolicyPlanner {
+        PolicyPlanner {
+            policy: self.policy.clone(),
+            candidates: self.candidates,
+            seed: self.seed,
+            calls: 0,
+            rtc: self.rtc.clone(),
+            pick,
+            oracle: Oracle::new(),
+            memories: Vec::new(),
+        }
+    }
+
+    /// The same planner executing the candidate `pick` chooses.
+    pub fn with_pick(mut self, pick: Pick) -> PolicyPlanner {
+        self.pick = pick;
+        self
     }
 
     /// The same planner with RTC guidance.
@@ -95,14 +146,7 @@ pub(crate) fn observation_batch(
 
 impl Planner for PolicyPlanner {
     fn fork(&self) -> Box<dyn Planner> {
-        Box::new(PolicyPlanner {
-            policy: self.policy.clone(),
-            candidates: self.candidates,
-            seed: self.seed,
-            calls: 0,
-            rtc: self.rtc.clone(),
-            memories: Vec::new(),
-        })
+        Box::new(self.fork_with(self.pick))
     }
 
     fn needs_depth(&self) -> bool {
@@ -143,12 +187,79 @@ impl Planner for PolicyPlanner {
             guide.as_ref().and_then(|(_, g)| g.as_ref()),
         )
         .map_err(env_err)?;
-        let chosen = decision.chosen();
+        let chosen = match self.pick {
+            Pick::Filter => decision.chosen(),
+            Pick::First | Pick::Progress => {
+                let mut chosen = Vec::with_capacity(env.len());
+                for (i, candidates) in decision.candidates.iter().enumerate() {
+                    let candidates: Vec<Vec<[f64; 2]>> = candidates
+                        .iter()
+                        .map(|c| {
+                            c.iter()
+                                .map(|p| [f64::from(p[0]), f64::from(p[1])])
+                                .collect()
+                        })
+                        .collect();
+                    let j = match self.pick {
+                        Pick::Progress => self
+                            .oracle
+                            .score_chunks(env, i, &candidates)
+                            .and_then(|s| xnavdp_policy::perturb::argmax(&s))
+                            .unwrap_or(0),
+                        _ => 0,
+                    };
+                    chosen.push(candidates[j].clone());
+                }
+                chosen
+            }
+        };
         if let Some((poses, _)) = guide {
             for ((m, pose), chunk) in self.memories.iter_mut().zip(poses).zip(&chosen) {
                 m.2.commit(pose, chunk);
             }
         }
         Ok(chosen)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use xnavdp_actor::embodiment::Embodiment;
+    use xnavdp_actor::env::EnvConfig;
+    use xnavdp_policy::config::PolicyConfig;
+    use xnavdp_scenes::RobotId;
+    use xnavdp_scenes::split::{self, Split};
+
+    #[test]
+    fn the_progress_pick_runs_the_candidate_the_oracle_labels_best() {
+        let policy = Policy::new(PolicyConfig::tiny(), &candle_core::Device::Cpu).unwrap();
+        let entry = split::entries(Split::Train).remove(0);
+        let config = EnvConfig {
+            envs: 2,
+            seed: 3,
+            ..EnvConfig::default()
+        };
+        let env = VecEnv::new(
+            entry.generate(),
+            config,
+            &[Embodiment::builtin(RobotId::Dingo)],
+        )
+        .unwrap();
+        let planner = PolicyPlanner::new(policy, 8, 11);
+        // Same seed and call count: the three planners sample the same candidates.
+        let run = |pick| planner.fork_with(pick).plan(&env).unwrap();
+        let (filter, progress, first) = (run(Pick::Filter), run(Pick::Progress), run(Pick::First));
+        let mut oracle = Oracle::new();
+        for i in 0..env.len() {
+            let chunks = [progress[i].clone(), filter[i].clone(), first[i].clone()];
+            let labels = oracle.score_chunks(&env, i, &chunks).unwrap();
+            assert!(
+                labels[0] >= labels[1] && labels[0] >= labels[2],
+                "env {i}: progress pick {labels:?}"
+            );
+        }
+        assert_eq!("progress".parse::<Pick>(), Ok(Pick::Progress));
+        assert!("best".parse::<Pick>().is_err());
     }
 }

@@ -1030,8 +1030,8 @@ mod tests {
             states: 8,
             top_k: 8,
             temperature_mode: TemperatureMode::Fixed,
-            lr: 2e-3,
-            lr_final: 2e-3,
+            lr: 2e-4,
+            lr_final: 2e-4,
             ..GqrmConfig::default()
         };
         let none = PerturbConfig::named("none").unwrap();
@@ -1070,7 +1070,9 @@ mod tests {
             if let Some(loss) = weighted_denoising_loss(&policy, &g, &w, slots, step).unwrap() {
                 let mut grads = loss.backward().unwrap();
                 clip_grad_norm(&mut grads, &vars, 5.0).unwrap();
-                opt.step(&grads, 2e-3).unwrap();
+                // 2e-3 (Adam's first steps move every weight by about the rate) wrecks the
+                // ft decoder of a well-fit base within 5 updates: all samples then end left.
+                opt.step(&grads, no_perturbation.lr).unwrap();
             }
         }
         let after = right_share(1000);

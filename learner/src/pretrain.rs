@@ -62,6 +62,34 @@ impl PretrainConfig {
     }
 }
 
+/// Which samples a minibatch holds: a `share` of every batch drawn from the samples at
+/// index `from` and later (the DAgger rounds' closed-loop states, a small part of the
+/// aggregate), the rest from those before (the expert data); uniform over all of them while
+/// either part is empty or `share` is 0.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Draw {
+    pub from: usize,
+    pub share: f64,
+}
+
+impl Draw {
+    pub const UNIFORM: Draw = Draw {
+        from: 0,
+        share: 0.0,
+    };
+
+    fn index(&self, len: usize, rng: &mut ChaCha8Rng) -> usize {
+        if self.from == 0 || self.from >= len || self.share <= 0.0 {
+            return rng.random_range(0..len);
+        }
+        if rng.random_bool(self.share.min(1.0)) {
+            rng.random_range(self.from..len)
+        } else {
+            rng.random_range(0..self.from)
+        }
+    }
+}
+
 /// The losses of one optimiser step.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct StepLoss {
@@ -146,7 +174,7 @@ pub fn pretrain(
     progress: impl FnMut(usize, StepLoss),
 ) -> Result<Vec<StepLoss>, PretrainError> {
     let mut trainer = Pretrainer::new(policy, config.clone())?;
-    let losses = trainer.train(data, config.steps, config.seed, progress)?;
+    let losses = trainer.train(data, Draw::UNIFORM, config.steps, config.seed, progress)?;
     policy.sync_ft_from_base()?;
     Ok(losses)
 }
@@ -208,12 +236,13 @@ impl<'a> Pretrainer<'a> {
         Ok(())
     }
 
-    /// `steps` more optimiser steps on `data`, minibatches, diffusion steps and noise drawn
-    /// from `seed`; calls `progress(step, loss)` with the global step after each. The ft
+    /// `steps` more optimiser steps on `data`, minibatches drawn as `draw` says, minibatches,
+    /// diffusion steps and noise drawn from `seed`; calls `progress(step, loss)` with the global step after each. The ft
     /// decoder is not synced (call [`Policy::sync_ft_from_base`] before using the policy).
     pub fn train(
         &mut self,
         data: &Dataset,
+        draw: Draw,
         steps: usize,
         seed: u64,
         mut progress: impl FnMut(usize, StepLoss),
@@ -238,18 +267,21 @@ impl<'a> Pretrainer<'a> {
         let mut losses = Vec::with_capacity(steps);
         for _ in 0..steps {
             let index: Vec<usize> = (0..config.batch)
-                .map(|_| rng.random_range(0..data.len()))
+                .map(|_| draw.index(data.len(), &mut rng))
                 .collect();
             let batch = minibatch(data, &index, c.action_scale, &device)?;
-            let k = rng.random_range(0..c.diffusion_steps);
+            // A diffusion step per sample (one per batch made the loss jump between steps).
+            let ks: Vec<usize> = (0..config.batch)
+                .map(|_| rng.random_range(0..c.diffusion_steps))
+                .collect();
             let noise: Vec<f32> = (0..batch.x0.elem_count())
                 .map(|_| standard_normal(&mut rng) as f32)
                 .collect();
             let eps = Tensor::from_vec(noise, batch.x0.shape(), &device)?;
-            let x_k = policy.ddpm().add_noise(&batch.x0, &eps, k)?;
+            let x_k = policy.ddpm().add_noise_rows(&batch.x0, &eps, &ks)?;
             let memory = policy.encode_observation(&batch.depth, Some(&batch.goal))?;
-            let with_goal = policy.epsilon(&x_k, k, &memory, &ids, false)?;
-            let no_goal = policy.epsilon(&x_k, k, &memory.without_goal()?, &ids, false)?;
+            let with_goal = policy.epsilon_rows(&x_k, &ks, &memory, &ids, false)?;
+            let no_goal = policy.epsilon_rows(&x_k, &ks, &memory.without_goal()?, &ids, false)?;
             // Eq. L_dp for both branches on the same samples.
             let denoise =
                 ((with_goal - &eps)?.sqr()?.mean_all()? + (no_goal - &eps)?.sqr()?.mean_all()?)?;
@@ -306,6 +338,27 @@ mod tests {
             }
         }
         data
+    }
+
+    #[test]
+    fn a_draw_takes_its_share_from_the_later_samples() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let draw = Draw {
+            from: 900,
+            share: 0.5,
+        };
+        let later = (0..4000)
+            .filter(|_| draw.index(1000, &mut rng) >= 900)
+            .count();
+        assert!(
+            (1800..2200).contains(&later),
+            "{later} of 4000 from the later part"
+        );
+        // Without a later part, or with no share, every sample is equally likely.
+        for d in [Draw { from: 1000, ..draw }, Draw::UNIFORM] {
+            let later = (0..4000).filter(|_| d.index(1000, &mut rng) >= 900).count();
+            assert!((300..500).contains(&later), "{later} of 4000 uniform");
+        }
     }
 
     #[test]

@@ -91,6 +91,27 @@ impl Ddpm {
         Ok(((x0 * ab.sqrt())? + (eps * (1.0 - ab).sqrt())?)?)
     }
 
+    /// [`Ddpm::add_noise`] with its own step for every row of x0 ([N, ...], `ks` [N]).
+    pub fn add_noise_rows(
+        &self,
+        x0: &Tensor,
+        eps: &Tensor,
+        ks: &[usize],
+    ) -> Result<Tensor, PolicyError> {
+        let mut shape = vec![ks.len()];
+        shape.resize(x0.rank(), 1);
+        let mut signal = Vec::with_capacity(ks.len());
+        let mut noise = Vec::with_capacity(ks.len());
+        for &k in ks {
+            let ab = self.alpha_bar(k)?;
+            signal.push(ab.sqrt() as f32);
+            noise.push((1.0 - ab).sqrt() as f32);
+        }
+        let signal = Tensor::from_vec(signal, shape.as_slice(), x0.device())?;
+        let noise = Tensor::from_vec(noise, shape.as_slice(), x0.device())?;
+        Ok((x0.broadcast_mul(&signal)? + eps.broadcast_mul(&noise)?)?)
+    }
+
     /// x0 predicted from x_k and the predicted noise, clipped to [-1, 1] (REFERENCE §1).
     pub fn predict_x0(
         &self,

@@ -789,17 +789,20 @@ impl Policy {
         self.score.forward(memory, chunk)
     }
 
-    /// The time token for step k: MLP of the sinusoidal embedding, [1, 1, d_model].
-    fn time_token(&self, k: usize) -> Result<Tensor, PolicyError> {
+    /// The time tokens of steps `ks`, one row each: MLP of the sinusoidal embedding,
+    /// [len(ks), 1, d_model].
+    fn time_tokens(&self, ks: &[usize]) -> Result<Tensor, PolicyError> {
         let half = self.config.d_model / 2;
-        let t = k as f64;
-        let mut emb = Vec::with_capacity(2 * half);
         let freqs: Vec<f64> = (0..half)
             .map(|i| (-(10_000f64).ln() * i as f64 / half as f64).exp())
             .collect();
-        emb.extend(freqs.iter().map(|f| (t * f).sin() as f32));
-        emb.extend(freqs.iter().map(|f| (t * f).cos() as f32));
-        let emb = Tensor::from_vec(emb, (1, 1, 2 * half), &self.device)?;
+        let mut emb = Vec::with_capacity(ks.len() * 2 * half);
+        for &k in ks {
+            let t = k as f64;
+            emb.extend(freqs.iter().map(|f| (t * f).sin() as f32));
+            emb.extend(freqs.iter().map(|f| (t * f).cos() as f32));
+        }
+        let emb = Tensor::from_vec(emb, (ks.len(), 1, 2 * half), &self.device)?;
         let h = self.time_fc1.forward(&emb)?.silu()?;
         Ok(self.time_fc2.forward(&h)?)
     }
@@ -816,7 +819,34 @@ impl Policy {
         embodiment: &Tensor,
         use_ft: bool,
     ) -> Result<Tensor, PolicyError> {
-        self.epsilon_with(x_k, k, memory, embodiment, use_ft, Kernels::Differentiable)
+        self.epsilon_with(
+            x_k,
+            &[k],
+            memory,
+            embodiment,
+            use_ft,
+            Kernels::Differentiable,
+        )
+    }
+
+    /// [`Policy::epsilon`] with its own diffusion step for every row (`ks`, [N]): pretraining
+    /// draws a step per sample, as DDPM training does, instead of one per minibatch.
+    pub fn epsilon_rows(
+        &self,
+        x_k: &Tensor,
+        ks: &[usize],
+        memory: &Memory,
+        embodiment: &Tensor,
+        use_ft: bool,
+    ) -> Result<Tensor, PolicyError> {
+        if ks.len() != memory.len() {
+            return Err(PolicyError::Shape {
+                what: "diffusion steps",
+                expected: format!("[{}]", memory.len()),
+                got: vec![ks.len()],
+            });
+        }
+        self.epsilon_with(x_k, ks, memory, embodiment, use_ft, Kernels::Differentiable)
     }
 
     /// [`Policy::epsilon`] with candle's fused kernels and no gradients: the sampling hot path.
@@ -829,21 +859,22 @@ impl Policy {
         embodiment: &Tensor,
         use_ft: bool,
     ) -> Result<Tensor, PolicyError> {
-        let eps = self.epsilon_with(x_k, k, memory, embodiment, use_ft, Kernels::Fused)?;
+        let eps = self.epsilon_with(x_k, &[k], memory, embodiment, use_ft, Kernels::Fused)?;
         Ok(eps.detach())
     }
 
+    /// `ks`: one step for every row, or a single step for all.
     fn epsilon_with(
         &self,
         x_k: &Tensor,
-        k: usize,
+        ks: &[usize],
         memory: &Memory,
         embodiment: &Tensor,
         use_ft: bool,
         kernels: Kernels,
     ) -> Result<Tensor, PolicyError> {
         let c = &self.config;
-        if k >= c.diffusion_steps {
+        if let Some(&k) = ks.iter().find(|&&k| k >= c.diffusion_steps) {
             return Err(PolicyError::Step {
                 k,
                 steps: c.diffusion_steps,
@@ -864,7 +895,7 @@ impl Policy {
                 got: embodiment.dims().to_vec(),
             });
         }
-        let time = self.time_token(k)?.broadcast_as((n, 1, c.d_model))?;
+        let time = self.time_tokens(ks)?.broadcast_as((n, 1, c.d_model))?;
         if !use_ft {
             let mem = Tensor::cat(&[&time, &memory.goal, &memory.obs], 1)?;
             return Ok(self
@@ -1102,6 +1133,47 @@ pub(crate) mod tests {
             let got = grads.get(var.as_tensor()).is_some();
             assert_eq!(got, in_pretrain, "gradient presence wrong for {name}");
         }
+    }
+
+    #[test]
+    fn a_step_per_row_equals_each_rows_own_step() {
+        let policy = Policy::new(PolicyConfig::default(), &Device::Cpu).expect("policy");
+        let (depth, goal, ids) = inputs(&policy, 3);
+        let mem = policy.encode_observation(&depth, Some(&goal)).expect("mem");
+        let x0 = uniform(&[3, 24, 2], -1.0, 1.0, 5);
+        let eps = uniform(&[3, 24, 2], -1.0, 1.0, 6);
+        let ks = [0, 4, 9];
+        let ddpm = policy.ddpm();
+        let x_k = ddpm.add_noise_rows(&x0, &eps, &ks).expect("noise");
+        let rows = policy
+            .epsilon_rows(&x_k, &ks, &mem, &ids, false)
+            .expect("rows");
+        for (i, &k) in ks.iter().enumerate() {
+            let one = |t: &Tensor| t.narrow(0, i, 1).expect("row");
+            let alone = ddpm.add_noise(&one(&x0), &one(&eps), k).expect("noise");
+            let diff = max_abs_diff(&one(&x_k), &alone);
+            assert!(diff < 1e-6, "row {i}: x_k differs by {diff}");
+            let mem_i = policy
+                .encode_observation(&one(&depth), Some(&one(&goal)))
+                .expect("mem");
+            let e = policy
+                .epsilon(&alone, k, &mem_i, &one(&ids), false)
+                .expect("eps");
+            let diff = max_abs_diff(&one(&rows), &e);
+            assert!(diff < 1e-5, "row {i}: epsilon differs by {diff}");
+        }
+        assert!(
+            policy
+                .epsilon_rows(&x_k, &ks[..2], &mem, &ids, false)
+                .is_err(),
+            "a step count that is not the row count is refused"
+        );
+        assert!(
+            policy
+                .epsilon_rows(&x_k, &[0, 1, 10], &mem, &ids, false)
+                .is_err(),
+            "a step past the schedule is refused"
+        );
     }
 
     #[test]
