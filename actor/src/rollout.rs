@@ -22,6 +22,9 @@ pub struct EpisodeOutcome {
     pub collisions: usize,
     pub termination: Option<Termination>,
     pub path_length: f64,
+    /// The closest the robot came to the goal (planar, m) at any decision: a failure that
+    /// came within the arrival radius reached the goal but did not stop there.
+    pub closest_m: f64,
     pub episode: Episode,
 }
 
@@ -36,12 +39,18 @@ pub fn run_first_episodes(
     let n = env.len();
     let mut acc: Vec<(f64, RewardTerms, f64, usize)> =
         vec![(0.0, RewardTerms::default(), 0.0, 0); n];
+    let mut closest = vec![f64::INFINITY; n];
     let mut out: Vec<Option<EpisodeOutcome>> = vec![None; n];
     while out.iter().any(Option::is_none) {
         let chunks = plan(env)?;
         for (i, r) in env.step_for(&chunks, seconds)?.into_iter().enumerate() {
             if out[i].is_some() {
                 continue;
+            }
+            // After a terminal step the env has reset: its pose is the next episode's.
+            if !r.terminal {
+                let (p, g) = (env.pose(i).0, r.episode.goal);
+                closest[i] = closest[i].min((p[0] - g[0]).hypot(p[1] - g[1]));
             }
             let a = &mut acc[i];
             a.0 += r.reward;
@@ -67,6 +76,7 @@ pub fn run_first_episodes(
                     collisions: a.3,
                     termination: r.termination,
                     path_length: r.path_length,
+                    closest_m: closest[i],
                     episode: r.episode,
                 });
             }

@@ -290,3 +290,26 @@ fn bad_chunks_and_embodiment_files_are_clear_errors() {
         );
     }
 }
+
+#[test]
+fn an_episode_records_how_close_the_robot_came_to_the_goal() {
+    use xnavdp_actor::rollout::run_first_episodes;
+    let task = episode([2.0, 3.0], 0.0, [4.5, 3.0]);
+    let mut env = env_with(RobotId::Dingo, 1, std::slice::from_ref(&task));
+    let mut oracle = Oracle::new();
+    let reached = run_first_episodes(&mut env, 0.4, |env| Ok(vec![oracle.chunk(env, 0)])).unwrap();
+    assert!(reached[0].success, "{:?}", reached[0].termination);
+    // The arrival latch held for 4 s inside the 0.5 m radius before the episode ended.
+    assert!(reached[0].closest_m < 0.5, "{}", reached[0].closest_m);
+
+    // A robot that backs away from the goal was closest at its first decision, 2.5 m away.
+    let mut env = env_with(RobotId::Dingo, 1, &[task]);
+    let stuck =
+        run_first_episodes(&mut env, 0.4, |_| Ok(vec![vec![[-0.1, 0.0], [-0.2, 0.0]]])).unwrap();
+    assert!(!stuck[0].success);
+    assert!(
+        (stuck[0].closest_m - 2.5).abs() < 0.2,
+        "{}",
+        stuck[0].closest_m
+    );
+}

@@ -41,6 +41,11 @@ pub struct DaggerConfig {
     /// Record every n-th decision of an env (consecutive decisions 0.4 s apart are near
     /// duplicates).
     pub record_every: usize,
+    /// ... and only when the robot moved at least `min_move_m` or turned `min_turn_rad`
+    /// since that env's last record: a robot pressed against a wall stays in one state for
+    /// up to 12 s, and recording it every 0.8 s made most of a round's data the same escape.
+    pub min_move_m: f64,
+    pub min_turn_rad: f64,
     /// Seconds each chunk runs before the next replaces it (the evaluator's latency).
     pub latency_s: f64,
     /// Optimiser steps on the aggregate after each round.
@@ -59,6 +64,8 @@ impl Default for DaggerConfig {
             envs_per_scene: 3,
             candidates: 4,
             record_every: 2,
+            min_move_m: 0.1,
+            min_turn_rad: 0.2,
             latency_s: 0.4,
             steps_per_round: 2000,
             share: 0.5,
@@ -91,6 +98,12 @@ impl DaggerConfig {
             return Err(format!(
                 "dagger candidates must be at least {} (the scored samples)",
                 SCORE_CANDIDATES - 1
+            ));
+        }
+        if !(self.min_move_m >= 0.0 && self.min_turn_rad >= 0.0) {
+            return Err(format!(
+                "dagger min_move_m {} and min_turn_rad {} must be ≥ 0",
+                self.min_move_m, self.min_turn_rad
             ));
         }
         if self.latency_s.is_nan() || self.latency_s <= 0.0 {
@@ -178,6 +191,7 @@ fn scene_round(
     let mut data = Dataset::new(c.depth_width as u32, c.depth_height as u32);
     let mut stats = RoundStats::default();
     let mut decision = 0usize;
+    let mut last_record: Vec<Option<([f64; 2], f64)>> = vec![None; env.len()];
     let outcomes = run_first_episodes(&mut env, config.latency_s, |env| {
         let (depth, goals, ids) = observation_batch(policy, env)?;
         let call_seed = rng.random::<u64>();
@@ -192,13 +206,19 @@ fn scene_round(
         )
         .map_err(env_err)?;
         let chosen = decided.chosen();
-        let record = decision.is_multiple_of(config.record_every);
+        let due = decision.is_multiple_of(config.record_every);
         decision += 1;
         let observations = env.observations();
         let mut chunks = Vec::with_capacity(env.len());
         for (i, policy_chunk) in chosen.into_iter().enumerate() {
             let expert = oracle.chunk(env, i);
-            if record {
+            let (p, yaw) = env.pose(i);
+            let moved = last_record[i].is_none_or(|(q, psi)| {
+                (p[0] - q[0]).hypot(p[1] - q[1]) >= config.min_move_m
+                    || (yaw - psi).sin().atan2((yaw - psi).cos()).abs() >= config.min_turn_rad
+            });
+            if due && moved {
+                last_record[i] = Some((p, yaw));
                 let own = decided.candidates[i]
                     .iter()
                     .take(SCORE_CANDIDATES - 1)
@@ -275,6 +295,10 @@ mod tests {
                 ..c.clone()
             },
             DaggerConfig {
+                min_move_m: f64::NAN,
+                ..c.clone()
+            },
+            DaggerConfig {
                 latency_s: f64::NAN,
                 ..c.clone()
             },
@@ -310,6 +334,29 @@ mod tests {
         assert_eq!(data.candidates.len(), data.len() * SCORE_CANDIDATES);
         let (again, _) = collect(&policy, &scenes, 0.3, &config, 7).unwrap();
         assert_eq!(data, again);
+        // An env is recorded again only once it moved or turned: never, here, after its
+        // first record; on every due decision without the thresholds.
+        let thresholds = |m: f64, t: f64| DaggerConfig {
+            min_move_m: m,
+            min_turn_rad: t,
+            ..config.clone()
+        };
+        let (once, _) = collect(
+            &policy,
+            &scenes,
+            0.3,
+            &thresholds(f64::INFINITY, f64::INFINITY),
+            7,
+        )
+        .unwrap();
+        assert_eq!(once.len(), 2);
+        let (every, _) = collect(&policy, &scenes, 0.3, &thresholds(0.0, 0.0), 7).unwrap();
+        assert!(
+            every.len() > data.len(),
+            "{} states without thresholds, {} with",
+            every.len(),
+            data.len()
+        );
         // The expert's data on the same scene keeps to the passages; the untrained policy
         // drives where it never goes.
         let expert = generate(&DatasetConfig {

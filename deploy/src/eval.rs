@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 use xnavdp_actor::embodiment::Embodiment;
 use xnavdp_actor::env::{EnvConfig, EnvError, VecEnv};
 use xnavdp_actor::oracle::Oracle;
+use xnavdp_actor::reward::RewardConfig;
 use xnavdp_actor::rollout::{EpisodeOutcome, run_first_episodes};
 use xnavdp_scenes::split::{self, Split};
 use xnavdp_scenes::{RobotId, SceneKind};
@@ -132,6 +133,9 @@ pub struct Failure {
     /// failures) and the collisions it had.
     pub path_m: f64,
     pub collisions: usize,
+    /// The closest the robot came to the goal (m, at a decision): under the arrival radius
+    /// (0.5 m) it got there but did not stop.
+    pub closest_m: f64,
 }
 
 /// The evaluation, laid out like the paper's tables.
@@ -239,6 +243,7 @@ pub fn evaluate_on(
                 hard: o.episode.hard,
                 path_m: o.path_length,
                 collisions: o.collisions,
+                closest_m: o.closest_m,
             });
         }
     }
@@ -299,11 +304,23 @@ impl EvalReport {
             pct(self.hard.spl)
         );
         if !self.failures.is_empty() {
-            s.push_str("| Failed episode | Robot | Cause | Start | Goal | Hard | Path (m) | Collisions |\n|---|---|---|---|---|---|---|---|\n");
+            let radius = RewardConfig::default().arrival_radius;
+            let near = self
+                .failures
+                .iter()
+                .filter(|f| f.closest_m < radius)
+                .count();
+            let _ = writeln!(
+                s,
+                "{near} of {} failed episodes came within {radius} m of the goal and did not \
+                 stop there.\n",
+                self.failures.len()
+            );
+            s.push_str("| Failed episode | Robot | Cause | Start | Goal | Hard | Path (m) | Collisions | Closest (m) |\n|---|---|---|---|---|---|---|---|---|\n");
             for f in &self.failures {
                 let _ = writeln!(
                     s,
-                    "| {} #{} | {} | {} | ({:.2}, {:.2}) | ({:.2}, {:.2}) | {} | {:.1} | {} |",
+                    "| {} #{} | {} | {} | ({:.2}, {:.2}) | ({:.2}, {:.2}) | {} | {:.1} | {} | {:.2} |",
                     f.scene,
                     f.episode,
                     f.robot,
@@ -314,7 +331,8 @@ impl EvalReport {
                     f.goal[1],
                     f.hard,
                     f.path_m,
-                    f.collisions
+                    f.collisions,
+                    f.closest_m
                 );
             }
         }
