@@ -178,13 +178,15 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
     let opt =
         |v: Option<f64>, digits: usize| v.map_or("n/a".to_string(), |v| format!("{v:.digits$}"));
     println!(
-        "{} states: Spearman ρ(progress, Q) {}, ρ(progress, filtering score) {:.3}\n\
+        "{} states: Spearman ρ(progress, Q) {}, ρ(progress, filtering score) {:.3} \
+         (its training label: {:.3})\n\
          oracle chunk above the candidates by Q {}, by filtering score {:.3}, by progress {:.3}\n\
          progress Δ (0.1 m cells): candidates {:.2}, oracle {:.2}; candidates blocked {:.3}; Q spread {}\n\
          path length (m): candidates {:.2}, oracle {:.2}",
         r.states,
         opt(r.rho_q, 3),
         r.rho_filter,
+        r.rho_label,
         opt(r.oracle_above_q, 3),
         r.oracle_above_filter,
         r.oracle_above_progress,

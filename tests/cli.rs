@@ -744,4 +744,7 @@ fn probe_critic_reports_a_deterministic_ranking_and_the_filtering_score_alone_of
     let r = &v["report"];
     assert!(r["rho_q"].is_null() && r["q_spread"].is_null(), "{r}");
     assert!(r["rho_filter"].as_f64().unwrap().abs() <= 1.0, "{r}");
+    // The head's label measures progress along the chunk too: on these 4 states it ranks
+    // with the probe's Δ (0.21) where the untrained head does not.
+    assert!(r["rho_label"].as_f64().unwrap() > 0.0, "{r}");
 }

@@ -49,6 +49,10 @@ pub struct ProbeReport {
     /// without a critic), and their filtering score.
     pub rho_q: Option<f64>,
     pub rho_filter: f64,
+    /// Spearman ρ between Δ and the label the filtering head is trained on
+    /// ([`xnavdp_actor::dataset::chunk_score`], on the map): how well the head could rank
+    /// if it learned its label perfectly.
+    pub rho_label: f64,
     /// Share of the policy's candidates whose Q (filtering score) is below the oracle
     /// chunk's: 1 = the oracle's chunk always ranks first.
     pub oracle_above_q: Option<f64>,
@@ -144,6 +148,7 @@ pub fn path_length(chunk: &[[f64; 2]]) -> f64 {
 struct StateStats {
     rho_q: Option<f64>,
     rho_filter: Option<f64>,
+    rho_label: Option<f64>,
     oracle_above_q: Option<f64>,
     oracle_above_filter: f64,
     oracle_above_progress: f64,
@@ -168,6 +173,7 @@ fn report(states: &[StateStats], with_critic: bool) -> ProbeReport {
         states: states.len(),
         rho_q: with_critic.then(|| mean_defined(|s| s.rho_q)),
         rho_filter: mean_defined(|s| s.rho_filter),
+        rho_label: mean_defined(|s| s.rho_label),
         oracle_above_q: with_critic.then(|| mean_defined(|s| s.oracle_above_q)),
         oracle_above_filter: mean(|s| s.oracle_above_filter),
         oracle_above_progress: mean(|s| s.oracle_above_progress),
@@ -310,9 +316,13 @@ fn probe_env(
                 .filter(|d| d.is_finite())
                 .collect();
             let lengths: Vec<f64> = chunks[i].iter().map(|ch| path_length(ch)).collect();
+            let labels: Option<Vec<f64>> = oracle
+                .score_chunks(env, i, &chunks[i][..n])
+                .map(|l| l.into_iter().map(f64::from).collect());
             stats.push(StateStats {
                 rho_q: qs.as_ref().and_then(|qs| spearman(cand_progress, &qs[..n])),
                 rho_filter: spearman(cand_progress, &fs[..n]),
+                rho_label: labels.and_then(|l| spearman(cand_progress, &l)),
                 oracle_above_q: qs.as_ref().map(|qs| share_below(qs[n], &qs[..n])),
                 oracle_above_filter: share_below(fs[n], &fs[..n]),
                 oracle_above_progress: share_below(oracle_progress, cand_progress),

@@ -72,6 +72,8 @@ pub struct CheckpointMeta {
     pub content_hash: String,
     /// The caller's extra entries.
     pub extra: BTreeMap<String, String>,
+    /// Every tensor's shape, by name (read from the header: nothing is loaded).
+    pub shapes: BTreeMap<String, Vec<usize>>,
 }
 
 /// Why saving or loading a checkpoint failed.
@@ -205,6 +207,10 @@ pub fn save(
         parts: parts.into_iter().map(str::to_string).collect(),
         content_hash: content_hash(&stored),
         extra: extra.clone(),
+        shapes: stored
+            .iter()
+            .map(|t| (t.name.to_string(), t.shape.clone()))
+            .collect(),
     };
     let mut header: HashMap<String, String> = meta.extra.clone().into_iter().collect();
     header.insert("format".into(), FORMAT.into());
@@ -535,12 +541,18 @@ fn describe(path: &Path, metadata: &Metadata) -> Result<CheckpointMeta, Checkpoi
         .filter(|(key, _)| !RESERVED_KEYS.contains(&key.as_str()))
         .map(|(key, value)| (key.clone(), value.clone()))
         .collect();
+    let shapes = metadata
+        .tensors()
+        .into_iter()
+        .map(|(name, info)| (name, info.shape.clone()))
+        .collect();
     Ok(CheckpointMeta {
         format_version: FORMAT_VERSION,
         model_config,
         parts,
         content_hash,
         extra,
+        shapes,
     })
 }
 

@@ -19,18 +19,87 @@ pub enum LoadError {
         path: PathBuf,
         source: serde_json::Error,
     },
+    #[error("{}: the model config says {what}, but {tensor} is {}", .path.display(), describe_shape(.found))]
+    Mismatch {
+        path: PathBuf,
+        what: String,
+        tensor: String,
+        found: Option<Vec<usize>>,
+    },
+}
+
+fn describe_shape(shape: &Option<Vec<usize>>) -> String {
+    match shape {
+        Some(dims) => format!("stored as {dims:?}"),
+        None => "not in the file".to_string(),
+    }
 }
 
 /// The checkpoint metadata key that switches the ft path's embodiment memory token on.
 pub const EMBODIMENT_TOKEN_KEY: &str = "embodiment_token";
 
-/// A checkpoint's metadata and the model config it names.
+/// A checkpoint's metadata and the model config it names, checked against the stored shapes
+/// before anything is allocated: a header that claims a far larger model than its tensors
+/// would otherwise make the loader build that model first.
 fn model_config(path: &Path) -> Result<(checkpoint::CheckpointMeta, PolicyConfig), LoadError> {
     let meta = checkpoint::read_meta(path)?;
-    let config = serde_json::from_str(&meta.model_config).map_err(|source| LoadError::Config {
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let config: PolicyConfig =
+        serde_json::from_str(&meta.model_config).map_err(|source| LoadError::Config {
+            path: path.to_path_buf(),
+            source,
+        })?;
+    config.validate()?;
+    let c = &config;
+    // (what the config says, the tensor that shows it, the shape it must have; None: absent)
+    let expected = [
+        (
+            format!("d_model {}", c.d_model),
+            "time.fc2.weight".to_string(),
+            Some(vec![c.d_model, c.d_model]),
+        ),
+        (
+            format!("horizon {}", c.horizon),
+            "score.pos".to_string(),
+            Some(vec![c.horizon, c.d_model]),
+        ),
+        (
+            format!(
+                "obs_tokens {} over a {}x{} image",
+                c.obs_tokens, c.depth_width, c.depth_height
+            ),
+            "encoder.pool.weight".to_string(),
+            Some(vec![c.obs_tokens, c.encoder_positions()]),
+        ),
+        (
+            format!("ff {} in {} decoder layers", c.ff, c.decoder_layers),
+            format!("base.layers.{}.ff.fc1.weight", c.decoder_layers - 1),
+            Some(vec![c.ff, c.d_model]),
+        ),
+        (
+            format!("{} decoder layers", c.decoder_layers),
+            format!("base.layers.{}.ff.fc1.weight", c.decoder_layers),
+            None,
+        ),
+        (
+            format!(
+                "{} embodiments of width {}",
+                c.embodiments, c.embodiment_dim
+            ),
+            "embodiment.table.weight".to_string(),
+            Some(vec![c.embodiments, c.embodiment_dim]),
+        ),
+    ];
+    for (what, tensor, want) in expected {
+        let found = meta.shapes.get(&tensor).cloned();
+        if found != want {
+            return Err(LoadError::Mismatch {
+                path: path.to_path_buf(),
+                what,
+                tensor,
+                found,
+            });
+        }
+    }
     Ok((meta, config))
 }
 
@@ -104,6 +173,65 @@ pub fn write_soft_prompt_variant(src: &Path, dst: &Path) -> Result<(), LoadError
 mod tests {
     use super::*;
     use std::collections::BTreeMap;
+
+    #[test]
+    fn a_header_that_claims_another_model_than_its_tensors_is_refused_before_building_it() {
+        let config = PolicyConfig::tiny();
+        let policy = Policy::new(config.clone(), &Device::Cpu).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let save = |name: &str, claimed: &PolicyConfig| {
+            let path = dir.path().join(name);
+            let json = serde_json::to_string(claimed).unwrap();
+            checkpoint::save_varmap(&path, policy.varmap(), &json, &BTreeMap::new()).unwrap();
+            path
+        };
+        assert!(load_policy(&save("ok.safetensors", &config)).is_ok());
+        // The 7 GB header of the fault report: it must fail on the shapes, not on memory.
+        let huge = PolicyConfig {
+            d_model: 8192,
+            ff: 65_536,
+            ..config.clone()
+        };
+        let claims = [
+            (huge, "d_model 8192"),
+            (
+                PolicyConfig {
+                    decoder_layers: config.decoder_layers + 1,
+                    ..config.clone()
+                },
+                "decoder layers",
+            ),
+            (
+                PolicyConfig {
+                    ff: 2 * config.ff,
+                    ..config.clone()
+                },
+                "ff",
+            ),
+            (
+                PolicyConfig {
+                    obs_tokens: 64,
+                    ..config.clone()
+                },
+                "obs_tokens 64",
+            ),
+            (
+                PolicyConfig {
+                    embodiments: 300,
+                    ..config.clone()
+                },
+                "300 embodiments",
+            ),
+        ];
+        for (i, (claimed, says)) in claims.iter().enumerate() {
+            let path = save(&format!("claim-{i}.safetensors"), claimed);
+            let Err(e) = load_policy(&path) else {
+                panic!("the header claiming {says} loaded");
+            };
+            let e = e.to_string();
+            assert!(e.contains(says) && e.contains("claim-"), "{e}");
+        }
+    }
 
     #[test]
     fn the_soft_prompt_variant_keeps_every_shared_tensor_and_drops_delta_and_film() {
