@@ -10,7 +10,9 @@
 //! (FDE) of the samples on average,
 //! of the best sample and of the one the filtering score picks, that pick's mean waypoint
 //! error (ADE) and reach, and the angle between the pick's and the label's sixth waypoint
-//! (about the first 0.6 m, what runs before the next decision).
+//! (about the first 0.6 m, what runs before the next decision); and how the filtering head
+//! ranks each state's scored candidates against their labels (mean Spearman ρ): its fit on
+//! the data, where `probe-critic` measures it on the policy's samples.
 
 use std::path::Path;
 
@@ -18,8 +20,10 @@ use anyhow::{Context, Result, bail};
 use candle_core::{Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use xnavdp_deploy::critic_probe::spearman;
 use xnavdp_deploy::plan::plan;
 use xnavdp_policy::dataset::{self, CHUNK_LEN};
+use xnavdp_policy::diffusion::waypoints_to_network;
 use xnavdp_policy::load::load_policy;
 
 const SAMPLES: usize = 8;
@@ -58,6 +62,7 @@ fn main() -> Result<()> {
     }
     let end = CHUNK_LEN - 1;
     let mut sums = [0.0f64; 7];
+    let (mut rho_sum, mut rho_states) = (0.0, 0usize);
     let mut done = 0;
     while done < states {
         let index: Vec<usize> = (0..BATCH)
@@ -76,7 +81,29 @@ fn main() -> Result<()> {
             done as u64,
             None,
         )?;
+        let m = data.scored(index[0]).0.len();
+        let scored: Vec<f32> = index
+            .iter()
+            .flat_map(|&i| data.scored(i).0.iter().flatten().flatten().copied())
+            .collect();
+        let scored = Tensor::from_vec(scored, (BATCH * m, CHUNK_LEN, 2), &Device::Cpu)?;
+        let memory = policy.encode_observation(&depth, Some(&goals))?;
+        let head: Vec<f32> = policy
+            .score(
+                &memory.repeat_interleave(m)?,
+                &waypoints_to_network(&scored, c.action_scale)?,
+            )?
+            .to_vec1()?;
         for (b, &i) in index.iter().enumerate() {
+            let labels: Vec<f64> = data.scored(i).1.iter().map(|&v| f64::from(v)).collect();
+            let values: Vec<f64> = head[b * m..(b + 1) * m]
+                .iter()
+                .map(|&v| f64::from(v))
+                .collect();
+            if let Some(rho) = spearman(&labels, &values) {
+                rho_sum += rho;
+                rho_states += 1;
+            }
             let label = &data.waypoints[i];
             let fde: Vec<f64> = decision.candidates[b]
                 .iter()
@@ -110,8 +137,17 @@ fn main() -> Result<()> {
     println!(
         "{done} states of {}: label reach {:.3} m (the FDE of staying put); FDE (m): samples \
          {:.3}, best of {SAMPLES} {:.3}, filtering pick {:.3}; pick ADE {:.3} m, reach {:.3} m, \
-         heading error at waypoint 6 {:.3} rad",
-        args[1], m[0], m[1], m[2], m[3], m[4], m[5], m[6]
+         heading error at waypoint 6 {:.3} rad; filtering head against the labels of the \
+         scored candidates: ρ {:.3} ({rho_states} states)",
+        args[1],
+        m[0],
+        m[1],
+        m[2],
+        m[3],
+        m[4],
+        m[5],
+        m[6],
+        rho_sum / rho_states.max(1) as f64
     );
     Ok(())
 }
