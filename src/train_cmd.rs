@@ -443,10 +443,23 @@ fn status_line(m: &serde_json::Value) -> String {
     )
 }
 
+/// Every value a process would fail on, refused before any process starts.
+fn validate(config: &TrainConfig) -> Result<()> {
+    if config.actors == 0 {
+        bail!("--actors must be at least 1");
+    }
+    if let Some(m) = config.max_minutes.filter(|m| !(m.is_finite() && *m > 0.0)) {
+        bail!("--minutes must be positive, got {m}");
+    }
+    config.learner.validate().map_err(anyhow::Error::msg)?;
+    config.actor.validate().map_err(anyhow::Error::msg)
+}
+
 pub fn train(args: TrainArgs) -> Result<()> {
     let (dir, config, run_id, resume) = match (&args.out, &args.resume) {
         (_, Some(dir)) => {
             let mut config = TrainConfig::read(dir)?;
+            validate(&config)?;
             let run_id = read_run_id(dir)?;
             if !dir.join("checkpoints/latest.safetensors").exists() {
                 bail!("{} has no checkpoint to resume from", dir.display());
@@ -499,19 +512,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
             for o in &args.overrides {
                 config = config.with_override(o)?;
             }
-            config
-                .learner
-                .actor
-                .validate()
-                .map_err(anyhow::Error::msg)?;
-            config
-                .actor
-                .perturb
-                .validate()
-                .map_err(anyhow::Error::msg)?;
-            if config.actors == 0 {
-                bail!("--actors must be at least 1");
-            }
+            validate(&config)?;
             if !config.pretrained.exists() {
                 bail!(
                     "the pretrained checkpoint {} does not exist (run from the repository root, or pass --checkpoint)",

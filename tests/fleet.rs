@@ -283,6 +283,14 @@ fn a_resumed_run_continues_its_counters_and_bad_input_is_refused() {
 
     let log = std::fs::read_to_string(dir.join("logs/learner.log")).unwrap();
     assert!(log.contains("resumed from"), "{log}");
+    // An edited config is checked as a new one is, before any process starts.
+    let config = std::fs::read_to_string(dir.join("config.toml")).unwrap();
+    let edited = config.replace("stale_actor_s = 10.0", "stale_actor_s = -1.0");
+    assert_ne!(edited, config, "the config names stale_actor_s");
+    std::fs::write(dir.join("config.toml"), edited).unwrap();
+    let o = resume(&dir, &[]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("stale_actor_s"), "{}", stderr(&o));
     std::fs::write(dir.join("config.toml"), "actors = \"many\"").unwrap();
     let o = resume(&dir, &[]);
     assert_eq!(o.status.code(), Some(1));
@@ -313,6 +321,10 @@ fn a_resumed_run_continues_its_counters_and_bad_input_is_refused() {
         (["--method", "ppo"], "unknown --method"),
         (["--explore", "wild"], "unknown --explore"),
         (["--set", "learner.actor.top_k=0"], "top_k"),
+        (["--set", "learner.stale_actor_s=-1"], "stale_actor_s"),
+        (["--set", "actor.env.envs=0"], "actor.env.envs"),
+        (["--set", "actor.greedy_prob=2"], "greedy_prob"),
+        (["--set", "learner.critic.minibatch=0"], "critic.minibatch"),
         (["--set", "learner.actor.tpo_k=3"], "valid config"),
     ] {
         let out = tmp.path().join("bad-flag");

@@ -116,6 +116,38 @@ impl ActorConfig {
         };
         RobotId::ALL[((u64::from(actor) + switches) % 3) as usize]
     }
+
+    /// A clear message for a value no actor can run with (checked before any starts).
+    pub fn validate(&self) -> Result<(), String> {
+        let counts = [
+            ("actor.env.envs", self.env.envs as u64),
+            ("actor.goal_candidates", self.goal_candidates as u64),
+            (
+                "actor.perturbed_candidates",
+                self.perturbed_candidates as u64,
+            ),
+            ("actor.round_steps", self.round_steps),
+        ];
+        if let Some((name, _)) = counts.iter().find(|(_, v)| *v == 0) {
+            return Err(format!("{name} must be at least 1"));
+        }
+        let seconds = [
+            ("actor.weight_timeout_s", self.weight_timeout_s),
+            ("actor.heartbeat_every_s", self.heartbeat_every_s),
+        ];
+        if let Some((name, v)) = seconds.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
+            return Err(format!(
+                "{name} must be a positive number of seconds, got {v}"
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.greedy_prob) {
+            return Err(format!(
+                "actor.greedy_prob must lie in [0, 1], got {}",
+                self.greedy_prob
+            ));
+        }
+        self.perturb.validate()
+    }
 }
 
 /// Everything one actor process needs.

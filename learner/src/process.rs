@@ -56,6 +56,43 @@ pub struct LearnerConfig {
     pub dump_every: u64,
 }
 
+impl LearnerConfig {
+    /// A clear message for a value the learner cannot run with (checked before it starts).
+    pub fn validate(&self) -> Result<(), String> {
+        let counts = [
+            ("learner.replay_capacity", self.replay_capacity as u64),
+            ("learner.updates_per_round", self.updates_per_round as u64),
+            ("learner.checkpoint_every", self.checkpoint_every),
+            ("learner.dump_every", self.dump_every),
+            ("learner.critic.minibatch", self.critic.minibatch as u64),
+            ("learner.critic.polyak_every", self.critic.polyak_every),
+        ];
+        if let Some((name, _)) = counts.iter().find(|(_, v)| *v == 0) {
+            return Err(format!("{name} must be at least 1"));
+        }
+        if !(self.stale_actor_s.is_finite() && self.stale_actor_s > 0.0) {
+            return Err(format!(
+                "learner.stale_actor_s must be a positive number of seconds, got {}",
+                self.stale_actor_s
+            ));
+        }
+        let c = &self.critic;
+        if !((0.0..1.0).contains(&c.gamma) && c.tau > 0.0 && c.tau <= 1.0) {
+            return Err(format!(
+                "learner.critic: gamma {} must lie in [0, 1) and tau {} in (0, 1]",
+                c.gamma, c.tau
+            ));
+        }
+        if !(c.lr >= 0.0 && c.lr_final >= 0.0 && c.grad_clip > 0.0) {
+            return Err(format!(
+                "learner.critic: lr {} and lr_final {} must be ≥ 0, grad_clip {} > 0",
+                c.lr, c.lr_final, c.grad_clip
+            ));
+        }
+        self.actor.validate()
+    }
+}
+
 impl Default for LearnerConfig {
     fn default() -> Self {
         LearnerConfig {
