@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use xnavdp_deploy::critic_probe::{self, ProbeConfig};
-use xnavdp_deploy::eval::{EvalConfig, OraclePlanner, Planner, evaluate};
+use xnavdp_deploy::eval::{EVAL_CANDIDATES, EvalConfig, OraclePlanner, Planner, evaluate};
 use xnavdp_deploy::policy_planner::{Pick, PolicyPlanner};
 use xnavdp_deploy::rtc::RtcConfig;
 use xnavdp_policy::checkpoint;
@@ -14,9 +14,6 @@ use xnavdp_policy::load::load_policy;
 use xnavdp_scenes::RobotId;
 
 use crate::scenes_cmd::write_file;
-
-/// Candidates sampled per decision.
-const CANDIDATES: usize = 8;
 
 #[derive(Args)]
 pub struct EvalArgs {
@@ -72,15 +69,16 @@ pub fn run(args: EvalArgs) -> Result<()> {
         Some(path) => {
             let policy = load_policy(path)?;
             let pick: Pick = args.pick.parse().map_err(anyhow::Error::msg)?;
-            let mut planner = PolicyPlanner::new(policy, CANDIDATES, args.seed).with_pick(pick);
+            let mut planner =
+                PolicyPlanner::new(policy, EVAL_CANDIDATES, args.seed).with_pick(pick);
             if args.rtc {
                 planner = planner.with_rtc(RtcConfig::default());
             }
             let selection = match pick {
-                Pick::Filter => format!("best of {CANDIDATES} samples by its filtering score"),
+                Pick::Filter => format!("best of {EVAL_CANDIDATES} samples by its filtering score"),
                 Pick::Progress => {
                     format!(
-                        "best of {CANDIDATES} samples by the oracle's progress label: privileged"
+                        "best of {EVAL_CANDIDATES} samples by the oracle's progress label: privileged"
                     )
                 }
                 Pick::First => "the first sample".to_string(),

@@ -11,7 +11,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 use xnavdp_actor::dataset::{DatasetConfig, generate};
 use xnavdp_deploy::dagger::{self, DaggerConfig, RoundStats};
-use xnavdp_deploy::eval::{EvalConfig, evaluate_on};
+use xnavdp_deploy::eval::{EVAL_CANDIDATES, EvalConfig, evaluate_on};
 use xnavdp_deploy::policy_planner::PolicyPlanner;
 use xnavdp_learner::pretrain::{Draw, PretrainConfig, Pretrainer, StepLoss};
 use xnavdp_policy::config::PolicyConfig;
@@ -176,6 +176,14 @@ impl RunFiles {
 
 const ROUNDS_HEADER: &str = "round,beta,samples_added,samples_total,rollout_episodes,\
 rollout_sr,expert_share,in_contact_share,heldout_episodes,heldout_sr,steps_total,seconds";
+
+/// The index of a column of OUT.rounds.csv (a name of [`ROUNDS_HEADER`]).
+fn rounds_column(name: &str) -> usize {
+    ROUNDS_HEADER
+        .split(',')
+        .position(|c| c == name)
+        .expect("a column name of ROUNDS_HEADER")
+}
 
 pub fn run(args: PretrainArgs) -> Result<()> {
     let files = RunFiles::new(&args.out);
@@ -346,7 +354,8 @@ pub fn run(args: PretrainArgs) -> Result<()> {
         save_round(&files, round, &policy, &trainer, &config, data.len())?;
         let heldout = if config.eval_episodes_per_scene > 0 && !held_out.is_empty() {
             let t = Instant::now();
-            let planner = PolicyPlanner::new(load_policy(&files.checkpoint(round))?, 8, 0);
+            let planner =
+                PolicyPlanner::new(load_policy(&files.checkpoint(round))?, EVAL_CANDIDATES, 0);
             let report = evaluate_on(
                 &planner,
                 &held_out,
@@ -553,11 +562,11 @@ fn write_plots(files: &RunFiles) -> Result<()> {
         &files.out.with_extension("rounds.png"),
         &[
             Series {
-                values: &col(&rounds, 9),
+                values: &col(&rounds, rounds_column("heldout_sr")),
                 color: [31, 119, 180],
             },
             Series {
-                values: &col(&rounds, 5),
+                values: &col(&rounds, rounds_column("rollout_sr")),
                 color: [255, 127, 14],
             },
         ],

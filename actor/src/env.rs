@@ -336,7 +336,7 @@ impl VecEnv {
         let q = body.rotation();
         // Roll and pitch are locked, so the rotation is about z only.
         let yaw = 2.0 * f64::from(q.z).atan2(f64::from(q.w));
-        ([f64::from(t.x), f64::from(t.y)], wrap(yaw))
+        ([f64::from(t.x), f64::from(t.y)], wrap_angle(yaw))
     }
 
     /// The least-cost A* distance from an env's robot to its goal (progress field units).
@@ -537,7 +537,7 @@ impl VecEnv {
             // points along the initial heading, and the absolute heading change.
             let delta = run.d_start - d_end;
             let forward = (p1[0] - p0[0]) * yaw0.cos() + (p1[1] - p0[1]) * yaw0.sin();
-            let dpsi = wrap(yaw1 - yaw0).abs();
+            let dpsi = wrap_angle(yaw1 - yaw0).abs();
             let progress =
                 self.config.reward.progress_weight * progress_phi(delta, forward > 0.0, dpsi);
             let slot = &mut self.slots[i];
@@ -793,7 +793,7 @@ pub(crate) fn nearest_reachable(
 }
 
 /// An angle in (−π, π].
-fn wrap(a: f64) -> f64 {
+pub fn wrap_angle(a: f64) -> f64 {
     let t = std::f64::consts::TAU;
     let r = a.rem_euclid(t);
     if r > std::f64::consts::PI { r - t } else { r }

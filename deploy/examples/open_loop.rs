@@ -20,13 +20,14 @@ use anyhow::{Context, Result, bail};
 use candle_core::{Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use xnavdp_actor::env::wrap_angle;
 use xnavdp_deploy::critic_probe::spearman;
+use xnavdp_deploy::eval::EVAL_CANDIDATES as SAMPLES;
 use xnavdp_deploy::plan::plan;
 use xnavdp_policy::dataset::{self, CHUNK_LEN};
 use xnavdp_policy::diffusion::waypoints_to_network;
 use xnavdp_policy::load::load_policy;
 
-const SAMPLES: usize = 8;
 const BATCH: usize = 20;
 
 fn dist(a: [f32; 2], b: [f32; 2]) -> f64 {
@@ -96,11 +97,11 @@ fn main() -> Result<()> {
             .to_vec1()?;
         for (b, &i) in index.iter().enumerate() {
             let labels: Vec<f64> = data.scored(i).1.iter().map(|&v| f64::from(v)).collect();
-            let values: Vec<f64> = head[b * m..(b + 1) * m]
+            let scores: Vec<f64> = head[b * m..(b + 1) * m]
                 .iter()
                 .map(|&v| f64::from(v))
                 .collect();
-            if let Some(rho) = spearman(&labels, &values) {
+            if let Some(rho) = spearman(&labels, &scores) {
                 rho_sum += rho;
                 rho_states += 1;
             }
@@ -111,9 +112,7 @@ fn main() -> Result<()> {
                 .collect();
             let pick = &decision.candidates[b][decision.best[b]];
             let heading = |p: [f32; 2]| f64::from(p[1]).atan2(f64::from(p[0]));
-            let turn = (heading(pick[5]) - heading(label[5]))
-                .sin()
-                .atan2((heading(pick[5]) - heading(label[5])).cos());
+            let turn = wrap_angle(heading(pick[5]) - heading(label[5]));
             let values = [
                 dist(label[end], [0.0; 2]),
                 fde.iter().sum::<f64>() / SAMPLES as f64,

@@ -12,7 +12,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use xnavdp_actor::dataset::to_f32;
 use xnavdp_actor::embodiment::Embodiment;
-use xnavdp_actor::env::{EnvConfig, EnvError, VecEnv};
+use xnavdp_actor::env::{EnvConfig, EnvError, VecEnv, wrap_angle};
 use xnavdp_actor::oracle::Oracle;
 use xnavdp_actor::rollout::run_first_episodes;
 use xnavdp_policy::dataset::{Dataset, SCORE_CANDIDATES};
@@ -43,7 +43,7 @@ pub struct DaggerConfig {
     pub record_every: usize,
     /// ... and only when the robot moved at least `min_move_m` or turned `min_turn_rad`
     /// since that env's last record: a robot pressed against a wall stays in one state for
-    /// up to 12 s, and recording it every 0.8 s made most of a round's data the same escape.
+    /// up to 12 s, which would otherwise be recorded every 0.8 s.
     pub min_move_m: f64,
     pub min_turn_rad: f64,
     /// Seconds each chunk runs before the next replaces it (the evaluator's latency).
@@ -215,18 +215,11 @@ fn scene_round(
             let (p, yaw) = env.pose(i);
             let moved = last_record[i].is_none_or(|(q, psi)| {
                 (p[0] - q[0]).hypot(p[1] - q[1]) >= config.min_move_m
-                    || (yaw - psi).sin().atan2((yaw - psi).cos()).abs() >= config.min_turn_rad
+                    || wrap_angle(yaw - psi).abs() >= config.min_turn_rad
             });
             if due && moved {
                 last_record[i] = Some((p, yaw));
-                let own = decided.candidates[i]
-                    .iter()
-                    .take(SCORE_CANDIDATES - 1)
-                    .map(|c| {
-                        c.iter()
-                            .map(|q| [f64::from(q[0]), f64::from(q[1])])
-                            .collect()
-                    });
+                let own = (0..SCORE_CANDIDATES - 1).map(|j| decided.candidate(i, j));
                 let scored: Vec<Vec<[f64; 2]>> =
                     std::iter::once(expert.clone()).chain(own).collect();
                 if let Some(scores) = oracle.score_chunks(env, i, &scored) {

@@ -43,6 +43,9 @@ impl Planner for OraclePlanner {
     }
 }
 
+/// Samples per decision when the evaluator runs a policy: the tables' "best of 8".
+pub const EVAL_CANDIDATES: usize = 8;
+
 /// What to evaluate.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]

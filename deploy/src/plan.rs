@@ -20,16 +20,18 @@ pub struct Plan {
 }
 
 impl Plan {
+    /// Candidate `j` of state `b` as the env takes it (f64 waypoints).
+    pub fn candidate(&self, b: usize, j: usize) -> Vec<[f64; 2]> {
+        self.candidates[b][j]
+            .iter()
+            .map(|p| [f64::from(p[0]), f64::from(p[1])])
+            .collect()
+    }
+
     /// Each state's best candidate.
     pub fn chosen(&self) -> Vec<Vec<[f64; 2]>> {
-        self.candidates
-            .iter()
-            .zip(&self.best)
-            .map(|(c, &j)| {
-                c[j].iter()
-                    .map(|p| [f64::from(p[0]), f64::from(p[1])])
-                    .collect()
-            })
+        (0..self.best.len())
+            .map(|b| self.candidate(b, self.best[b]))
             .collect()
     }
 }

@@ -189,28 +189,21 @@ impl Planner for PolicyPlanner {
         .map_err(env_err)?;
         let chosen = match self.pick {
             Pick::Filter => decision.chosen(),
-            Pick::First | Pick::Progress => {
-                let mut chosen = Vec::with_capacity(env.len());
-                for (i, candidates) in decision.candidates.iter().enumerate() {
-                    let candidates: Vec<Vec<[f64; 2]>> = candidates
-                        .iter()
-                        .map(|c| {
-                            c.iter()
-                                .map(|p| [f64::from(p[0]), f64::from(p[1])])
-                                .collect()
-                        })
-                        .collect();
-                    let j = match self.pick {
-                        Pick::Progress => self
-                            .oracle
+            Pick::First => (0..env.len()).map(|i| decision.candidate(i, 0)).collect(),
+            Pick::Progress => {
+                let oracle = &mut self.oracle;
+                (0..env.len())
+                    .map(|i| {
+                        let mut candidates: Vec<Vec<[f64; 2]>> = (0..self.candidates)
+                            .map(|j| decision.candidate(i, j))
+                            .collect();
+                        let j = oracle
                             .score_chunks(env, i, &candidates)
                             .and_then(|s| xnavdp_policy::perturb::argmax(&s))
-                            .unwrap_or(0),
-                        _ => 0,
-                    };
-                    chosen.push(candidates[j].clone());
-                }
-                chosen
+                            .unwrap_or(0);
+                        candidates.swap_remove(j)
+                    })
+                    .collect()
             }
         };
         if let Some((poses, _)) = guide {

@@ -236,9 +236,10 @@ impl<'a> Pretrainer<'a> {
         Ok(())
     }
 
-    /// `steps` more optimiser steps on `data`, minibatches drawn as `draw` says, minibatches,
-    /// diffusion steps and noise drawn from `seed`; calls `progress(step, loss)` with the global step after each. The ft
-    /// decoder is not synced (call [`Policy::sync_ft_from_base`] before using the policy).
+    /// `steps` more optimiser steps on `data`, samples drawn as `draw` says; samples,
+    /// diffusion steps and noise come from `seed`. Calls `progress(step, loss)` with the
+    /// global step after each. The ft decoder is not synced (call
+    /// [`Policy::sync_ft_from_base`] before using the policy).
     pub fn train(
         &mut self,
         data: &Dataset,
