@@ -4,14 +4,18 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
+use xnavdp_actor::dataset::DatasetConfig;
 use xnavdp_deploy::critic_probe::{self, ProbeConfig};
-use xnavdp_deploy::eval::{EVAL_CANDIDATES, EvalConfig, OraclePlanner, Planner, evaluate};
+use xnavdp_deploy::eval::{
+    EVAL_CANDIDATES, EvalConfig, OraclePlanner, Planner, evaluate, evaluate_on,
+};
 use xnavdp_deploy::policy_planner::{Pick, PolicyPlanner};
 use xnavdp_deploy::rtc::RtcConfig;
 use xnavdp_policy::checkpoint;
 use xnavdp_policy::critic::TwinCritic;
 use xnavdp_policy::load::load_policy;
 use xnavdp_scenes::RobotId;
+use xnavdp_scenes::split::Split;
 
 use crate::scenes_cmd::write_file;
 
@@ -33,6 +37,11 @@ pub struct EvalArgs {
     /// Only the first N scenes of each kind.
     #[arg(long)]
     scenes: Option<usize>,
+    /// Only the train scenes that `pretrain` held out of its data with
+    /// `data.hold_out_every = N` (the paper preset's 8: 7 scenes), where pretraining
+    /// variants are compared without touching the test split.
+    #[arg(long, value_name = "N", conflicts_with = "scenes")]
+    held_out_every: Option<usize>,
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Simulated inference latency (s): each chunk runs this long before the next.
@@ -98,7 +107,19 @@ pub fn run(args: EvalArgs) -> Result<()> {
         config.episodes_per_scene,
         config.split.as_str()
     );
-    let report = evaluate(planner.as_ref(), &config)?;
+    let report = match args.held_out_every {
+        Some(n) => {
+            if n == 0 || config.split != Split::Train {
+                bail!("--held-out-every needs N ≥ 1 and --split train");
+            }
+            let data = DatasetConfig {
+                hold_out_every: Some(n),
+                ..DatasetConfig::default()
+            };
+            evaluate_on(planner.as_ref(), &data.held_out_scenes(), &config)?
+        }
+        None => evaluate(planner.as_ref(), &config)?,
+    };
     let table = report.markdown(&method);
     println!("{table}");
     if let Some(path) = args.json {

@@ -3,6 +3,7 @@
 mod bench_cmd;
 mod env_cmd;
 mod eval_cmd;
+mod overrides;
 mod plot;
 mod pretrain_cmd;
 mod replay_cmd;

@@ -21,6 +21,7 @@ use xnavdp_policy::model::Policy;
 use xnavdp_policy::{checkpoint, dataset};
 use xnavdp_scenes::RobotId;
 
+use crate::overrides;
 use crate::plot::{self, Series};
 use crate::scenes_cmd::write_file;
 
@@ -68,6 +69,20 @@ pub struct PretrainArgs {
     dagger_share: Option<f64>,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Override any entry of the run's config, e.g. `--set train.batch=128` or
+    /// `--set policy.d_model=96` (the value is TOML; repeatable; applied after the flags).
+    /// A resumed run accepts only `dagger.*` and `eval_episodes_per_scene`: what is done
+    /// stays as it was.
+    #[arg(long = "set", value_name = "PATH=VALUE")]
+    overrides: Vec<String>,
+    /// Start a new run from this checkpoint's weights and model config (a fresh optimiser
+    /// and schedule): longer training of a finished run, or a run on other data.
+    #[arg(long)]
+    init: Option<PathBuf>,
+    /// Also save the policy every N steps within a round, as
+    /// OUT.pretrain/round-RRR.step-SSSSSS.safetensors (loadable by `eval`).
+    #[arg(long, value_name = "N")]
+    checkpoint_every: Option<usize>,
 }
 
 /// Everything a run is made of, kept in OUT.pretrain/state.json so `--resume` continues it.
@@ -82,6 +97,12 @@ struct RunConfig {
     eval_episodes_per_scene: usize,
     /// The expert data, when given with `--data` rather than generated.
     expert_data: Option<PathBuf>,
+    /// The checkpoint whose weights the run started from (`--init`).
+    #[serde(default)]
+    init: Option<PathBuf>,
+    /// Steps between the within-round checkpoints (`--checkpoint-every`).
+    #[serde(default)]
+    checkpoint_every: Option<usize>,
 }
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -134,6 +155,8 @@ fn preset(name: &str) -> Result<RunConfig> {
         policy: PolicyConfig::pretrain(),
         eval_episodes_per_scene: eval,
         expert_data: None,
+        init: None,
+        checkpoint_every: None,
     })
 }
 
@@ -161,6 +184,10 @@ impl RunFiles {
     }
     fn checkpoint(&self, round: usize) -> PathBuf {
         self.work.join(format!("round-{round:03}.safetensors"))
+    }
+    fn step_checkpoint(&self, round: usize, step: usize) -> PathBuf {
+        self.work
+            .join(format!("round-{round:03}.step-{step:06}.safetensors"))
     }
     fn optimiser(&self, round: usize) -> PathBuf {
         self.work
@@ -217,6 +244,13 @@ pub fn run(args: PretrainArgs) -> Result<()> {
             c.dagger.beta = b;
         }
         c.expert_data = args.data.clone();
+        if let Some(init) = &args.init {
+            c.policy = load_policy(init)
+                .with_context(|| format!("--init {}", init.display()))?
+                .config()
+                .clone();
+            c.init = Some(init.clone());
+        }
         (c, None)
     };
     // How the rounds still to come run may change on resume; what is done stays as it was.
@@ -231,6 +265,33 @@ pub fn run(args: PretrainArgs) -> Result<()> {
     }
     if let Some(s) = args.dagger_share {
         config.dagger.share = s;
+    }
+    if let Some(n) = args.checkpoint_every {
+        if n == 0 {
+            bail!("--checkpoint-every needs at least 1 step");
+        }
+        config.checkpoint_every = Some(n);
+    }
+    if rounds_done.is_some() && args.init.is_some() {
+        bail!("--init starts a new run; a resumed run continues from its own checkpoint");
+    }
+    for o in &args.overrides {
+        let path = o.split_once('=').map_or(o.as_str(), |(p, _)| p).trim();
+        if config.init.is_some() && path.starts_with("policy.") {
+            bail!("--set `{o}`: with --init the model is the checkpoint's");
+        }
+        if rounds_done.is_some()
+            && !(path.starts_with("dagger.") || path == "eval_episodes_per_scene")
+        {
+            bail!(
+                "--set `{o}`: a resumed run keeps its data, model and schedule; only dagger.* and eval_episodes_per_scene may change"
+            );
+        }
+        config = overrides::apply(&config, o)?;
+    }
+    config.policy.validate()?;
+    if config.train.batch == 0 || config.train.steps == 0 {
+        bail!("pretraining needs train.batch and train.steps of at least 1");
     }
     if config.dagger.rounds > 0 {
         config.dagger.validate().map_err(anyhow::Error::msg)?;
@@ -271,6 +332,11 @@ pub fn run(args: PretrainArgs) -> Result<()> {
     }
 
     let policy = Policy::new(config.policy.clone(), &candle_core::Device::Cpu)?;
+    if let (Some(init), None) = (&config.init, rounds_done) {
+        checkpoint::load_into(init, policy.varmap(), &[])
+            .with_context(|| format!("--init {}", init.display()))?;
+        eprintln!("starting from the weights of {}", init.display());
+    }
     let mut trainer = Pretrainer::new(&policy, schedule.clone())?;
     let first = match rounds_done {
         Some(done) => {
@@ -348,7 +414,24 @@ pub fn run(args: PretrainArgs) -> Result<()> {
             from: expert_samples,
             share: config.dagger.share,
         };
-        let losses = train_round(&mut trainer, &data, draw, steps, &schedule, round, start)?;
+        let segment = config.checkpoint_every.unwrap_or(steps);
+        let losses = train_round(
+            &mut trainer,
+            &data,
+            draw,
+            (steps, segment),
+            &schedule,
+            round,
+            start,
+            |trainer| {
+                policy.sync_ft_from_base()?;
+                let step = trainer.steps_taken();
+                let path = files.step_checkpoint(round, step);
+                save_policy(&path, round, &policy, trainer, &config, data.len())?;
+                eprintln!("round {round}: saved {}", path.display());
+                Ok(())
+            },
+        )?;
         append_losses(&files.losses(), trainer.steps_taken() - steps, &losses)?;
         policy.sync_ft_from_base()?;
         save_round(&files, round, &policy, &trainer, &config, data.len())?;
@@ -412,15 +495,19 @@ pub fn run(args: PretrainArgs) -> Result<()> {
     Ok(())
 }
 
-/// One round's `steps` on `data` with progress output; `schedule` is the whole run's.
+/// One round's `steps` on `data` with progress output, in segments of `segment` steps
+/// (`steps` itself: one segment) with `at_segment` called between them; `schedule` is the
+/// whole run's.
+#[allow(clippy::too_many_arguments)]
 fn train_round(
     trainer: &mut Pretrainer<'_>,
     data: &Dataset,
     draw: Draw,
-    steps: usize,
+    (steps, segment): (usize, usize),
     schedule: &PretrainConfig,
     round: usize,
     start: Instant,
+    mut at_segment: impl FnMut(&Pretrainer<'_>) -> Result<()>,
 ) -> Result<Vec<StepLoss>> {
     let seed = schedule
         .seed
@@ -433,28 +520,39 @@ fn train_round(
     let every = (steps / 20).max(1);
     let offset = trainer.steps_taken();
     let total = schedule.steps;
-    let losses = trainer.train(data, draw, steps, seed, |step, loss| {
-        let done = step + 1 - offset;
-        bar.set_position(done as u64);
-        if bar.is_hidden() && (done.is_multiple_of(every) || done == steps) {
-            eprintln!(
-                "round {round} step {:>6}/{total}  denoise {:.4}  score {:.4}  lr {:.2e}  {:.0} s",
-                step + 1,
-                loss.denoise,
-                loss.score,
-                schedule.lr_at(step),
-                start.elapsed().as_secs_f64()
-            );
+    let mut losses = Vec::with_capacity(steps);
+    let mut done_before = 0;
+    while done_before < steps {
+        let len = segment.min(steps - done_before);
+        // Each segment draws from its own stream; one segment keeps the round's seed.
+        let segment_seed = seed.wrapping_add((done_before as u64).wrapping_mul(0x9E37_79B9));
+        losses.extend(trainer.train(data, draw, len, segment_seed, |step, loss| {
+            let done = step + 1 - offset;
+            bar.set_position(done as u64);
+            if bar.is_hidden() && (done.is_multiple_of(every) || done == steps) {
+                eprintln!(
+                    "round {round} step {:>6}/{total}  denoise {:.4}  score {:.4}  lr {:.2e}  {:.0} s",
+                    step + 1,
+                    loss.denoise,
+                    loss.score,
+                    schedule.lr_at(step),
+                    start.elapsed().as_secs_f64()
+                );
+            }
+            if step % 10 == 0 {
+                bar.set_message(format!(
+                    "round {round}  denoise {:.4}  score {:.4}  lr {:.2e}",
+                    loss.denoise,
+                    loss.score,
+                    schedule.lr_at(step)
+                ));
+            }
+        })?);
+        done_before += len;
+        if done_before < steps {
+            at_segment(trainer)?;
         }
-        if step % 10 == 0 {
-            bar.set_message(format!(
-                "round {round}  denoise {:.4}  score {:.4}  lr {:.2e}",
-                loss.denoise,
-                loss.score,
-                schedule.lr_at(step)
-            ));
-        }
-    })?;
+    }
     bar.finish_and_clear();
     Ok(losses)
 }
@@ -487,6 +585,35 @@ fn save_round(
     config: &RunConfig,
     samples: usize,
 ) -> Result<()> {
+    save_policy(
+        &files.checkpoint(round),
+        round,
+        policy,
+        trainer,
+        config,
+        samples,
+    )?;
+    let model_config = serde_json::to_string(&config.policy)?;
+    let (tensors, t, step) = trainer.state();
+    let extra = BTreeMap::from([
+        ("adam_t".to_string(), t.to_string()),
+        ("step".to_string(), step.to_string()),
+    ]);
+    let path = files.optimiser(round);
+    checkpoint::save(&path, &tensors, &model_config, &extra)
+        .with_context(|| format!("cannot save {}", path.display()))?;
+    Ok(())
+}
+
+/// The policy with the run's provenance in its header.
+fn save_policy(
+    path: &Path,
+    round: usize,
+    policy: &Policy,
+    trainer: &Pretrainer<'_>,
+    config: &RunConfig,
+    samples: usize,
+) -> Result<()> {
     let extra = BTreeMap::from([
         (
             "pretrain_steps".to_string(),
@@ -508,16 +635,7 @@ fn save_round(
         ),
     ]);
     let model_config = serde_json::to_string(&config.policy)?;
-    let path = files.checkpoint(round);
-    checkpoint::save_varmap(&path, policy.varmap(), &model_config, &extra)
-        .with_context(|| format!("cannot save {}", path.display()))?;
-    let (tensors, t, step) = trainer.state();
-    let extra = BTreeMap::from([
-        ("adam_t".to_string(), t.to_string()),
-        ("step".to_string(), step.to_string()),
-    ]);
-    let path = files.optimiser(round);
-    checkpoint::save(&path, &tensors, &model_config, &extra)
+    checkpoint::save_varmap(path, policy.varmap(), &model_config, &extra)
         .with_context(|| format!("cannot save {}", path.display()))?;
     Ok(())
 }

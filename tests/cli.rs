@@ -504,6 +504,24 @@ fn eval_writes_the_paper_table_for_the_oracle() {
     ]);
     assert_eq!(bad.status.code(), Some(1));
     assert!(stderr(&bad).contains("control steps"), "{}", stderr(&bad));
+    // The held-out train scenes of pretraining exist only on the train split.
+    for split in ["test", "train"] {
+        let every = if split == "test" { "8" } else { "0" };
+        let o = xnavdp(&[
+            "eval",
+            "--oracle",
+            "--split",
+            split,
+            "--held-out-every",
+            every,
+        ]);
+        assert_eq!(o.status.code(), Some(1), "{split}");
+        assert!(
+            stderr(&o).contains("--held-out-every needs"),
+            "{}",
+            stderr(&o)
+        );
+    }
 }
 
 #[test]
@@ -557,6 +575,66 @@ fn pretrain_writes_data_checkpoint_and_loss_curve_and_can_rerun_from_the_data() 
         "2",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
+    // Longer training from a checkpoint, its config changed by --set, saved within the round.
+    let longer = dir.path().join("longer.safetensors");
+    let pretrain_from = |extra: &[&str]| {
+        let mut args = vec![
+            "pretrain",
+            "--out",
+            longer.to_str().unwrap(),
+            "--data",
+            data.to_str().unwrap(),
+            "--init",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        xnavdp(&args)
+    };
+    let o = pretrain_from(&[
+        "--steps",
+        "4",
+        "--checkpoint-every",
+        "3",
+        "--set",
+        "train.batch=2",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("starting from the weights of"),
+        "{}",
+        stderr(&o)
+    );
+    let step3 = dir
+        .path()
+        .join("longer.pretrain/round-000.step-000003.safetensors");
+    assert!(step3.exists() && longer.exists());
+    let state = std::fs::read_to_string(dir.path().join("longer.pretrain/state.json")).unwrap();
+    assert!(state.contains("\"batch\": 2"), "{state}");
+    for (extra, message) in [
+        (
+            &["--set", "train.bacth=2"][..],
+            "does not give a valid config",
+        ),
+        (
+            &["--set", "policy.d_model=96"][..],
+            "the model is the checkpoint's",
+        ),
+        (&["--checkpoint-every", "0"][..], "at least 1 step"),
+    ] {
+        let o = pretrain_from(extra);
+        assert_eq!(o.status.code(), Some(1), "{extra:?}");
+        assert!(stderr(&o).contains(message), "{extra:?}: {}", stderr(&o));
+    }
+    let o = xnavdp(&[
+        "pretrain",
+        "--out",
+        longer.to_str().unwrap(),
+        "--resume",
+        "--set",
+        "train.batch=8",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("a resumed run keeps"), "{}", stderr(&o));
     std::fs::write(&data, b"truncated").unwrap();
     let o = xnavdp(&[
         "pretrain",

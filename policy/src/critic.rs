@@ -14,10 +14,11 @@
 //! replay stores them), memory as [`Memory`] rows, one per chunk.
 
 use candle_core::{D, Device, Module, Tensor, Var};
-use candle_nn::{Init, Linear, VarBuilder, VarMap};
+use candle_nn::{Init, VarBuilder, VarMap};
 
 use crate::config::{PolicyConfig, PolicyError};
-use crate::model::{DecoderLayer, Kernels, Memory, Norm, copy_prefix, seeded_builder};
+use crate::layers::{DecoderLayer, Kernels, Linear, Norm, add_trailing, linear};
+use crate::model::{Memory, copy_prefix, seeded_builder};
 
 /// Attention layers of every critic.
 pub const CRITIC_LAYERS: usize = 1;
@@ -51,12 +52,12 @@ impl ChunkCritic {
             .map(|i| DecoderLayer::new(c, vb.pp("layers").pp(i)))
             .collect::<candle_core::Result<_>>()?;
         Ok(Self {
-            input: candle_nn::linear(c.action_dim, d, vb.pp("input"))?,
+            input: linear(c.action_dim, d, vb.pp("input"))?,
             pos,
             layers,
             norm: Norm::new(d, vb.pp("norm"))?,
-            fc1: candle_nn::linear(d, d, vb.pp("fc1"))?,
-            fc2: candle_nn::linear(d, 1, vb.pp("fc2"))?,
+            fc1: linear(d, d, vb.pp("fc1"))?,
+            fc2: linear(d, 1, vb.pp("fc2"))?,
             open: Tensor::zeros((c.horizon, c.horizon), candle_core::DType::F32, vb.device())?,
         })
     }
@@ -76,7 +77,7 @@ impl ChunkCritic {
             });
         }
         let mem = memory.tokens()?;
-        let mut x = self.input.forward(chunk)?.broadcast_add(&self.pos)?;
+        let mut x = add_trailing(&self.input.forward(chunk)?, &self.pos)?;
         for layer in &self.layers {
             x = layer.forward(&x, &mem, &self.open, Kernels::Differentiable)?;
         }

@@ -11,6 +11,7 @@ pub mod dataset;
 pub mod diffusion;
 pub mod flops;
 pub mod guidance;
+pub mod layers;
 pub mod load;
 pub mod model;
 pub mod perturb;

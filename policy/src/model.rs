@@ -25,13 +25,16 @@ use std::sync::Mutex;
 use candle_core::{D, DType, Device, Module, Shape, Tensor, Var};
 use candle_nn::init::NormalOrUniform;
 use candle_nn::var_builder::SimpleBackend;
-use candle_nn::{Conv2d, Conv2dConfig, Embedding, Init, Linear, VarBuilder, VarMap};
+use candle_nn::{Embedding, Init, VarBuilder, VarMap};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::config::{PolicyConfig, PolicyError};
 use crate::critic::ChunkCritic;
 use crate::diffusion::{Ddpm, standard_normal};
+use crate::layers::{
+    Conv3x3, DecoderLayer, Kernels, Linear, Norm, add_trailing, linear, zero_linear,
+};
 
 /// Parameter groups, each under its own name prefix (see the module docs).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -287,56 +290,10 @@ impl SimpleBackend for SeededVarMap {
     }
 }
 
-/// Which kernels the forward pass uses. candle_nn's fused layer-norm and `softmax_last_dim`
-/// kernels have no backward pass (gradients would stop there silently), so training uses the
-/// composed primitives and only inference the fused kernels.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(crate) enum Kernels {
-    /// Composed primitives with gradients.
-    Differentiable,
-    /// Fused kernels, no gradients through norms and softmax.
-    Fused,
-}
-
-/// LayerNorm with `weight` and `bias`.
-#[derive(Debug, Clone)]
-pub(crate) struct Norm {
-    weight: Tensor,
-    bias: Tensor,
-}
-
-impl Norm {
-    const EPS: f32 = 1e-5;
-
-    pub(crate) fn new(d: usize, vb: VarBuilder) -> candle_core::Result<Self> {
-        Ok(Self {
-            weight: vb.get_with_hints(d, "weight", Init::Const(1.0))?,
-            bias: vb.get_with_hints(d, "bias", Init::Const(0.0))?,
-        })
-    }
-
-    pub(crate) fn forward(&self, x: &Tensor, kernels: Kernels) -> candle_core::Result<Tensor> {
-        match kernels {
-            Kernels::Differentiable => {
-                candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, Self::EPS)
-            }
-            Kernels::Fused => {
-                candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, Self::EPS)
-            }
-        }
-    }
-}
-
-fn zero_linear(in_dim: usize, out_dim: usize, vb: VarBuilder) -> candle_core::Result<Linear> {
-    let w = vb.get_with_hints((out_dim, in_dim), "weight", Init::Const(0.0))?;
-    let b = vb.get_with_hints(out_dim, "bias", Init::Const(0.0))?;
-    Ok(Linear::new(w, Some(b)))
-}
-
 /// Small CNN on the normalised depth image → `obs_tokens` tokens (REFERENCE §1).
 #[derive(Debug, Clone)]
 struct DepthEncoder {
-    convs: [Conv2d; 3],
+    convs: [Conv3x3; 3],
     /// Learned pooling over the spatial positions: positions → obs_tokens.
     pool: Linear,
     proj: Linear,
@@ -345,144 +302,31 @@ struct DepthEncoder {
 
 impl DepthEncoder {
     fn new(c: &PolicyConfig, vb: VarBuilder) -> candle_core::Result<Self> {
-        let cfg = Conv2dConfig {
-            padding: 1,
-            stride: 2,
-            ..Conv2dConfig::default()
-        };
         let widths = [1, 16, 32, c.d_model];
-        let conv = |i: usize| {
-            candle_nn::conv2d(
-                widths[i],
-                widths[i + 1],
-                3,
-                cfg,
-                vb.pp(format!("conv{}", i + 1)),
-            )
-        };
+        let conv =
+            |i: usize| Conv3x3::new(widths[i], widths[i + 1], vb.pp(format!("conv{}", i + 1)));
         Ok(Self {
             convs: [conv(0)?, conv(1)?, conv(2)?],
-            pool: candle_nn::linear(c.encoder_positions(), c.obs_tokens, vb.pp("pool"))?,
-            proj: candle_nn::linear(c.d_model, c.d_model, vb.pp("proj"))?,
+            pool: linear(c.encoder_positions(), c.obs_tokens, vb.pp("pool"))?,
+            proj: linear(c.d_model, c.d_model, vb.pp("proj"))?,
             depth_max_m: c.depth_max_m,
         })
     }
 
     /// depth [B, 1, H, W] in metres → [B, obs_tokens, d_model].
     fn forward(&self, depth: &Tensor) -> candle_core::Result<Tensor> {
-        let mut x = (depth / self.depth_max_m)?.clamp(0.0, 1.0)?;
+        let (b, _, h, w) = depth.dims4()?;
+        // One channel: [B, 1, H, W] is [B, H, W, 1] channels-last.
+        let mut x = (depth / self.depth_max_m)?
+            .clamp(0.0, 1.0)?
+            .reshape((b, h, w, 1))?;
         for conv in &self.convs {
             x = conv.forward(&x)?.relu()?;
         }
-        // [B, d, h, w] → [B, d, positions] → pooled [B, d, tokens] → [B, tokens, d].
-        let x = x.flatten_from(2)?;
-        let x = self.pool.forward(&x)?.transpose(1, 2)?.contiguous()?;
+        // [B, h, w, d] → [B, d, positions] → pooled [B, d, tokens] → [B, tokens, d].
+        let x = x.flatten(1, 2)?.transpose(1, 2)?;
+        let x = self.pool.forward(&x)?.transpose(1, 2)?;
         self.proj.forward(&x)
-    }
-}
-
-/// Multi-head attention with separate q, k, v and output projections.
-#[derive(Debug, Clone)]
-struct Attention {
-    q: Linear,
-    k: Linear,
-    v: Linear,
-    out: Linear,
-    heads: usize,
-}
-
-impl Attention {
-    fn new(c: &PolicyConfig, vb: VarBuilder) -> candle_core::Result<Self> {
-        let d = c.d_model;
-        Ok(Self {
-            q: candle_nn::linear(d, d, vb.pp("q"))?,
-            k: candle_nn::linear(d, d, vb.pp("k"))?,
-            v: candle_nn::linear(d, d, vb.pp("v"))?,
-            out: candle_nn::linear(d, d, vb.pp("out"))?,
-            heads: c.heads,
-        })
-    }
-
-    /// [N, L, d] → [N, heads, L, d / heads].
-    fn split(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let (n, l, d) = x.dims3()?;
-        x.reshape((n, l, self.heads, d / self.heads))?
-            .transpose(1, 2)?
-            .contiguous()
-    }
-
-    /// Queries from `x` [N, L, d], keys and values from `ctx` [N, S, d]; `mask` [L, S] is
-    /// added to the scores (0 or -inf).
-    fn forward(
-        &self,
-        x: &Tensor,
-        ctx: &Tensor,
-        mask: Option<&Tensor>,
-        kernels: Kernels,
-    ) -> candle_core::Result<Tensor> {
-        let (n, l, d) = x.dims3()?;
-        let scale = 1.0 / ((d / self.heads) as f64).sqrt();
-        let q = self.split(&self.q.forward(x)?)?;
-        let k = self.split(&self.k.forward(ctx)?)?;
-        let v = self.split(&self.v.forward(ctx)?)?;
-        let mut scores = (q.matmul(&k.t()?)? * scale)?;
-        if let Some(mask) = mask {
-            scores = scores.broadcast_add(mask)?;
-        }
-        let attn = match kernels {
-            Kernels::Differentiable => candle_nn::ops::softmax(&scores, D::Minus1)?,
-            Kernels::Fused => candle_nn::ops::softmax_last_dim(&scores)?,
-        };
-        let y = attn.matmul(&v)?.transpose(1, 2)?.reshape((n, l, d))?;
-        self.out.forward(&y)
-    }
-}
-
-/// Pre-norm decoder layer: causal self-attention, cross-attention to the memory, ReLU
-/// feed-forward (PyTorch's TransformerDecoderLayer default, as NavDP uses).
-#[derive(Debug, Clone)]
-pub(crate) struct DecoderLayer {
-    norm1: Norm,
-    self_attn: Attention,
-    norm2: Norm,
-    cross_attn: Attention,
-    norm3: Norm,
-    fc1: Linear,
-    fc2: Linear,
-}
-
-impl DecoderLayer {
-    pub(crate) fn new(c: &PolicyConfig, vb: VarBuilder) -> candle_core::Result<Self> {
-        let d = c.d_model;
-        Ok(Self {
-            norm1: Norm::new(d, vb.pp("norm1"))?,
-            self_attn: Attention::new(c, vb.pp("self_attn"))?,
-            norm2: Norm::new(d, vb.pp("norm2"))?,
-            cross_attn: Attention::new(c, vb.pp("cross_attn"))?,
-            norm3: Norm::new(d, vb.pp("norm3"))?,
-            fc1: candle_nn::linear(d, c.ff, vb.pp("ff").pp("fc1"))?,
-            fc2: candle_nn::linear(c.ff, d, vb.pp("ff").pp("fc2"))?,
-        })
-    }
-
-    pub(crate) fn forward(
-        &self,
-        x: &Tensor,
-        memory: &Tensor,
-        causal: &Tensor,
-        kernels: Kernels,
-    ) -> candle_core::Result<Tensor> {
-        let h = self.norm1.forward(x, kernels)?;
-        let x = (x + self.self_attn.forward(&h, &h, Some(causal), kernels)?)?;
-        let h = self.norm2.forward(&x, kernels)?;
-        let x = (&x + self.cross_attn.forward(&h, memory, None, kernels)?)?;
-        let h = self.fc2.forward(
-            &self
-                .fc1
-                .forward(&self.norm3.forward(&x, kernels)?)?
-                .relu()?,
-        )?;
-        x + h
     }
 }
 
@@ -512,11 +356,11 @@ impl Decoder {
             .map(|i| DecoderLayer::new(c, vb.pp("layers").pp(i)))
             .collect::<candle_core::Result<_>>()?;
         Ok(Self {
-            input: candle_nn::linear(c.action_dim, d, vb.pp("input"))?,
+            input: linear(c.action_dim, d, vb.pp("input"))?,
             pos,
             layers,
             norm: Norm::new(d, vb.pp("norm"))?,
-            head: candle_nn::linear(d, c.action_dim, vb.pp("head"))?,
+            head: linear(d, c.action_dim, vb.pp("head"))?,
         })
     }
 
@@ -531,7 +375,7 @@ impl Decoder {
         film: Option<(&Tensor, &Tensor)>,
         kernels: Kernels,
     ) -> candle_core::Result<Tensor> {
-        let mut h = self.input.forward(x_k)?.broadcast_add(&self.pos)?;
+        let mut h = add_trailing(&self.input.forward(x_k)?, &self.pos)?;
         if let Some(delta) = delta {
             h = h.broadcast_add(delta)?;
         }
@@ -567,14 +411,14 @@ impl EmbodimentModules {
             None
         } else {
             Some((
-                candle_nn::linear(e, d, vb.pp("delta").pp("fc1"))?,
+                linear(e, d, vb.pp("delta").pp("fc1"))?,
                 zero_linear(d, d, vb.pp("delta").pp("fc2"))?,
                 zero_linear(e, 2 * d, vb.pp("film"))?,
             ))
         };
         Ok(Self {
             table: candle_nn::embedding(c.embodiments, e, vb.pp("table"))?,
-            token: candle_nn::linear(e, d, vb.pp("token"))?,
+            token: linear(e, d, vb.pp("token"))?,
             full,
         })
     }
@@ -644,9 +488,9 @@ impl Policy {
         let vb = seeded_builder(&varmap, config.seed, device);
         let c = &config;
         let encoder = DepthEncoder::new(c, vb.pp("encoder"))?;
-        let goal = candle_nn::linear(c.action_dim, c.d_model, vb.pp("goal").pp("proj"))?;
-        let time_fc1 = candle_nn::linear(c.d_model, c.d_model, vb.pp("time").pp("fc1"))?;
-        let time_fc2 = candle_nn::linear(c.d_model, c.d_model, vb.pp("time").pp("fc2"))?;
+        let goal = linear(c.action_dim, c.d_model, vb.pp("goal").pp("proj"))?;
+        let time_fc1 = linear(c.d_model, c.d_model, vb.pp("time").pp("fc1"))?;
+        let time_fc2 = linear(c.d_model, c.d_model, vb.pp("time").pp("fc2"))?;
         let base = Decoder::new(c, vb.pp("base"))?;
         copy_prefix(&varmap, Part::Base.prefix(), Part::Ft.prefix())?;
         let ft = Decoder::new(c, vb.pp("ft"))?;

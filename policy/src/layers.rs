@@ -1,0 +1,407 @@
+//! The layers the policy and its critics share: Linear, LayerNorm, multi-head attention, the
+//! pre-norm decoder layer, and the 3×3 convolution of the depth encoder.
+//!
+//! Written for the backward pass on CPU. candle's gradient of a broadcast sums the
+//! broadcast dimensions one element at a time, an index division per element, and its
+//! convolution backward is a direct transposed convolution: together more than half of a
+//! pretraining step (docs/BENCHMARKS.md, "Where a training step goes"). Here every
+//! per-feature term (bias, LayerNorm's γ and β, positional embedding) is spread over the rows
+//! by a matmul with ones, so its gradient is one matmul too, and the convolution is an
+//! im2col gather and one matmul, whose backward is a scatter-add and a matmul. The forward
+//! values are those of the candle_nn layers up to float rounding, and the parameters keep
+//! their names and shapes, so checkpoints load unchanged.
+
+use candle_core::{D, Module, Tensor};
+use candle_nn::{Init, VarBuilder};
+
+use crate::config::PolicyConfig;
+
+/// `v` [shape of x's trailing dims] repeated over x's leading rows as `ones @ v`: the
+/// same values as a broadcast, with a matmul for a gradient.
+fn spread(x: &Tensor, v: &Tensor) -> candle_core::Result<Tensor> {
+    let n = v.elem_count();
+    if !x.dims().ends_with(v.dims()) {
+        return Err(candle_core::Error::Msg(format!(
+            "cannot spread {:?} over {:?}",
+            v.dims(),
+            x.dims()
+        )));
+    }
+    let ones = Tensor::ones((x.elem_count() / n, 1), v.dtype(), v.device())?;
+    ones.matmul(&v.reshape((1, n))?)?.reshape(x.shape())
+}
+
+/// `x + v`, `v` shaped like x's trailing dimensions (a bias, β, a positional embedding).
+pub(crate) fn add_trailing(x: &Tensor, v: &Tensor) -> candle_core::Result<Tensor> {
+    x + spread(x, v)?
+}
+
+/// `x * v`, `v` shaped like x's trailing dimensions (LayerNorm's γ).
+pub(crate) fn mul_trailing(x: &Tensor, v: &Tensor) -> candle_core::Result<Tensor> {
+    x * spread(x, v)?
+}
+
+/// `y = x Wᵀ + b` over the last dimension, as `candle_nn::Linear` (same parameters and
+/// initialisation), with the input flattened to one matmul and the bias spread by matmul.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight: Tensor,
+    bias: Option<Tensor>,
+}
+
+impl Linear {
+    /// [out, in].
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let mut dims = x.dims().to_vec();
+        let k = x.dim(D::Minus1)?;
+        let (out, _) = self.weight.dims2()?;
+        let y = x
+            .contiguous()?
+            .reshape(((), k))?
+            .matmul(&self.weight.t()?)?;
+        let y = match &self.bias {
+            Some(b) => add_trailing(&y, b)?,
+            None => y,
+        };
+        if let Some(last) = dims.last_mut() {
+            *last = out;
+        }
+        y.reshape(dims)
+    }
+}
+
+/// A Linear `in_dim → out_dim` initialised as `candle_nn::linear`.
+pub(crate) fn linear(in_dim: usize, out_dim: usize, vb: VarBuilder) -> candle_core::Result<Linear> {
+    let l = candle_nn::linear(in_dim, out_dim, vb)?;
+    Ok(Linear {
+        weight: l.weight().clone(),
+        bias: l.bias().cloned(),
+    })
+}
+
+/// A 3×3 convolution with stride 2 and padding 1 on channels-last images, parameters as
+/// `candle_nn::conv2d` (`weight` [out, in, 3, 3], `bias` [out]).
+#[derive(Debug, Clone)]
+pub(crate) struct Conv3x3 {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl Conv3x3 {
+    pub(crate) fn new(c_in: usize, c_out: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+        let cfg = candle_nn::Conv2dConfig {
+            padding: 1,
+            stride: 2,
+            ..Default::default()
+        };
+        let conv = candle_nn::conv2d(c_in, c_out, 3, cfg, vb)?;
+        let bias = conv
+            .bias()
+            .cloned()
+            .ok_or_else(|| candle_core::Error::Msg("conv2d without a bias".into()))?;
+        Ok(Self {
+            weight: conv.weight().clone(),
+            bias,
+        })
+    }
+
+    /// x [B, H, W, C_in] → [B, ⌈H/2⌉, ⌈W/2⌉, C_out].
+    pub(crate) fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let (b, h, w, c) = x.dims4()?;
+        let (c_out, _, _, _) = self.weight.dims4()?;
+        let (ho, wo) = (h.div_ceil(2), w.div_ceil(2));
+        let wp = w + 2;
+        // Padded row oy·2 + ky, column ox·2 + kx, ordered (oy, ox, ky, kx).
+        let mut index = Vec::with_capacity(ho * wo * 9);
+        for oy in 0..ho {
+            for ox in 0..wo {
+                for ky in 0..3 {
+                    for kx in 0..3 {
+                        index.push(((oy * 2 + ky) * wp + ox * 2 + kx) as u32);
+                    }
+                }
+            }
+        }
+        let index = Tensor::from_vec(index, ho * wo * 9, x.device())?;
+        let padded = x.pad_with_zeros(1, 1, 1)?.pad_with_zeros(2, 1, 1)?;
+        let patches = padded
+            .reshape((b, (h + 2) * wp, c))?
+            .index_select(&index, 1)?
+            .reshape((b * ho * wo, 9 * c))?;
+        // [out, in, ky, kx] → rows (ky, kx, in), as the patches.
+        let kernel = self
+            .weight
+            .permute((0, 2, 3, 1))?
+            .contiguous()?
+            .reshape((c_out, 9 * c))?;
+        add_trailing(&patches.matmul(&kernel.t()?)?, &self.bias)?.reshape((b, ho, wo, c_out))
+    }
+}
+
+/// Which kernels the forward pass uses. candle_nn's fused layer-norm and `softmax_last_dim`
+/// kernels have no backward pass (gradients would stop there silently), so training uses the
+/// composed primitives and only inference the fused kernels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Kernels {
+    /// Composed primitives with gradients.
+    Differentiable,
+    /// Fused kernels, no gradients through norms and softmax.
+    Fused,
+}
+
+/// LayerNorm with `weight` and `bias`.
+#[derive(Debug, Clone)]
+pub(crate) struct Norm {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl Norm {
+    const EPS: f32 = 1e-5;
+
+    pub(crate) fn new(d: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+        Ok(Self {
+            weight: vb.get_with_hints(d, "weight", Init::Const(1.0))?,
+            bias: vb.get_with_hints(d, "bias", Init::Const(0.0))?,
+        })
+    }
+
+    pub(crate) fn forward(&self, x: &Tensor, kernels: Kernels) -> candle_core::Result<Tensor> {
+        match kernels {
+            Kernels::Differentiable => {
+                // candle_nn's layer_norm_slow, with the affine part spread by matmul.
+                let d = x.dim(D::Minus1)? as f64;
+                let x = x.broadcast_sub(&(x.sum_keepdim(D::Minus1)? / d)?)?;
+                let var = (x.sqr()?.sum_keepdim(D::Minus1)? / d)?;
+                let x = x.broadcast_div(&(var + f64::from(Self::EPS))?.sqrt()?)?;
+                add_trailing(&mul_trailing(&x, &self.weight)?, &self.bias)
+            }
+            Kernels::Fused => {
+                candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, Self::EPS)
+            }
+        }
+    }
+}
+
+pub(crate) fn zero_linear(
+    in_dim: usize,
+    out_dim: usize,
+    vb: VarBuilder,
+) -> candle_core::Result<Linear> {
+    let w = vb.get_with_hints((out_dim, in_dim), "weight", Init::Const(0.0))?;
+    let b = vb.get_with_hints(out_dim, "bias", Init::Const(0.0))?;
+    Ok(Linear {
+        weight: w,
+        bias: Some(b),
+    })
+}
+
+/// Multi-head attention with separate q, k, v and output projections.
+#[derive(Debug, Clone)]
+struct Attention {
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    out: Linear,
+    heads: usize,
+}
+
+impl Attention {
+    fn new(c: &PolicyConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+        let d = c.d_model;
+        Ok(Self {
+            q: linear(d, d, vb.pp("q"))?,
+            k: linear(d, d, vb.pp("k"))?,
+            v: linear(d, d, vb.pp("v"))?,
+            out: linear(d, d, vb.pp("out"))?,
+            heads: c.heads,
+        })
+    }
+
+    /// [N, L, d] → [N, heads, L, d / heads].
+    fn split(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let (n, l, d) = x.dims3()?;
+        x.reshape((n, l, self.heads, d / self.heads))?
+            .transpose(1, 2)?
+            .contiguous()
+    }
+
+    /// Queries from `x` [N, L, d], keys and values from `ctx` [N, S, d]; `mask` [L, S] is
+    /// added to the scores (0 or -inf).
+    fn forward(
+        &self,
+        x: &Tensor,
+        ctx: &Tensor,
+        mask: Option<&Tensor>,
+        kernels: Kernels,
+    ) -> candle_core::Result<Tensor> {
+        let (n, l, d) = x.dims3()?;
+        let scale = 1.0 / ((d / self.heads) as f64).sqrt();
+        let q = self.split(&self.q.forward(x)?)?;
+        let k = self.split(&self.k.forward(ctx)?)?;
+        let v = self.split(&self.v.forward(ctx)?)?;
+        let mut scores = (q.matmul(&k.t()?)? * scale)?;
+        if let Some(mask) = mask {
+            scores = scores.broadcast_add(mask)?;
+        }
+        let attn = match kernels {
+            Kernels::Differentiable => candle_nn::ops::softmax(&scores, D::Minus1)?,
+            Kernels::Fused => candle_nn::ops::softmax_last_dim(&scores)?,
+        };
+        let y = attn.matmul(&v)?.transpose(1, 2)?.reshape((n, l, d))?;
+        self.out.forward(&y)
+    }
+}
+
+/// Pre-norm decoder layer: causal self-attention, cross-attention to the memory, ReLU
+/// feed-forward (PyTorch's TransformerDecoderLayer default, as NavDP uses).
+#[derive(Debug, Clone)]
+pub(crate) struct DecoderLayer {
+    norm1: Norm,
+    self_attn: Attention,
+    norm2: Norm,
+    cross_attn: Attention,
+    norm3: Norm,
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl DecoderLayer {
+    pub(crate) fn new(c: &PolicyConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+        let d = c.d_model;
+        Ok(Self {
+            norm1: Norm::new(d, vb.pp("norm1"))?,
+            self_attn: Attention::new(c, vb.pp("self_attn"))?,
+            norm2: Norm::new(d, vb.pp("norm2"))?,
+            cross_attn: Attention::new(c, vb.pp("cross_attn"))?,
+            norm3: Norm::new(d, vb.pp("norm3"))?,
+            fc1: linear(d, c.ff, vb.pp("ff").pp("fc1"))?,
+            fc2: linear(c.ff, d, vb.pp("ff").pp("fc2"))?,
+        })
+    }
+
+    pub(crate) fn forward(
+        &self,
+        x: &Tensor,
+        memory: &Tensor,
+        causal: &Tensor,
+        kernels: Kernels,
+    ) -> candle_core::Result<Tensor> {
+        let h = self.norm1.forward(x, kernels)?;
+        let x = (x + self.self_attn.forward(&h, &h, Some(causal), kernels)?)?;
+        let h = self.norm2.forward(&x, kernels)?;
+        let x = (&x + self.cross_attn.forward(&h, memory, None, kernels)?)?;
+        let h = self.fc2.forward(
+            &self
+                .fc1
+                .forward(&self.norm3.forward(&x, kernels)?)?
+                .relu()?,
+        )?;
+        x + h
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+    use candle_nn::VarMap;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn random(shape: &[usize], seed: u64) -> Tensor {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let n = shape.iter().product();
+        let v: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+        Tensor::from_vec(v, shape, &Device::Cpu).expect("tensor")
+    }
+
+    /// Largest difference relative to the largest magnitude of `want`.
+    fn rel_diff(got: &Tensor, want: &Tensor) -> f32 {
+        let scale = want
+            .abs()
+            .and_then(|a| a.max_all())
+            .and_then(|m| m.to_scalar::<f32>());
+        let diff = (got - want)
+            .and_then(|d| d.abs())
+            .and_then(|d| d.max_all())
+            .and_then(|m| m.to_scalar::<f32>());
+        diff.expect("diff") / scale.expect("scale").max(1e-12)
+    }
+
+    /// A layer's output and the gradients of a fixed weighting of it with respect to its
+    /// input and every parameter, against the candle_nn layer on the same parameters.
+    fn compare(input: &Var, params: &VarMap, ours: &Tensor, theirs: &Tensor, what: &str) {
+        assert!(rel_diff(ours, theirs) < 1e-5, "{what}: forward differs");
+        let w = random(ours.dims(), 99);
+        let g_ours = (ours * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let g_theirs = (theirs * &w)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let mut vars: Vec<(String, Var)> =
+            params.data().lock().unwrap().clone().into_iter().collect();
+        vars.push(("input".into(), input.clone()));
+        for (name, var) in vars {
+            let (a, b) = (g_ours.get(&var).unwrap(), g_theirs.get(&var).unwrap());
+            assert!(rel_diff(a, b) < 1e-4, "{what}: gradient of {name} differs");
+        }
+    }
+
+    #[test]
+    fn the_convolution_matches_candle_conv2d_in_values_and_gradients() {
+        // Odd and even sizes: the output is ⌈H/2⌉ × ⌈W/2⌉ either way (candle's own conv
+        // backward needs H and W of one parity: it pads both by the height's remainder).
+        for (h, w) in [(7, 9), (8, 6)] {
+            let params = VarMap::new();
+            let vb = VarBuilder::from_varmap(&params, candle_core::DType::F32, &Device::Cpu);
+            let ours = Conv3x3::new(3, 5, vb.clone()).unwrap();
+            let cfg = candle_nn::Conv2dConfig {
+                padding: 1,
+                stride: 2,
+                ..Default::default()
+            };
+            let theirs = candle_nn::conv2d(3, 5, 3, cfg, vb).unwrap();
+            let x = Var::from_tensor(&random(&[2, 3, h, w], 1)).unwrap();
+            let nhwc = x.permute((0, 2, 3, 1)).unwrap();
+            let got = ours.forward(&nhwc).unwrap().permute((0, 3, 1, 2)).unwrap();
+            let want = theirs.forward(x.as_tensor()).unwrap();
+            assert_eq!(got.dims(), want.dims());
+            compare(&x, &params, &got, &want, "conv");
+        }
+    }
+
+    #[test]
+    fn linear_and_norm_match_candle_nn_in_values_and_gradients() {
+        let params = VarMap::new();
+        let vb = VarBuilder::from_varmap(&params, candle_core::DType::F32, &Device::Cpu);
+        let ours = linear(6, 4, vb.pp("l")).unwrap();
+        let theirs = candle_nn::Linear::new(ours.weight.clone(), ours.bias.clone());
+        let x = Var::from_tensor(&random(&[3, 5, 6], 2)).unwrap();
+        let (got, want) = (ours.forward(&x).unwrap(), theirs.forward(&x).unwrap());
+        compare(&x, &params, &got, &want, "linear");
+
+        let params = VarMap::new();
+        let vb = VarBuilder::from_varmap(&params, candle_core::DType::F32, &Device::Cpu);
+        let norm = Norm::new(6, vb).unwrap();
+        // Away from the defaults γ = 1, β = 0.
+        for (i, var) in params.data().lock().unwrap().values().enumerate() {
+            var.set(&random(&[6], 10 + i as u64)).unwrap();
+        }
+        let x = Var::from_tensor(&random(&[3, 5, 6], 3)).unwrap();
+        let got = norm.forward(&x, Kernels::Differentiable).unwrap();
+        let want =
+            candle_nn::ops::layer_norm_slow(&x, &norm.weight, &norm.bias, Norm::EPS).unwrap();
+        compare(&x, &params, &got, &want, "norm");
+        let fused = norm.forward(&x, Kernels::Fused).unwrap();
+        assert!(rel_diff(&fused, &want) < 1e-5, "the fused norm differs");
+    }
+}
