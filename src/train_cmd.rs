@@ -138,32 +138,9 @@ impl TrainConfig {
         }
     }
 
-    /// The config with `PATH=VALUE` applied: VALUE parses as TOML (a bare word is a
-    /// string), PATH names a table entry; the result must still be a valid config.
+    /// The config with `PATH=VALUE` applied (see [`crate::overrides::apply`]).
     pub fn with_override(&self, assignment: &str) -> Result<TrainConfig> {
-        let (path, value) = assignment
-            .split_once('=')
-            .with_context(|| format!("--set `{assignment}`: expected PATH=VALUE"))?;
-        let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
-            .ok()
-            .and_then(|mut t| t.remove("v"))
-            .unwrap_or_else(|| toml::Value::String(value.trim().to_string()));
-        let mut root = toml::Value::try_from(self)?;
-        let keys: Vec<&str> = path.trim().split('.').collect();
-        let (last, parents) = keys.split_last().context("--set: empty path")?;
-        let mut table = &mut root;
-        for k in parents {
-            table = table
-                .get_mut(*k)
-                .filter(|t| t.is_table())
-                .with_context(|| format!("--set `{path}`: the config has no table `{k}`"))?;
-        }
-        table
-            .as_table_mut()
-            .with_context(|| format!("--set `{path}`: not a table entry"))?
-            .insert((*last).to_string(), value);
-        root.try_into()
-            .with_context(|| format!("--set `{assignment}` does not give a valid config"))
+        crate::overrides::apply(self, assignment)
     }
 
     fn read(dir: &Path) -> Result<TrainConfig> {
@@ -297,7 +274,7 @@ pub fn actor(args: ActorArgs) -> Result<()> {
             .seed
             .wrapping_mul(1_000_003)
             .wrapping_add(u64::from(args.actor_id) << 16 | args.incarnation),
-        sequence_start: args.incarnation << 40,
+        sequence_start: xnavdp_shm_protocol::first_sequence(args.incarnation),
         max_steps: args.max_steps,
         config: config.actor.clone(),
     })?;
@@ -361,14 +338,69 @@ fn spawn(args: Vec<String>, log: PathBuf) -> Result<Proc> {
         .append(true)
         .open(&log)
         .with_context(|| format!("cannot open {}", log.display()))?;
-    let child = Command::new(exe)
+    let mut command = Command::new(exe);
+    command
         .args(&args)
         .stdin(Stdio::null())
         .stdout(file.try_clone()?)
-        .stderr(file)
-        .spawn()
-        .context("cannot start a child process")?;
+        .stderr(file);
+    die_with_launcher(&mut command);
+    let child = command.spawn().context("cannot start a child process")?;
     Ok(Proc { child, log })
+}
+
+/// The child gets SIGTERM when the launcher dies, however it dies (a `kill -9` of
+/// `xnavdp train` must not leave a fleet training under pid 1). The launcher spawns every
+/// child from its main thread, whose exit is what the kernel watches.
+#[cfg(target_os = "linux")]
+fn die_with_launcher(command: &mut Command) {
+    use std::os::unix::process::CommandExt;
+    let launcher = std::process::id();
+    // SAFETY: between fork and exec the closure only makes async-signal-safe calls
+    // (prctl, getppid, raise) and touches no memory the parent shares.
+    unsafe {
+        command.pre_exec(move || {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            // The launcher may have died before prctl took effect.
+            if libc::getppid() as u32 != launcher {
+                libc::raise(libc::SIGTERM);
+            }
+            Ok(())
+        });
+    }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn die_with_launcher(_command: &mut Command) {}
+
+/// An advisory lock on the run folder, held by the launcher while it runs (and released by
+/// the kernel when it dies): a second launcher on the same folder would start a second
+/// fleet with the same run id.
+fn lock_run(dir: &Path) -> Result<std::fs::File> {
+    use std::io::Write;
+    use std::os::fd::AsRawFd;
+    let path = dir.join("launcher.lock");
+    let mut file = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(&path)
+        .with_context(|| format!("cannot open {}", path.display()))?;
+    // SAFETY: flock(2) on a descriptor this function owns.
+    if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
+        let holder = std::fs::read_to_string(&path).unwrap_or_default();
+        bail!(
+            "{} is in use by another launcher (pid {}): stop it, or wait for it to finish",
+            dir.display(),
+            holder.trim()
+        );
+    }
+    file.set_len(0)?;
+    write!(file, "{}", std::process::id())?;
+    Ok(file)
 }
 
 /// Asks a child to stop (SIGTERM: iceoryx2 nodes see it as a termination request).
@@ -456,8 +488,9 @@ fn validate(config: &TrainConfig) -> Result<()> {
 }
 
 pub fn train(args: TrainArgs) -> Result<()> {
-    let (dir, config, run_id, resume) = match (&args.out, &args.resume) {
+    let (dir, config, run_id, resume, _lock) = match (&args.out, &args.resume) {
         (_, Some(dir)) => {
+            let lock = lock_run(dir)?;
             let mut config = TrainConfig::read(dir)?;
             validate(&config)?;
             let run_id = read_run_id(dir)?;
@@ -470,7 +503,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
                 config.max_minutes = args.minutes;
                 write_file(&dir.join("config.toml"), &toml::to_string(&config)?)?;
             }
-            (dir.clone(), config, run_id, true)
+            (dir.clone(), config, run_id, true, lock)
         }
         (Some(dir), None) => {
             if dir.join("config.toml").exists() {
@@ -527,7 +560,12 @@ pub fn train(args: TrainArgs) -> Result<()> {
                     config.pretrained.display()
                 )
             })?;
+            // Everything is checked: the folder is made, and locked before anything is written.
             std::fs::create_dir_all(dir.join("logs"))?;
+            let lock = lock_run(dir)?;
+            if dir.join("config.toml").exists() {
+                bail!("{} was just started by another launcher", dir.display());
+            }
             if config.embodiment_conditioning == Conditioning::SoftPrompt {
                 let start = start_checkpoint(dir, &config);
                 xnavdp_policy::load::write_soft_prompt_variant(&config.pretrained, &start)
@@ -542,7 +580,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
                 &dir.join("run.json"),
                 &serde_json::to_string(&RunInfo { run_id })?,
             )?;
-            (dir.clone(), config, run_id, false)
+            (dir.clone(), config, run_id, false, lock)
         }
         (None, None) => bail!("give --out DIR for a new run or --resume DIR"),
     };

@@ -199,34 +199,120 @@ fn two_runs_at_once_each_deliver_every_transition_and_advance_the_weights() {
     assert_ne!(ra["run_id"], rb["run_id"]);
 }
 
-#[test]
-fn a_killed_actor_is_restarted_and_the_run_finishes() {
-    let tmp = tempfile::tempdir().unwrap();
-    let dir = tmp.path().join("crash");
-    let child = spawn_train(&["--out", dir.to_str().unwrap(), "--updates", "40"]);
-    // Wait until the run has done a round, then SIGKILL actor 0.
-    wait_for_rounds(&dir, 2);
-    let pid: i32 = std::fs::read_to_string(dir.join("actors/actor-0.pid"))
-        .unwrap()
-        .trim()
-        .parse()
-        .unwrap();
+/// The pid in `dir/actors/actor-I.pid`, once it differs from `not`.
+fn actor_pid(dir: &Path, i: usize, not: Option<i32>) -> i32 {
+    let start = Instant::now();
+    loop {
+        let pid = std::fs::read_to_string(dir.join(format!("actors/actor-{i}.pid")))
+            .ok()
+            .and_then(|t| t.trim().parse().ok());
+        if let Some(pid) = pid.filter(|&p| Some(p) != not) {
+            return pid;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "actor {i} not restarted"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn kill9(pid: i32) {
     let killed = Command::new("kill")
         .args(["-9", &pid.to_string()])
         .status()
         .unwrap();
     assert!(killed.success());
+}
+
+#[test]
+fn a_killed_actor_is_restarted_and_the_run_finishes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("crash");
+    let child = spawn_train(&["--out", dir.to_str().unwrap(), "--updates", "40"]);
+    // Wait until the run has done a round, then SIGKILL actor 0, twice.
+    wait_for_rounds(&dir, 2);
+    let first = actor_pid(&dir, 0, None);
+    kill9(first);
+    let rounds = std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .count();
+    wait_for_rounds(&dir, rounds + 2);
+    kill9(actor_pid(&dir, 0, Some(first)));
     let o = child.wait_with_output().unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stderr(&o).contains("actor 0 died"), "{}", stderr(&o));
     let log = std::fs::read_to_string(dir.join("logs/actor-0.log")).unwrap();
-    assert!(log.contains("incarnation 1"), "{log}");
+    assert!(log.contains("incarnation 2"), "{log}");
     let learner = json(&dir.join("learner.json"));
     assert!(learner["updates"].as_u64().unwrap() >= 40, "{learner}");
-    // The killed incarnation wrote no summary; the restarted one finished cleanly.
+    // The killed incarnations wrote no summary; the last one finished cleanly.
     let lives = jsonl(&dir.join("actors/actor-0.jsonl"));
     assert_eq!(lives.len(), 1);
     assert_eq!(lives[0]["stop"], "shutdown");
+    // A restart is not a loss: a new incarnation numbers its records from a new range, and
+    // only what a killed one sent and never delivered counts as dropped.
+    let dropped = learner["shards"][0]["dropped"].as_u64().unwrap();
+    assert!(dropped < 1000, "{learner}");
+    // The fleet's counters carry the killed incarnations' steps instead of starting over.
+    let steps: Vec<u64> = jsonl(&dir.join("metrics.jsonl"))
+        .iter()
+        .map(|m| m["env_steps"].as_u64().unwrap())
+        .collect();
+    assert!(steps.windows(2).all(|w| w[0] <= w[1]), "{steps:?}");
+}
+
+/// Pids of running processes whose command line mentions `needle`.
+fn processes_mentioning(needle: &str) -> Vec<u32> {
+    let mut found = Vec::new();
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<u32>() else {
+            continue;
+        };
+        let cmdline = std::fs::read(entry.path().join("cmdline")).unwrap_or_default();
+        let status = std::fs::read_to_string(entry.path().join("status")).unwrap_or_default();
+        let zombie = status
+            .lines()
+            .any(|l| l.starts_with("State:") && l.contains('Z'));
+        if !zombie && String::from_utf8_lossy(&cmdline).contains(needle) {
+            found.push(pid);
+        }
+    }
+    found
+}
+
+#[test]
+fn a_second_launcher_is_refused_and_a_killed_launcher_takes_its_fleet_with_it() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("locked");
+    let dir_s = dir.to_str().unwrap().to_string();
+    let mut child = spawn_train(&["--out", &dir_s, "--updates", "400"]);
+    wait_for_rounds(&dir, 2);
+    let o = resume(&dir, &["--updates", "500"]);
+    assert_eq!(o.status.code(), Some(1));
+    let launcher = child.id().to_string();
+    assert!(
+        stderr(&o).contains("in use by another launcher"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(stderr(&o).contains(&launcher), "{}", stderr(&o));
+    assert!(
+        processes_mentioning(&dir_s).len() >= 3,
+        "learner and actors run"
+    );
+    kill9(child.id() as i32);
+    child.wait().unwrap();
+    let start = Instant::now();
+    while !processes_mentioning(&dir_s).is_empty() {
+        assert!(
+            start.elapsed() < Duration::from_secs(10),
+            "orphans: {:?}",
+            processes_mentioning(&dir_s)
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
 }
 
 #[test]

@@ -25,7 +25,7 @@ use xnavdp_policy::weights;
 use xnavdp_shm_protocol::services::{self, IpcError, ipc};
 use xnavdp_shm_protocol::{
     CONTROL_SHUTDOWN, Control, DEPTH_PIXELS, Expect, Heartbeat, MAGIC, PROTOCOL_VERSION,
-    ServiceLimits, ServiceNames, WeightHeader, checksum, flags, validate_heartbeat,
+    ServiceLimits, ServiceNames, WeightHeader, checksum, flags, incarnation_of, validate_heartbeat,
     validate_transition,
 };
 
@@ -452,6 +452,42 @@ fn receive(
     Ok(from)
 }
 
+/// The newest heartbeat of every actor, and the counters of its earlier incarnations: a
+/// restarted actor counts its env steps and episodes from zero again.
+struct Beats {
+    newest: Vec<Option<Heartbeat>>,
+    earlier: Vec<Vec<Heartbeat>>,
+}
+
+impl Beats {
+    fn new(actors: usize) -> Beats {
+        Beats {
+            newest: vec![None; actors],
+            earlier: vec![Vec::new(); actors],
+        }
+    }
+
+    fn record(&mut self, actor: usize, beat: Heartbeat) {
+        if let Some(old) = self.newest[actor] {
+            if incarnation_of(old.header.sequence) < incarnation_of(beat.header.sequence) {
+                self.earlier[actor].push(old);
+            } else if incarnation_of(old.header.sequence) > incarnation_of(beat.header.sequence) {
+                return;
+            }
+        }
+        self.newest[actor] = Some(beat);
+    }
+
+    /// A counter summed over every actor and incarnation.
+    fn total(&self, counter: fn(&Heartbeat) -> u64) -> u64 {
+        let newest = self.newest.iter().flatten();
+        newest
+            .chain(self.earlier.iter().flatten())
+            .map(counter)
+            .sum()
+    }
+}
+
 /// Runs the learner until a budget is spent or SIGINT/SIGTERM; then tells the actors to
 /// stop, writes the last checkpoint and returns its counters.
 pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> {
@@ -554,7 +590,7 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
     // is still loading instead of running without it (which made runs of the same seed
     // differ); one that never shows up drops out after `stale_actor_s`.
     let mut last_seen: Vec<Instant> = vec![Instant::now(); n];
-    let mut beats: Vec<Option<Heartbeat>> = vec![None; n];
+    let mut beats = Beats::new(n);
     let mut rejected = 0u64;
     let quota = run.round_steps * u64::from(run.envs_per_actor);
     let stale = Duration::from_secs_f64(c.stale_actor_s);
@@ -584,7 +620,7 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
             if validate_heartbeat(&b, &expect).is_ok() {
                 let a = b.header.actor_id as usize;
                 last_seen[a] = Instant::now();
-                beats[a] = Some(b);
+                beats.record(a, b);
             } else {
                 rejected += 1;
             }
@@ -634,7 +670,7 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
             state.rule.updates(),
         )?;
 
-        let sum = |f: fn(&Heartbeat) -> u64| beats.iter().flatten().map(f).sum::<u64>();
+        let sum = |f: fn(&Heartbeat) -> u64| beats.total(f);
         let seconds = start.elapsed().as_secs_f64();
         let line = RoundMetrics {
             round: state.counters.rounds,
@@ -700,8 +736,7 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
             let b = *sample.payload();
             if validate_heartbeat(&b, &expect).is_ok() && b.last == 1 {
                 let a = b.header.actor_id as usize;
-                let behind = b.header.sequence.saturating_sub(shards[a].next_sequence());
-                shards[a].dropped += behind;
+                shards[a].dropped += shards[a].behind(b.header.sequence);
                 finished[a] = true;
             }
         }

@@ -8,7 +8,7 @@
 use std::collections::VecDeque;
 
 use rand::Rng;
-use xnavdp_shm_protocol::{Transition, flags};
+use xnavdp_shm_protocol::{Transition, first_sequence, flags, incarnation_of};
 
 /// One actor's replay.
 pub struct Shard {
@@ -17,7 +17,8 @@ pub struct Shard {
     /// Highest sequence number seen, for the dropped count.
     last_sequence: Option<u64>,
     pub received: u64,
-    /// Sequence numbers skipped: sent by the actor but never received.
+    /// Sequence numbers skipped: sent by the actor but never received. A restarted actor
+    /// starts a new range; only the gaps within each incarnation's count.
     pub dropped: u64,
 }
 
@@ -53,18 +54,22 @@ impl Shard {
     /// Stores a validated transition (its env id is in range), evicting the env's oldest.
     pub fn push(&mut self, t: &Transition) {
         let seq = t.header.sequence;
-        match self.last_sequence {
-            Some(last) if seq > last + 1 => self.dropped += seq - last - 1,
-            _ => {}
-        }
+        self.dropped += self.behind(seq);
         self.last_sequence = Some(self.last_sequence.map_or(seq, |l| l.max(seq)));
         self.received += 1;
         self.refill(t);
     }
 
-    /// One past the highest sequence number received.
-    pub fn next_sequence(&self) -> u64 {
-        self.last_sequence.map_or(0, |s| s + 1)
+    /// Records of the actor before sequence `next` that never arrived: since the last one
+    /// received in the same incarnation, or since the start of a newer incarnation.
+    pub fn behind(&self, next: u64) -> u64 {
+        match self.last_sequence {
+            Some(last) if incarnation_of(last) == incarnation_of(next) => {
+                next.saturating_sub(last + 1)
+            }
+            Some(last) if incarnation_of(last) > incarnation_of(next) => 0,
+            _ => next - first_sequence(incarnation_of(next)),
+        }
     }
 
     /// Transitions held.

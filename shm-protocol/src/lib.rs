@@ -48,6 +48,20 @@ pub mod flags {
     pub const ALL: u32 = TERMINAL | TRUNCATED | EVAL | SUCCESS | FINAL;
 }
 
+/// A restarted actor (a new incarnation of the same actor id) numbers its records from
+/// `incarnation << INCARNATION_SHIFT`, so they never repeat an earlier incarnation's.
+pub const INCARNATION_SHIFT: u32 = 40;
+
+/// The first sequence number of an incarnation.
+pub fn first_sequence(incarnation: u64) -> u64 {
+    incarnation << INCARNATION_SHIFT
+}
+
+/// The incarnation that sent the record with this sequence number.
+pub fn incarnation_of(sequence: u64) -> u64 {
+    sequence >> INCARNATION_SHIFT
+}
+
 /// What every record starts with.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
@@ -59,7 +73,8 @@ pub struct RecordHeader {
     pub run_id: u64,
     pub actor_id: u32,
     pub env_id: u32,
-    /// Per actor, strictly increasing from 0 over everything it sends.
+    /// Per actor, strictly increasing over everything it sends, from
+    /// [`first_sequence`] of its incarnation.
     pub sequence: u64,
     /// The weight version that chose the chunk (0 = the pretrained checkpoint).
     pub policy_version: u64,
