@@ -622,6 +622,13 @@ fn save_policy(
         ("pretrain_samples".to_string(), samples.to_string()),
         ("pretrain_round".to_string(), round.to_string()),
         (
+            "pretrain_init".to_string(),
+            config
+                .init
+                .as_ref()
+                .map_or(String::new(), |p| p.display().to_string()),
+        ),
+        (
             "pretrain_config".to_string(),
             serde_json::to_string(&config.train)?,
         ),

@@ -14,6 +14,14 @@ fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
+/// The safetensors header's `__metadata__` of a checkpoint.
+fn checkpoint_meta(path: &Path) -> serde_json::Value {
+    let bytes = std::fs::read(path).unwrap();
+    let header = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let meta: serde_json::Value = serde_json::from_slice(&bytes[8..8 + header]).unwrap();
+    meta["__metadata__"].clone()
+}
+
 #[test]
 fn scenes_generate_writes_every_scene_and_an_index() {
     let dir = tempfile::tempdir().unwrap();
@@ -547,22 +555,10 @@ fn pretrain_writes_data_checkpoint_and_loss_curve_and_can_rerun_from_the_data() 
     assert_eq!(csv.lines().next(), Some("step,denoise,score"));
     let png = std::fs::read(dir.path().join("tiny.loss.png")).unwrap();
     assert_eq!(&png[1..4], b"PNG");
-    let header = u64::from_le_bytes(std::fs::read(&out).unwrap()[..8].try_into().unwrap()) as usize;
-    let meta: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(&out).unwrap()[8..8 + header]).unwrap();
-    assert_eq!(meta["__metadata__"]["format"], "xnavdp-checkpoint");
-    assert!(
-        meta["__metadata__"]["parts"]
-            .as_str()
-            .unwrap()
-            .contains("base")
-    );
-    assert!(
-        meta["__metadata__"]["parts"]
-            .as_str()
-            .unwrap()
-            .contains("score")
-    );
+    let meta = checkpoint_meta(&out);
+    assert_eq!(meta["format"], "xnavdp-checkpoint");
+    let parts = meta["parts"].as_str().unwrap();
+    assert!(parts.contains("base") && parts.contains("score"), "{parts}");
 
     let again = dir.path().join("again.safetensors");
     let o = xnavdp(&[
@@ -825,4 +821,24 @@ fn probe_critic_reports_a_deterministic_ranking_and_the_filtering_score_alone_of
     // The head's label measures progress along the chunk too: on these 4 states it ranks
     // with the probe's Δ (0.21) where the untrained head does not.
     assert!(r["rho_label"].as_f64().unwrap() > 0.0, "{r}");
+}
+
+#[test]
+fn the_longer_trained_base_loads_with_its_provenance_and_drives() {
+    let ckpt =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("checkpoints/navdp-tiny-long.safetensors");
+    // 4500 steps of round 0, then 16 000 more from it (docs/RESULTS.md, sixth session).
+    assert_eq!(checkpoint_meta(&ckpt)["pretrain_steps"], "16000");
+    let o = xnavdp(&[
+        "eval",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--scenes",
+        "1",
+        "--episodes-per-scene",
+        "1",
+        "--robots",
+        "dingo",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
 }
