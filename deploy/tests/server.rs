@@ -430,12 +430,43 @@ fn malformed_requests_get_a_4xx_json_error_and_the_server_keeps_serving() {
         "no route",
     );
 
+    // A client that goes away in the middle of its upload: the server's failure count
+    // stays at zero (axum reports the cut body as a 500; it is the client's, a 400).
+    {
+        use std::io::Write;
+        let mut raw = std::net::TcpStream::connect(s.addr).unwrap();
+        let part = "--cut\r\nContent-Disposition: form-data; name=\"image\"; filename=\"a.jpg\"\r\n\
+                    Content-Type: image/jpeg\r\n\r\n";
+        write!(
+            raw,
+            "POST /pointgoal_step HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; \
+             boundary=cut\r\nContent-Length: 100000\r\n\r\n{part}"
+        )
+        .unwrap();
+        raw.write_all(&[0xff; 512]).unwrap();
+    }
+    let start = std::time::Instant::now();
+    let m = loop {
+        let m = ok(client.send("GET", "/metrics", None, b"").unwrap());
+        if m["endpoints"]["/pointgoal_step"]["requests"] == 15 {
+            break m;
+        }
+        assert!(
+            start.elapsed().as_secs() < 10,
+            "the cut upload never ended: {m}"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    };
+    let step = &m["endpoints"]["/pointgoal_step"];
+    assert_eq!(step["server_errors"], 0, "{m}");
+
     // Still serving, and the metrics counted the refusals.
     ok(client.pointgoal_step(&frames, &goals, None).unwrap());
     let m = ok(client.send("GET", "/metrics", None, b"").unwrap());
     let step = &m["endpoints"]["/pointgoal_step"];
-    assert_eq!(step["requests"], 15, "{m}");
-    assert_eq!(step["errors"], 14, "{m}");
+    assert_eq!(step["requests"], 16, "{m}");
+    assert_eq!(step["errors"], 15, "{m}");
+    assert_eq!(step["server_errors"], 0, "{m}");
     assert!(step["p50_ms"].as_f64().unwrap() > 0.0);
     assert!(step["p99_ms"].as_f64().unwrap() >= step["p50_ms"].as_f64().unwrap());
 }

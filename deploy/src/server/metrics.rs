@@ -14,6 +14,8 @@ struct Endpoint {
     requests: u64,
     /// Replies with a 4xx or 5xx status.
     errors: u64,
+    /// Replies with a 5xx status: the server's own failures, not a client's bad request.
+    server_errors: u64,
     recent_ms: VecDeque<f64>,
 }
 
@@ -22,6 +24,7 @@ struct Endpoint {
 pub struct EndpointReport {
     pub requests: u64,
     pub errors: u64,
+    pub server_errors: u64,
     /// Over the last requests (at most 4096).
     pub p50_ms: f64,
     pub p99_ms: f64,
@@ -43,10 +46,12 @@ pub(crate) fn quantile(sorted: &[f64], q: f64) -> f64 {
 }
 
 impl Metrics {
-    pub fn record(&mut self, path: &str, error: bool, latency: Duration) {
+    /// One reply with HTTP `status`.
+    pub fn record(&mut self, path: &str, status: u16, latency: Duration) {
         let e = self.endpoints.entry(path.to_string()).or_default();
         e.requests += 1;
-        e.errors += u64::from(error);
+        e.errors += u64::from(status >= 400);
+        e.server_errors += u64::from(status >= 500);
         if e.recent_ms.len() == WINDOW {
             e.recent_ms.pop_front();
         }
@@ -63,6 +68,7 @@ impl Metrics {
                 let report = EndpointReport {
                     requests: e.requests,
                     errors: e.errors,
+                    server_errors: e.server_errors,
                     p50_ms: quantile(&sorted, 0.5),
                     p99_ms: quantile(&sorted, 0.99),
                     mean_ms: mean,
@@ -81,14 +87,19 @@ mod tests {
     fn percentiles_are_nearest_rank_over_the_window() {
         let mut m = Metrics::default();
         for ms in 1..=100 {
-            m.record("/pointgoal_step", ms > 98, Duration::from_millis(ms));
+            let status = match ms {
+                99 => 400,
+                100 => 500,
+                _ => 200,
+            };
+            m.record("/pointgoal_step", status, Duration::from_millis(ms));
         }
         let r = &m.report()["/pointgoal_step"];
-        assert_eq!((r.requests, r.errors), (100, 2));
+        assert_eq!((r.requests, r.errors, r.server_errors), (100, 2, 1));
         assert!((r.p50_ms - 50.0).abs() < 1e-9 && (r.p99_ms - 99.0).abs() < 1e-9);
         assert!((r.mean_ms - 50.5).abs() < 1e-9);
         for _ in 0..WINDOW {
-            m.record("/pointgoal_step", false, Duration::from_millis(7));
+            m.record("/pointgoal_step", 200, Duration::from_millis(7));
         }
         let r = &m.report()["/pointgoal_step"];
         assert_eq!(r.requests, 100 + WINDOW as u64);

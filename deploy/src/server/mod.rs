@@ -383,7 +383,12 @@ fn not_reset() -> ApiError {
     }
 }
 
+/// A body or multipart part that could not be read. axum answers a body that ends early
+/// (a client that went away mid-upload) with a 500; that is the client's doing, a 400.
 fn rejected(status: axum::http::StatusCode, text: String) -> ApiError {
+    if status.is_server_error() {
+        return ApiError::bad(format!("the request body could not be read: {text}"));
+    }
     ApiError {
         status,
         message: text,
@@ -491,8 +496,7 @@ async fn track(State(s): State<Arc<Server>>, request: Request, next: Next) -> Re
         .find(|r| **r == path)
         .copied()
         .unwrap_or("other");
-    let error = status.is_client_error() || status.is_server_error();
-    lock(&s.metrics).record(known, error, took);
+    lock(&s.metrics).record(known, status.as_u16(), took);
     if s.config.log_requests {
         eprintln!(
             "{method} {path} {} {:.1} ms",
