@@ -254,6 +254,7 @@ fn refused(r: Reply, status: u16, needle: &str) {
 fn malformed_requests_get_a_4xx_json_error_and_the_server_keeps_serving() {
     let s = start(ServerConfig {
         max_body_bytes: 1 << 20,
+        request_timeout: std::time::Duration::from_secs(1),
         ..quiet()
     });
     let client = NavdpClient::new(s.addr);
@@ -429,6 +430,33 @@ fn malformed_requests_get_a_4xx_json_error_and_the_server_keeps_serving() {
         404,
         "no route",
     );
+
+    // A body declared far over the limit is refused before any of it is read, and one
+    // that never arrives times out (this server's time-out: 1 s).
+    {
+        use std::io::{Read, Write};
+        for (declared, status) in [("1000000000000", "413"), ("1000", "408")] {
+            let mut raw = std::net::TcpStream::connect(s.addr).unwrap();
+            raw.set_read_timeout(Some(std::time::Duration::from_secs(20)))
+                .unwrap();
+            write!(
+                raw,
+                "POST /navigator_reset HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n\
+                 Content-Length: {declared}\r\n\r\n{{"
+            )
+            .unwrap();
+            let start = std::time::Instant::now();
+            let mut reply = [0u8; 256];
+            let n = raw.read(&mut reply).unwrap();
+            let head = String::from_utf8_lossy(&reply[..n]).into_owned();
+            assert!(head.starts_with(&format!("HTTP/1.1 {status}")), "{head}");
+            assert!(
+                start.elapsed().as_secs() < 5,
+                "{declared}: {:?}",
+                start.elapsed()
+            );
+        }
+    }
 
     // A client that goes away in the middle of its upload: the server's failure count
     // stays at zero (axum reports the cut body as a 500; it is the client's, a 400).

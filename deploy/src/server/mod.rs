@@ -25,8 +25,9 @@ use axum::body::Bytes;
 use axum::extract::multipart::MultipartRejection;
 use axum::extract::rejection::BytesRejection;
 use axum::extract::{DefaultBodyLimit, Multipart, Request, State};
+use axum::http::StatusCode;
 use axum::middleware::Next;
-use axum::response::Response;
+use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use candle_core::Tensor;
 use serde::Serialize;
@@ -58,6 +59,9 @@ pub struct ServerConfig {
     /// Pixels of one stacked image.
     pub max_pixels: usize,
     pub max_batch: usize,
+    /// A request (body and answer) that takes longer gets a 408: a client that declares a
+    /// body and never sends it does not hold a connection.
+    pub request_timeout: std::time::Duration,
     /// One stderr line per request.
     pub log_requests: bool,
 }
@@ -72,6 +76,7 @@ impl Default for ServerConfig {
             max_body_bytes: 32 << 20,
             max_pixels: 16 << 20,
             max_batch: 64,
+            request_timeout: std::time::Duration::from_secs(30),
             log_requests: true,
         }
     }
@@ -483,6 +488,35 @@ const ROUTES: [&str; 5] = [
     "/metrics",
 ];
 
+/// Refuses a declared body over the limit before reading any of it (413), and answers a
+/// request that is not done within the time-out with a 408.
+async fn guard(State(s): State<Arc<Server>>, request: Request, next: Next) -> Response {
+    let declared = request
+        .headers()
+        .get(axum::http::header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    let limit = s.config.max_body_bytes as u64;
+    if declared.is_some_and(|n| n > limit) {
+        return ApiError {
+            status: StatusCode::PAYLOAD_TOO_LARGE,
+            message: format!("the request declares more than the {limit}-byte body limit"),
+        }
+        .into_response();
+    }
+    match tokio::time::timeout(s.config.request_timeout, next.run(request)).await {
+        Ok(response) => response,
+        Err(_) => ApiError {
+            status: StatusCode::REQUEST_TIMEOUT,
+            message: format!(
+                "the request was not done within {:.0} s",
+                s.config.request_timeout.as_secs_f64()
+            ),
+        }
+        .into_response(),
+    }
+}
+
 /// Records every reply's status and latency, and logs it.
 async fn track(State(s): State<Arc<Server>>, request: Request, next: Next) -> Response {
     let path = request.uri().path().to_string();
@@ -517,6 +551,7 @@ pub fn router(server: Arc<Server>) -> Router {
         .route("/nogoal_step", post(on_nogoal))
         .route("/metrics", get(on_metrics))
         .fallback(on_unknown)
+        .layer(axum::middleware::from_fn_with_state(server.clone(), guard))
         .layer(axum::middleware::from_fn_with_state(server.clone(), track))
         .layer(DefaultBodyLimit::max(limit))
         .with_state(server)
