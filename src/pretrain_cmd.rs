@@ -16,7 +16,7 @@ use xnavdp_deploy::policy_planner::PolicyPlanner;
 use xnavdp_learner::pretrain::{Draw, PretrainConfig, Pretrainer, StepLoss};
 use xnavdp_policy::config::PolicyConfig;
 use xnavdp_policy::dataset::Dataset;
-use xnavdp_policy::load::load_policy;
+use xnavdp_policy::load::{load_policy, read_model_config};
 use xnavdp_policy::model::Policy;
 use xnavdp_policy::{checkpoint, dataset};
 use xnavdp_scenes::RobotId;
@@ -245,10 +245,9 @@ pub fn run(args: PretrainArgs) -> Result<()> {
         }
         c.expert_data = args.data.clone();
         if let Some(init) = &args.init {
-            c.policy = load_policy(init)
+            c.policy = read_model_config(init)
                 .with_context(|| format!("--init {}", init.display()))?
-                .config()
-                .clone();
+                .1;
             c.init = Some(init.clone());
         }
         (c, None)

@@ -85,39 +85,39 @@ pub(crate) fn linear(in_dim: usize, out_dim: usize, vb: VarBuilder) -> candle_co
     })
 }
 
-/// A 3×3 convolution with stride 2 and padding 1 on channels-last images, parameters as
-/// `candle_nn::conv2d` (`weight` [out, in, 3, 3], `bias` [out]).
+/// A 3×3 convolution with stride 2 and padding 1 on channels-last images of one size,
+/// parameters as `candle_nn::conv2d` (`weight` [out, in, 3, 3], `bias` [out]).
 #[derive(Debug, Clone)]
 pub(crate) struct Conv3x3 {
     weight: Tensor,
     bias: Tensor,
+    /// The input's (H, W).
+    size: (usize, usize),
+    /// The im2col gather over the padded image, built once: padded row oy·2 + ky, column
+    /// ox·2 + kx, ordered (oy, ox, ky, kx).
+    index: Tensor,
 }
 
 impl Conv3x3 {
-    pub(crate) fn new(c_in: usize, c_out: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+    /// For inputs of `size` (H, W).
+    pub(crate) fn new(
+        c_in: usize,
+        c_out: usize,
+        size: (usize, usize),
+        vb: VarBuilder,
+    ) -> candle_core::Result<Self> {
         let cfg = candle_nn::Conv2dConfig {
             padding: 1,
             stride: 2,
             ..Default::default()
         };
-        let conv = candle_nn::conv2d(c_in, c_out, 3, cfg, vb)?;
+        let conv = candle_nn::conv2d(c_in, c_out, 3, cfg, vb.clone())?;
         let bias = conv
             .bias()
             .cloned()
             .ok_or_else(|| candle_core::Error::Msg("conv2d without a bias".into()))?;
-        Ok(Self {
-            weight: conv.weight().clone(),
-            bias,
-        })
-    }
-
-    /// x [B, H, W, C_in] → [B, ⌈H/2⌉, ⌈W/2⌉, C_out].
-    pub(crate) fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let (b, h, w, c) = x.dims4()?;
-        let (c_out, _, _, _) = self.weight.dims4()?;
-        let (ho, wo) = (h.div_ceil(2), w.div_ceil(2));
-        let wp = w + 2;
-        // Padded row oy·2 + ky, column ox·2 + kx, ordered (oy, ox, ky, kx).
+        let (ho, wo) = Self::output(size);
+        let wp = size.1 + 2;
         let mut index = Vec::with_capacity(ho * wo * 9);
         for oy in 0..ho {
             for ox in 0..wo {
@@ -128,11 +128,34 @@ impl Conv3x3 {
                 }
             }
         }
-        let index = Tensor::from_vec(index, ho * wo * 9, x.device())?;
+        Ok(Self {
+            weight: conv.weight().clone(),
+            bias,
+            size,
+            index: Tensor::from_vec(index, ho * wo * 9, vb.device())?,
+        })
+    }
+
+    /// The output's (H, W) for an input of `size`: ⌈H/2⌉ × ⌈W/2⌉.
+    pub(crate) fn output((h, w): (usize, usize)) -> (usize, usize) {
+        (h.div_ceil(2), w.div_ceil(2))
+    }
+
+    /// x [B, H, W, C_in] → [B, ⌈H/2⌉, ⌈W/2⌉, C_out].
+    pub(crate) fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let (b, h, w, c) = x.dims4()?;
+        if (h, w) != self.size {
+            return Err(candle_core::Error::Msg(format!(
+                "a convolution built for {:?} images got {h}x{w}",
+                self.size
+            )));
+        }
+        let (c_out, _, _, _) = self.weight.dims4()?;
+        let (ho, wo) = Self::output(self.size);
         let padded = x.pad_with_zeros(1, 1, 1)?.pad_with_zeros(2, 1, 1)?;
         let patches = padded
-            .reshape((b, (h + 2) * wp, c))?
-            .index_select(&index, 1)?
+            .reshape((b, (h + 2) * (w + 2), c))?
+            .index_select(&self.index, 1)?
             .reshape((b * ho * wo, 9 * c))?;
         // [out, in, ky, kx] → rows (ky, kx, in), as the patches.
         let kernel = self
@@ -363,7 +386,7 @@ mod tests {
         for (h, w) in [(7, 9), (8, 6)] {
             let params = VarMap::new();
             let vb = VarBuilder::from_varmap(&params, candle_core::DType::F32, &Device::Cpu);
-            let ours = Conv3x3::new(3, 5, vb.clone()).unwrap();
+            let ours = Conv3x3::new(3, 5, (h, w), vb.clone()).unwrap();
             let cfg = candle_nn::Conv2dConfig {
                 padding: 1,
                 stride: 2,

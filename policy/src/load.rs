@@ -41,7 +41,11 @@ pub const EMBODIMENT_TOKEN_KEY: &str = "embodiment_token";
 /// A checkpoint's metadata and the model config it names, checked against the stored shapes
 /// before anything is allocated: a header that claims a far larger model than its tensors
 /// would otherwise make the loader build that model first.
-fn model_config(path: &Path) -> Result<(checkpoint::CheckpointMeta, PolicyConfig), LoadError> {
+/// A checkpoint's metadata and model config, from its header alone, checked against the
+/// shapes of its tensors (nothing is built or read beyond the header).
+pub fn read_model_config(
+    path: &Path,
+) -> Result<(checkpoint::CheckpointMeta, PolicyConfig), LoadError> {
     let meta = checkpoint::read_meta(path)?;
     let config: PolicyConfig =
         serde_json::from_str(&meta.model_config).map_err(|source| LoadError::Config {
@@ -111,7 +115,7 @@ fn model_config(path: &Path) -> Result<(checkpoint::CheckpointMeta, PolicyConfig
 /// base only without it), and on the shipped checkpoint it moves the samples' end points
 /// 1.18 m from the labels instead of 0.76 m. RL training that learns the token turns it on.
 pub fn load_policy(path: &Path) -> Result<Policy, LoadError> {
-    let (meta, config) = model_config(path)?;
+    let (meta, config) = read_model_config(path)?;
     let mut policy = Policy::new(config, &Device::Cpu)?;
     policy.set_embodiment_token(
         meta.extra
@@ -131,7 +135,7 @@ pub fn load_policy(path: &Path) -> Result<Policy, LoadError> {
 /// no delta MLP and no FiLM, and the memory token switched on (it is the variant's only
 /// embodiment input). Only the policy's parts are written.
 pub fn write_soft_prompt_variant(src: &Path, dst: &Path) -> Result<(), LoadError> {
-    let (_, config) = model_config(src)?;
+    let (_, config) = read_model_config(src)?;
     let config = PolicyConfig {
         soft_prompt_only: true,
         ..config

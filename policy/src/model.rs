@@ -303,8 +303,17 @@ struct DepthEncoder {
 impl DepthEncoder {
     fn new(c: &PolicyConfig, vb: VarBuilder) -> candle_core::Result<Self> {
         let widths = [1, 16, 32, c.d_model];
-        let conv =
-            |i: usize| Conv3x3::new(widths[i], widths[i + 1], vb.pp(format!("conv{}", i + 1)));
+        let mut size = (c.depth_height, c.depth_width);
+        let mut conv = |i: usize| {
+            let layer = Conv3x3::new(
+                widths[i],
+                widths[i + 1],
+                size,
+                vb.pp(format!("conv{}", i + 1)),
+            );
+            size = Conv3x3::output(size);
+            layer
+        };
         Ok(Self {
             convs: [conv(0)?, conv(1)?, conv(2)?],
             pool: linear(c.encoder_positions(), c.obs_tokens, vb.pp("pool"))?,
