@@ -289,6 +289,7 @@ pub fn run(args: PretrainArgs) -> Result<()> {
         config = overrides::apply(&config, o)?;
     }
     config.policy.validate()?;
+    config.data.validate()?;
     if config.train.batch == 0 || config.train.steps == 0 {
         bail!("pretraining needs train.batch and train.steps of at least 1");
     }

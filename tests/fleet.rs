@@ -319,7 +319,7 @@ fn a_second_launcher_is_refused_and_a_killed_launcher_takes_its_fleet_with_it() 
 fn a_resumed_run_continues_its_counters_and_bad_input_is_refused() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("resume");
-    let o = train(&["--out", dir.to_str().unwrap(), "--updates", "8"]);
+    let o = train(&["--out", dir.to_str().unwrap(), "--updates", "24"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let first = check_run(&dir, 2, 0);
     let rounds = first["rounds"].as_u64().unwrap();
@@ -344,10 +344,10 @@ fn a_resumed_run_continues_its_counters_and_bad_input_is_refused() {
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("--resume"), "{}", stderr(&o));
 
-    let o = resume(&dir, &["--updates", "16"]);
+    let o = resume(&dir, &["--updates", "40"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let second = check_run(&dir, 2, 1);
-    assert!(second["updates"].as_u64().unwrap() >= 16, "{second}");
+    assert!(second["updates"].as_u64().unwrap() >= 40, "{second}");
     for (a, b) in first["shards"]
         .as_array()
         .unwrap()
@@ -360,6 +360,27 @@ fn a_resumed_run_continues_its_counters_and_bad_input_is_refused() {
         );
     }
     assert!(second["rounds"].as_u64().unwrap() > rounds);
+    // Both actors of the resumed run keep to the learner's rounds (the quick preset's 4 steps,
+    // no lag) and lose nothing: issue 17 saw one run 245–265 steps against ~41 for the
+    // other, with most of its records dropped, when it missed the first broadcast.
+    let steps: Vec<u64> = (0..2)
+        .map(|i| {
+            let lives = jsonl(&dir.join(format!("actors/actor-{i}.jsonl")));
+            lives.last().unwrap()["steps"].as_u64().unwrap()
+        })
+        .collect();
+    assert!(
+        steps[0].abs_diff(steps[1]) <= 8,
+        "steps per actor {steps:?}"
+    );
+    let resumed_rounds = second["rounds"].as_u64().unwrap() - rounds;
+    assert!(
+        steps.iter().all(|&s| s <= 4 * (resumed_rounds + 1)),
+        "steps per actor {steps:?} in {resumed_rounds} rounds of 4 steps"
+    );
+    for shard in second["shards"].as_array().unwrap() {
+        assert_eq!(shard["dropped"], 0, "{shard}");
+    }
     let metrics = jsonl(&dir.join("metrics.jsonl"));
     let numbers: Vec<u64> = metrics
         .iter()

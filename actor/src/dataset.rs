@@ -15,7 +15,7 @@ use xnavdp_scenes::camera::{CameraPose, DepthCamera};
 use xnavdp_scenes::episode::{EpisodeConfig, sample_episodes};
 use xnavdp_scenes::raycast::SceneRaycaster;
 use xnavdp_scenes::split::{self, Split};
-use xnavdp_scenes::{RobotId, RobotMap, SceneError};
+use xnavdp_scenes::{RobotBody, RobotId, RobotMap, SceneError};
 
 use crate::embodiment::Embodiment;
 use crate::locomotion::gaussian;
@@ -40,6 +40,13 @@ pub struct DatasetConfig {
     /// Keep every n-th scene of the split (indices n−1, 2n−1, …) out of the data, for
     /// choosing configurations on train scenes the policy never saw; `None` uses them all.
     pub hold_out_every: Option<usize>,
+    /// Camera mount drawn per pose, uniformly in `[low, high]`, instead of the nominal
+    /// robot's (docs/METHOD.md, "Camera mounts"): height above the floor (m), pitch down
+    /// (degrees), forward offset (m). The oracle, footprint and labels stay the nominal
+    /// robot's; only the view changes. `None` keeps the nominal mount.
+    pub camera_height_m: Option<[f64; 2]>,
+    pub camera_pitch_deg: Option<[f64; 2]>,
+    pub camera_forward_m: Option<[f64; 2]>,
     pub seed: u64,
 }
 
@@ -54,6 +61,9 @@ impl Default for DatasetConfig {
             position_noise_m: 0.15,
             heading_noise_rad: 0.5,
             hold_out_every: None,
+            camera_height_m: None,
+            camera_pitch_deg: None,
+            camera_forward_m: None,
             seed: 0,
         }
     }
@@ -64,9 +74,71 @@ impl Default for DatasetConfig {
 pub enum DatasetError {
     #[error(transparent)]
     Scene(#[from] SceneError),
+    #[error("data.{field} = {range:?} is not a range [low, high] of finite numbers{extra}")]
+    MountRange {
+        field: &'static str,
+        range: [f64; 2],
+        extra: &'static str,
+    },
 }
 
 impl DatasetConfig {
+    /// Checks the camera-mount ranges.
+    pub fn validate(&self) -> Result<(), DatasetError> {
+        let ranges = [
+            (
+                "camera_height_m",
+                self.camera_height_m,
+                0.05,
+                " within 0.05–3 m",
+                3.0,
+            ),
+            (
+                "camera_pitch_deg",
+                self.camera_pitch_deg,
+                -60.0,
+                " within ±60°",
+                60.0,
+            ),
+            (
+                "camera_forward_m",
+                self.camera_forward_m,
+                -1.0,
+                " within ±1 m",
+                1.0,
+            ),
+        ];
+        for (field, range, min, extra, max) in ranges {
+            if let Some(r @ [lo, hi]) = range
+                && !(lo.is_finite() && hi.is_finite() && min <= lo && lo <= hi && hi <= max)
+            {
+                return Err(DatasetError::MountRange {
+                    field,
+                    range: r,
+                    extra,
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// The camera mount of one pose: the nominal body's, or drawn from the configured
+    /// ranges (from an RNG of its own, so poses and labels do not depend on the mounts).
+    fn mount(&self, nominal: RobotBody, rng: &mut ChaCha8Rng) -> RobotBody {
+        let mut draw = |range: Option<[f64; 2]>, value: f64| match range {
+            Some([lo, hi]) if lo < hi => rng.random_range(lo..=hi),
+            Some([lo, _]) => lo,
+            None => value,
+        };
+        RobotBody {
+            camera_height: draw(self.camera_height_m, nominal.camera_height),
+            camera_pitch: draw(self.camera_pitch_deg, nominal.camera_pitch.to_degrees())
+                .to_radians(),
+            camera_forward: draw(self.camera_forward_m, nominal.camera_forward),
+            ..nominal
+        }
+    }
+
     /// Whether scene `k` of the split is held out of the data.
     fn held_out(&self, k: usize) -> bool {
         self.hold_out_every.is_some_and(|n| n > 0 && k % n == n - 1)
@@ -94,6 +166,7 @@ impl DatasetConfig {
 /// Runs the expert over the split's scenes, scenes in parallel, in a fixed order.
 pub fn generate(config: &DatasetConfig) -> Result<Dataset, DatasetError> {
     use rayon::prelude::*;
+    config.validate()?;
     let embodiment = Embodiment::builtin(config.robot);
     let parts: Vec<Dataset> = config
         .data_scenes()
@@ -230,6 +303,7 @@ fn scene_samples(
         seed,
     )?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
+    let mut mounts = ChaCha8Rng::seed_from_u64(seed ^ 0x6d0e17);
     let g = map.geometry();
     let mut out = Dataset::new(camera.intrinsics.width, camera.intrinsics.height);
     let mut image = vec![0.0f32; camera.intrinsics.pixel_count()];
@@ -266,9 +340,10 @@ fn scene_samples(
             if scored.len() != SCORE_CANDIDATES {
                 continue;
             }
+            let mount = config.mount(embodiment.body, &mut mounts);
             camera.render(
                 &caster,
-                &CameraPose::mounted(&embodiment.body, p[0], p[1], yaw),
+                &CameraPose::mounted(&mount, p[0], p[1], yaw),
                 &mut image,
             )?;
             out.push_depth_m(&image);
@@ -441,5 +516,53 @@ mod tests {
         assert_eq!(a.candidates.len(), a.len() * SCORE_CANDIDATES);
         let seen = a.depth_mm.iter().filter(|&&d| d > 0).count();
         assert!(seen * 2 > a.depth_mm.len(), "most pixels see something");
+    }
+
+    #[test]
+    fn camera_mounts_change_the_view_and_nothing_else() {
+        let nominal = generate(&small()).unwrap();
+        let high = DatasetConfig {
+            camera_height_m: Some([1.25, 1.25]),
+            ..small()
+        };
+        let drawn = DatasetConfig {
+            camera_height_m: Some([0.35, 1.35]),
+            camera_pitch_deg: Some([6.0, 12.0]),
+            camera_forward_m: Some([0.05, 0.35]),
+            ..small()
+        };
+        let high_data = generate(&high).unwrap();
+        let drawn_data = generate(&drawn).unwrap();
+        assert_eq!(drawn_data, generate(&drawn).unwrap());
+        for d in [&high_data, &drawn_data] {
+            assert_eq!(d.goals, nominal.goals);
+            assert_eq!(d.waypoints, nominal.waypoints);
+            assert_eq!(d.scores, nominal.scores);
+            assert_ne!(d.depth_mm, nominal.depth_mm);
+        }
+        // Seen from 1.25 m instead of 0.63 m, the floor at the bottom of the image is
+        // about twice as far.
+        let bottom = |d: &Dataset| {
+            let (w, h) = (d.width as usize, d.height as usize);
+            let rows = d.depth_mm.chunks(w * h).map(|img| &img[(h - 1) * w..]);
+            let (sum, n) = rows
+                .flatten()
+                .filter(|&&v| v > 0)
+                .fold((0.0, 0), |(s, n), &v| (s + f64::from(v), n + 1));
+            sum / f64::from(n)
+        };
+        let ratio = bottom(&high_data) / bottom(&nominal);
+        assert!(
+            (1.6..2.4).contains(&ratio),
+            "bottom-row depth ratio {ratio}"
+        );
+        for bad in [[1.0, 0.5], [f64::NAN, 1.0], [0.0, 1.0]] {
+            let config = DatasetConfig {
+                camera_height_m: Some(bad),
+                ..small()
+            };
+            let err = generate(&config).unwrap_err().to_string();
+            assert!(err.contains("data.camera_height_m"), "{err}");
+        }
     }
 }

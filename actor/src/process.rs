@@ -268,6 +268,9 @@ struct Brain {
     vars: Vec<candle_core::Var>,
     blob_len: u64,
     version: u64,
+    /// Whether a blob from the learner was adopted yet (the first one sets where the
+    /// actor's rounds count from, whatever its version).
+    synced: bool,
 }
 
 impl Brain {
@@ -286,10 +289,11 @@ impl Brain {
                 summary.rejected_weights += 1;
                 continue;
             }
-            if header.policy_version <= self.version {
+            if self.synced && header.policy_version <= self.version {
                 continue;
             }
             weights::read(&self.vars, sample.payload())?;
+            self.synced = true;
             self.version = header.policy_version;
             summary.versions.push(self.version);
             adopted = true;
@@ -323,6 +327,11 @@ fn q_values(
     Ok(q.chunks(n.max(1)).map(<[f32]>::to_vec).collect())
 }
 
+fn stopped(mut summary: ActorSummary, why: &str) -> ActorSummary {
+    summary.stop = why.to_string();
+    summary
+}
+
 /// Runs the actor until `max_steps`, a shutdown message, SIGINT/SIGTERM, or a learner that
 /// stopped answering.
 pub fn run_actor(run: ActorRun<'_>) -> Result<ActorSummary, ActorError> {
@@ -349,6 +358,7 @@ pub fn run_actor(run: ActorRun<'_>) -> Result<ActorSummary, ActorError> {
         vars,
         blob_len,
         version: 0,
+        synced: false,
     };
     let ports = Ports::open(&run)?;
     let mut summary = ActorSummary {
@@ -370,7 +380,25 @@ pub fn run_actor(run: ActorRun<'_>) -> Result<ActorSummary, ActorError> {
     let mut current_robot = robot;
     let heartbeat_every = Duration::from_secs_f64(c.heartbeat_every_s.max(0.05));
     let mut last_beat = Instant::now() - heartbeat_every;
-    brain.adopt(&ports, run.run_id, &mut summary)?;
+    // The learner broadcasts its weights when it starts (version 0 in a new run, its
+    // checkpoint's version on resume): the actor's rounds count from there. An actor that
+    // counted from 0 on a resumed run at version V ran V rounds ahead unsynchronised and had
+    // most of its records dropped (issue 17).
+    let waited = Instant::now();
+    while !brain.adopt(&ports, run.run_id, &mut summary)? {
+        if ports.node.wait(Duration::from_millis(2)).is_err() {
+            return Ok(stopped(summary, "signal"));
+        }
+        if shutdown_requested(&ports, run.run_id)? {
+            return Ok(stopped(summary, "shutdown"));
+        }
+        if waited.elapsed().as_secs_f64() > c.weight_timeout_s {
+            return Err(ActorError::Config(format!(
+                "no weights from the learner within {} s",
+                c.weight_timeout_s
+            )));
+        }
+    }
     let start_version = brain.version;
     let scale = pc.action_scale;
 

@@ -32,6 +32,8 @@ pub struct PretrainConfig {
     pub grad_clip: f64,
     /// Weight of the filtering score's MSE beside the two denoising losses.
     pub score_weight: f64,
+    /// What the filtering score regresses (docs/METHOD.md, "Filtering score").
+    pub score_loss: ScoreLoss,
     /// Seeds minibatches, diffusion steps and noise.
     pub seed: u64,
 }
@@ -46,9 +48,22 @@ impl Default for PretrainConfig {
             warmup: 100,
             grad_clip: 5.0,
             score_weight: 1.0,
+            score_loss: ScoreLoss::Absolute,
             seed: 0,
         }
     }
+}
+
+/// The filtering score's regression target.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ScoreLoss {
+    /// The label itself (NavDP's critic regression).
+    Absolute,
+    /// The label minus the mean label of its state's candidates, against the score minus
+    /// the mean score: inference only ranks one state's samples, so the head need not
+    /// spend its capacity on how good the state is.
+    WithinState,
 }
 
 impl PretrainConfig {
@@ -290,7 +305,7 @@ impl<'a> Pretrainer<'a> {
                 &memory.repeat_interleave(SCORE_CANDIDATES)?,
                 &batch.candidates,
             )?;
-            let score = (predicted - &batch.scores)?.sqr()?.mean_all()?;
+            let score = score_loss(config.score_loss, &(predicted - &batch.scores)?)?;
             let loss = (&denoise + (&score * config.score_weight)?)?;
             let mut grads = loss.backward()?;
             clip_grad_norm(&mut grads, &self.vars, config.grad_clip)?;
@@ -304,6 +319,17 @@ impl<'a> Pretrainer<'a> {
             self.step += 1;
         }
         Ok(losses)
+    }
+}
+
+/// The score loss of residuals [B * M] (prediction − label), state-major.
+fn score_loss(kind: ScoreLoss, residual: &Tensor) -> candle_core::Result<Tensor> {
+    match kind {
+        ScoreLoss::Absolute => residual.sqr()?.mean_all(),
+        ScoreLoss::WithinState => {
+            let r = residual.reshape(((), SCORE_CANDIDATES))?;
+            r.broadcast_sub(&r.mean_keepdim(1)?)?.sqr()?.mean_all()
+        }
     }
 }
 
@@ -360,6 +386,29 @@ mod tests {
             let later = (0..4000).filter(|_| d.index(1000, &mut rng) >= 900).count();
             assert!((300..500).contains(&later), "{later} of 4000 uniform");
         }
+    }
+
+    #[test]
+    fn the_within_state_loss_ignores_a_states_offset_and_sees_its_order() {
+        let m = SCORE_CANDIDATES;
+        let residual = |r: Vec<f32>| Tensor::from_vec(r, 2 * m, &Device::Cpu).unwrap();
+        let loss = |kind, r: Vec<f32>| {
+            score_loss(kind, &residual(r))
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        };
+        // Every candidate of the first state scored 3 too high, of the second 1 too low: the
+        // order is right, only the states' levels are off.
+        let offset: Vec<f32> = (0..2 * m).map(|i| if i < m { 3.0 } else { -1.0 }).collect();
+        assert_eq!(loss(ScoreLoss::WithinState, offset.clone()), 0.0);
+        assert!((loss(ScoreLoss::Absolute, offset) - 5.0).abs() < 1e-6);
+        // One candidate 1 too high: its state's mean moves by 1/M.
+        let mut one = vec![0.0f32; 2 * m];
+        one[0] = 1.0;
+        let want =
+            ((1.0 - 1.0 / m as f32).powi(2) + (m - 1) as f32 / (m * m) as f32) / (2 * m) as f32;
+        assert!((loss(ScoreLoss::WithinState, one) - want).abs() < 1e-6);
     }
 
     #[test]

@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use candle_core::Tensor;
+use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::service::ipc::Service as Ipc;
 use rand::SeedableRng;
@@ -534,15 +535,15 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
     }
     let vars = weights::broadcast_vars(&state.policy, &state.critic)?;
     let ports = open_ports(&run, weights::byte_len(&vars))?;
-    if state.counters.version > 0 {
-        broadcast(
-            &ports,
-            &vars,
-            run.run_id,
-            state.counters.version,
-            state.rule.updates(),
-        )?;
-    }
+    // Every actor waits for this blob before its first step: its rounds count from here.
+    broadcast(
+        &ports,
+        &vars,
+        run.run_id,
+        state.counters.version,
+        state.rule.updates(),
+    )?;
+    let mut connections_updated = Instant::now();
 
     let expect = Expect {
         run_id: run.run_id,
@@ -606,6 +607,16 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
     let stop = loop {
         if ports.node.wait(Duration::from_millis(1)).is_err() {
             break "signal";
+        }
+        // iceoryx2 hands the latest blob (history 1) to an actor that subscribed after the
+        // broadcast only when the publisher updates its connections: a started or restarted
+        // actor would otherwise wait a whole round for its first weights.
+        if connections_updated.elapsed() >= Duration::from_millis(10) {
+            ports
+                .weights
+                .update_connections()
+                .map_err(ipc("connect the weight subscribers"))?;
+            connections_updated = Instant::now();
         }
         for a in receive(&ports, &expect, &mut shards, &mut rejected)? {
             new_since_round[a] += 1;
