@@ -423,21 +423,29 @@ fn clean_stale(node: &Node<Ipc>) {
 }
 
 /// The newest complete line of metrics.jsonl since `offset`.
-fn newest_metrics(path: &Path, offset: &mut u64) -> Option<serde_json::Value> {
-    let mut file = std::fs::File::open(path).ok()?;
-    file.seek(SeekFrom::Start(*offset)).ok()?;
-    let mut reader = std::io::BufReader::new(file);
-    let mut newest = None;
-    let mut line = String::new();
-    while reader.read_line(&mut line).ok()? > 0 {
-        if !line.ends_with('\n') {
-            break;
-        }
-        *offset += line.len() as u64;
-        newest = serde_json::from_str(&line).ok().or(newest);
-        line.clear();
+/// The whole lines appended to `path` since `offset` (which moves past them).
+fn new_lines(path: &Path, offset: &mut u64) -> Vec<String> {
+    let mut lines = Vec::new();
+    let Ok(mut file) = std::fs::File::open(path) else {
+        return lines;
+    };
+    if file.seek(SeekFrom::Start(*offset)).is_err() {
+        return lines;
     }
-    newest
+    let mut reader = std::io::BufReader::new(file);
+    let mut line = String::new();
+    while reader.read_line(&mut line).is_ok_and(|n| n > 0) && line.ends_with('\n') {
+        *offset += line.len() as u64;
+        lines.push(std::mem::take(&mut line));
+    }
+    lines
+}
+
+fn newest_metrics(path: &Path, offset: &mut u64) -> Option<serde_json::Value> {
+    new_lines(path, offset)
+        .iter()
+        .rev()
+        .find_map(|l| serde_json::from_str(l).ok())
 }
 
 fn status_line(m: &serde_json::Value) -> String {
@@ -604,7 +612,9 @@ pub fn train(args: TrainArgs) -> Result<()> {
     if resume {
         learner_args.push("--resume".into());
     }
-    let mut learner = spawn(learner_args, dir.join("logs/learner.log"))?;
+    let learner_log = dir.join("logs/learner.log");
+    let mut log_offset = std::fs::metadata(&learner_log).map_or(0, |m| m.len());
+    let mut learner = spawn(learner_args, learner_log)?;
     let actor_args = |i: u32, incarnation: u64| {
         vec![
             "actor".to_string(),
@@ -668,6 +678,13 @@ pub fn train(args: TrainArgs) -> Result<()> {
             let args = actor_args(i as u32, incarnation[i]);
             let log = p.log.clone();
             actors[i] = Some(spawn(args, log)?);
+        }
+        // The learner's warnings (a damaged replay dump on resume) reach the user here,
+        // not only its log.
+        for line in new_lines(&learner.log, &mut log_offset) {
+            if line.contains("warning:") {
+                eprint!("{}{line}", if tty { "\r\x1b[K" } else { "" });
+            }
         }
         if let Some(m) = newest_metrics(&metrics, &mut offset) {
             let line = status_line(&m);

@@ -390,6 +390,23 @@ fn a_resumed_run_continues_its_counters_and_bad_input_is_refused() {
 
     let log = std::fs::read_to_string(dir.join("logs/learner.log")).unwrap();
     assert!(log.contains("resumed from"), "{log}");
+    // A dump cut short: the resumed run keeps its whole records, says so on the launcher's
+    // stderr and goes on (issue 17: the learner failed and only its log said why).
+    let dump = dir.join("replay/shard-1.mcap");
+    let bytes = std::fs::read(&dump).unwrap();
+    std::fs::write(&dump, &bytes[..bytes.len() / 2]).unwrap();
+    let o = resume(&dir, &["--updates", "48"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("warning:") && stderr(&o).contains("shard-1.mcap is damaged"),
+        "{}",
+        stderr(&o)
+    );
+    let third = json(&dir.join("learner.json"));
+    let refilled = third["shards"][1]["refilled"].as_u64().unwrap();
+    let held = second["shards"][1]["held"].as_u64().unwrap();
+    assert!(refilled < held, "refilled {refilled} of {held}");
+    assert_eq!(third["shards"][0]["refilled"], second["shards"][0]["held"]);
     // An edited config is checked as a new one is, before any process starts.
     let config = std::fs::read_to_string(dir.join("config.toml")).unwrap();
     let edited = config.replace("stale_actor_s = 10.0", "stale_actor_s = -1.0");

@@ -2,7 +2,7 @@
 //!
 //! | topic                  | schema (JSON encoding)  | what                                     |
 //! |------------------------|-------------------------|------------------------------------------|
-//! | `/xnavdp/transition`   | none, `xnavdp-transition-v1` | the full record, [`file_format`] bytes |
+//! | `/xnavdp/transition`   | none, `xnavdp-transition-v2` | the full record, [`file_format`] bytes and their [`checksum`] (v1: without it) |
 //! | `/camera/depth`        | `foxglove.RawImage`     | the depth image (32FC1, metres)          |
 //! | `/robot/pose`          | `foxglove.PosesInFrame` | the robot's pose in `map`                |
 //! | `/robot/chunk`         | `foxglove.PosesInFrame` | the executed chunk's waypoints in `map`  |
@@ -10,6 +10,11 @@
 //!
 //! Message times are a synthetic clock: the actor's vectorised step × the 3 s macro step.
 //! The run's config is the metadata record `xnavdp.run` (key `config`, the TOML).
+//!
+//! A damaged dump is read as far as it can be ([`recover_transitions`]): records whose
+//! checksum fails are skipped and counted, a chunk that cannot be decompressed loses its
+//! records (counted from the file's index), and a file cut short (no index) keeps every
+//! record before the cut.
 
 use std::collections::BTreeMap;
 use std::io::BufWriter;
@@ -21,12 +26,14 @@ use serde::Serialize;
 use serde_json::json;
 use xnavdp_scenes::{RobotId, RobotMap, SceneSpec};
 use xnavdp_shm_protocol::file_format::{self, TRANSITION_BYTES};
-use xnavdp_shm_protocol::{DEPTH_HEIGHT, DEPTH_WIDTH, Transition, flags};
+use xnavdp_shm_protocol::{DEPTH_HEIGHT, DEPTH_WIDTH, Transition, checksum, flags};
 
 use crate::replay::Shard;
 
 pub const TRANSITION_TOPIC: &str = "/xnavdp/transition";
-pub const TRANSITION_ENCODING: &str = "xnavdp-transition-v1";
+pub const TRANSITION_ENCODING: &str = "xnavdp-transition-v2";
+/// The encoding of dumps written before records carried a checksum (still read).
+const TRANSITION_ENCODING_V1: &str = "xnavdp-transition-v1";
 const MACRO_STEP_NS: u64 = 3_000_000_000;
 
 #[derive(Debug, thiserror::Error)]
@@ -189,7 +196,9 @@ pub fn write_shard(
     let mut n = 0;
     for t in shard.iter() {
         let time = t.header.actor_steps * MACRO_STEP_NS;
-        put(&mut w, raw, time, &file_format::encode(t))?;
+        let mut record = file_format::encode(t);
+        record.extend(checksum(&record).to_le_bytes());
+        put(&mut w, raw, time, &record)?;
         let bytes: Vec<u8> = t.depth.iter().flat_map(|d| d.to_le_bytes()).collect();
         let image = json!({
             "timestamp": stamp(time), "frame_id": format!("camera_env{}", t.header.env_id),
@@ -217,34 +226,150 @@ pub fn write_shard(
     Ok(n)
 }
 
-/// Message `index` of `path` as a transition record.
-fn decode_record(path: &Path, index: usize, data: &[u8]) -> Result<Transition, DumpError> {
-    file_format::decode(data).map_err(|e| DumpError::Record {
+/// Message `index` of `path` as a transition record: its bytes, checked against their
+/// checksum in a v2 dump.
+fn decode_record(
+    path: &Path,
+    index: usize,
+    encoding: &str,
+    data: &[u8],
+) -> Result<Transition, DumpError> {
+    let bad = |detail: String| DumpError::Record {
         path: path.to_path_buf(),
         index,
-        detail: e.to_string(),
-    })
+        detail,
+    };
+    let record = if encoding == TRANSITION_ENCODING_V1 {
+        data
+    } else {
+        let (record, sum) = data
+            .split_at_checked(TRANSITION_BYTES)
+            .filter(|(_, sum)| sum.len() == 8)
+            .ok_or_else(|| {
+                bad(format!(
+                    "{} bytes, expected {}",
+                    data.len(),
+                    TRANSITION_BYTES + 8
+                ))
+            })?;
+        let stored = u64::from_le_bytes(sum.try_into().expect("8 bytes"));
+        if checksum(record) != stored {
+            return Err(bad(
+                "its checksum does not match (the file is damaged)".into()
+            ));
+        }
+        record
+    };
+    file_format::decode(record).map_err(|e| bad(e.to_string()))
 }
 
-/// Every transition record of a dump, in file order (decoded, not yet validated).
-pub fn read_transitions(path: &Path) -> Result<Vec<Transition>, DumpError> {
+/// The whole records of a dump that may be damaged, and what could not be read.
+#[derive(Debug, Default)]
+pub struct Recovered {
+    pub transitions: Vec<Transition>,
+    /// Records skipped because their checksum or contents were wrong.
+    pub corrupt: u64,
+    /// Records lost in chunks that could not be read (counted from the file's index).
+    pub lost: u64,
+    /// Why the first unreadable part could not be read, if any part was.
+    pub damage: Option<String>,
+}
+
+impl Recovered {
+    pub fn is_whole(&self) -> bool {
+        self.corrupt == 0 && self.damage.is_none()
+    }
+}
+
+/// Every whole transition record of a dump, in file order (decoded, not yet validated),
+/// and what was damaged. Only a file that is not MCAP at all, or cannot be read, is an
+/// error.
+pub fn recover_transitions(path: &Path) -> Result<Recovered, DumpError> {
     let bytes = std::fs::read(path).map_err(|source| DumpError::Io {
         path: path.to_path_buf(),
         source,
     })?;
-    let mut out = Vec::new();
-    for (index, m) in mcap::MessageStream::new(&bytes)
+    let keep = |out: &mut Recovered, index: usize, m: &mcap::Message| {
+        if m.channel.topic != TRANSITION_TOPIC {
+            return;
+        }
+        match decode_record(path, index, &m.channel.message_encoding, &m.data) {
+            Ok(t) => out.transitions.push(t),
+            Err(e) => {
+                out.corrupt += 1;
+                out.damage.get_or_insert(e.to_string());
+            }
+        }
+    };
+    // From start to end, checking every chunk's CRC: a whole file ends here.
+    let mut out = Recovered::default();
+    let mut stopped = None;
+    let options = mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs;
+    for (index, m) in mcap::MessageStream::new_with_options(&bytes, options)
         .map_err(mcap_err(path))?
         .enumerate()
     {
-        let m = m.map_err(mcap_err(path))?;
-        if m.channel.topic != TRANSITION_TOPIC {
-            continue;
+        match m {
+            Ok(m) => keep(&mut out, index, &m),
+            Err(e) => {
+                stopped = Some(format!("it has a damaged or cut-off part: {e}"));
+                break;
+            }
         }
-        let t = decode_record(path, index, &m.data)?;
-        out.push(t);
+    }
+    let Some(damage) = stopped else {
+        return Ok(out);
+    };
+    // A damaged file that still has its index (written to the end): chunk by chunk, so a
+    // bad chunk loses only its own records; the records' checksums keep out wrong ones.
+    let Ok(Some(summary)) = mcap::Summary::read(&bytes) else {
+        out.damage = Some(damage);
+        return Ok(out);
+    };
+    let mut out = Recovered {
+        damage: Some(damage),
+        ..Recovered::default()
+    };
+    let mut index = 0;
+    for chunk in &summary.chunk_indexes {
+        let before = out.transitions.len() as u64 + out.corrupt;
+        let failure = match summary.stream_chunk(&bytes, chunk) {
+            Ok(stream) => stream
+                .filter_map(|m| {
+                    index += 1;
+                    m.map(|m| keep(&mut out, index - 1, &m)).err()
+                })
+                .next(),
+            Err(e) => Some(e),
+        };
+        if failure.is_some() {
+            let listed = summary
+                .read_message_indexes(&bytes, chunk)
+                .ok()
+                .and_then(|ix| {
+                    ix.iter()
+                        .find(|(c, _)| c.topic == TRANSITION_TOPIC)
+                        .map(|(_, entries)| entries.len() as u64)
+                })
+                .unwrap_or(0);
+            let read = out.transitions.len() as u64 + out.corrupt - before;
+            out.lost += listed.saturating_sub(read);
+        }
     }
     Ok(out)
+}
+
+/// Every transition record of a dump, in file order (decoded, not yet validated); any
+/// damage is an error.
+pub fn read_transitions(path: &Path) -> Result<Vec<Transition>, DumpError> {
+    let r = recover_transitions(path)?;
+    match r.damage {
+        None => Ok(r.transitions),
+        Some(detail) => Err(DumpError::Mcap {
+            path: path.to_path_buf(),
+            detail,
+        }),
+    }
 }
 
 /// What `xnavdp replay inspect` reports.
@@ -291,10 +416,10 @@ pub fn inspect(path: &Path) -> Result<Inspection, DumpError> {
             r.time_range_ns[0].min(m.log_time),
             r.time_range_ns[1].max(m.log_time),
         ];
-        if m.channel.topic != TRANSITION_TOPIC || m.data.len() != TRANSITION_BYTES {
+        if m.channel.topic != TRANSITION_TOPIC {
             continue;
         }
-        let t = decode_record(path, index, &m.data)?;
+        let t = decode_record(path, index, &m.channel.message_encoding, &m.data)?;
         r.transitions += 1;
         let robot = RobotId::ALL
             .get(t.header.embodiment as usize)
@@ -393,5 +518,68 @@ mod tests {
         assert!(matches!(inspect(&path), Err(DumpError::Mcap { .. })));
         let full = std::fs::read(dir.path().join("replay/shard-0.mcap"));
         assert!(full.is_ok());
+    }
+
+    #[test]
+    fn a_damaged_dump_keeps_its_whole_records_and_says_what_it_lost() {
+        // Enough records for several chunks.
+        let mut shard = Shard::new(2, 200);
+        for seq in 0..120 {
+            let mut t = record((seq % 2) as u32, seq, 0, 0);
+            // Incompressible depth, so the records fill several chunks.
+            let mut x = seq.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+            for d in &mut t.depth {
+                x ^= x << 13;
+                x ^= x >> 7;
+                x ^= x << 17;
+                *d = (x >> 40) as f32 / 1e4;
+            }
+            shard.push(&t);
+        }
+        let held: Vec<Transition> = shard.iter().copied().collect();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("shard-0.mcap");
+        write_shard(&path, &shard, None, "", 4.0).unwrap();
+        let whole = std::fs::read(&path).unwrap();
+        let r = recover_transitions(&path).unwrap();
+        assert!(r.is_whole() && r.lost == 0);
+        assert_eq!(r.transitions, held);
+        let is_prefix_of_held =
+            |kept: &[Transition]| held.iter().filter(|t| kept.contains(t)).count() == kept.len();
+
+        // Cut off at 60 %: no index, every record before the cut is kept.
+        std::fs::write(&path, &whole[..whole.len() * 6 / 10]).unwrap();
+        let r = recover_transitions(&path).unwrap();
+        assert!(r.damage.as_deref().unwrap().contains("cut-off"), "{r:?}");
+        assert!(
+            (20..120).contains(&r.transitions.len()),
+            "kept {}",
+            r.transitions.len()
+        );
+        assert_eq!(r.transitions[..], held[..r.transitions.len()]);
+        assert!(read_transitions(&path).is_err());
+
+        // A flipped byte inside the data: never a wrong record; the damage is reported and
+        // the other chunks are kept.
+        for at in [whole.len() / 3, whole.len() / 2] {
+            let mut flipped = whole.clone();
+            flipped[at] ^= 0x40;
+            std::fs::write(&path, &flipped).unwrap();
+            let r = recover_transitions(&path).unwrap();
+            assert!(
+                !r.is_whole(),
+                "a flip at {at} of {} went unnoticed",
+                whole.len()
+            );
+            assert!(is_prefix_of_held(&r.transitions), "a wrong record was kept");
+            let accounted = r.transitions.len() as u64 + r.corrupt + r.lost;
+            assert!(r.corrupt + r.lost >= 1, "{r:?}");
+            assert!(
+                r.transitions.len() >= 60 && accounted <= 120,
+                "{accounted}: {r:?}"
+            );
+            let e = read_transitions(&path).unwrap_err().to_string();
+            assert!(e.contains("shard-0.mcap"), "{e}");
+        }
     }
 }

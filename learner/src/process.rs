@@ -31,7 +31,7 @@ use xnavdp_shm_protocol::{
 };
 
 use crate::critic_update::{CriticConfig, TdStats};
-use crate::dump::{DumpError, read_transitions, write_shard};
+use crate::dump::{DumpError, recover_transitions, write_shard};
 use crate::gqrm::{ActorStats, GqrmConfig};
 use crate::replay::Shard;
 use crate::update::{Gqrm, UpdateRule};
@@ -562,11 +562,31 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
             if !path.exists() {
                 continue;
             }
-            for t in read_transitions(&path)? {
-                if validate_transition(&t, &expect).is_ok() && t.header.actor_id as usize == a {
-                    shard.refill(&t);
+            let recovered = recover_transitions(&path)?;
+            let mut foreign = 0u64;
+            for t in &recovered.transitions {
+                if validate_transition(t, &expect).is_ok() && t.header.actor_id as usize == a {
+                    shard.refill(t);
                     refilled[a] += 1;
+                } else {
+                    foreign += 1;
                 }
+            }
+            if !recovered.is_whole() || foreign > 0 {
+                eprintln!(
+                    "learner: warning: {} is damaged ({}): kept its {} whole records, skipped {} \
+                     that failed their checksum and {} of another run or actor, lost {} in \
+                     unreadable chunks. The run goes on; the next dump rewrites the file whole.",
+                    path.display(),
+                    recovered
+                        .damage
+                        .as_deref()
+                        .unwrap_or("records of another run"),
+                    refilled[a],
+                    recovered.corrupt,
+                    foreign,
+                    recovered.lost
+                );
             }
         }
         eprintln!(
