@@ -69,8 +69,10 @@ fn start_checkpoint(dir: &Path, config: &TrainConfig) -> PathBuf {
     }
 }
 
-/// The shipped pretrained checkpoint, relative to the repository.
-pub const SHIPPED_CHECKPOINT: &str = "checkpoints/navdp-tiny.safetensors";
+/// The shipped pretrained base post-training starts from, relative to the repository
+/// (docs/RESULTS.md, seventh session; the post-training figures of earlier sessions started
+/// from `checkpoints/navdp-tiny.safetensors`).
+pub const SHIPPED_CHECKPOINT: &str = "checkpoints/navdp-tiny-mounts.safetensors";
 
 impl TrainConfig {
     /// `paper`: REFERENCE §2–3 values. `quick`: the same algorithm scaled for a 2-core

@@ -842,3 +842,30 @@ fn the_longer_trained_base_loads_with_its_provenance_and_drives() {
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
 }
+
+#[test]
+fn the_camera_mount_base_records_its_data_and_drives_every_robot() {
+    let ckpt =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("checkpoints/navdp-tiny-mounts.safetensors");
+    // navdp-tiny-long trained 12 000 steps further on data seen from camera mounts drawn
+    // across the three robots' (docs/RESULTS.md, seventh session).
+    let meta = checkpoint_meta(&ckpt);
+    assert_eq!(meta["pretrain_steps"], "12000");
+    assert_eq!(
+        meta["pretrain_init"],
+        "checkpoints/navdp-tiny-long.safetensors"
+    );
+    let data: serde_json::Value =
+        serde_json::from_str(meta["dataset_config"].as_str().unwrap()).unwrap();
+    assert_eq!(data["camera_height_m"], serde_json::json!([0.35, 1.35]));
+    let o = xnavdp(&[
+        "eval",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--scenes",
+        "1",
+        "--episodes-per-scene",
+        "1",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+}

@@ -167,9 +167,15 @@ impl PolicyConfig {
             ("embodiments", self.embodiments),
             ("embodiment_dim", self.embodiment_dim),
         ];
+        // A bound on every size keeps the arithmetic on them (and a model built from a
+        // checkpoint header that lies) far from overflow: the paper's model is below all.
+        const MAX_SIZE: usize = 1 << 16;
         for (name, value) in positive {
             if value == 0 {
                 return bad(format!("{name} must be positive"));
+            }
+            if value > MAX_SIZE {
+                return bad(format!("{name} = {value} is over the limit of {MAX_SIZE}"));
             }
         }
         if self.depth_width < 8 || self.depth_height < 8 {
@@ -259,5 +265,13 @@ mod tests {
             ..PolicyConfig::default()
         };
         assert!(tiny.validate().is_err());
+        // A size no model has (the header fuzz found u64::MAX overflowing the encoder's
+        // position count).
+        let huge = PolicyConfig {
+            depth_height: usize::MAX,
+            ..PolicyConfig::default()
+        };
+        let e = huge.validate().unwrap_err().to_string();
+        assert!(e.contains("depth_height") && e.contains("limit"), "{e}");
     }
 }

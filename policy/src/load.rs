@@ -62,6 +62,11 @@ pub fn read_model_config(
             Some(vec![c.d_model, c.d_model]),
         ),
         (
+            format!("action_dim {}", c.action_dim),
+            "base.head.weight".to_string(),
+            Some(vec![c.action_dim, c.d_model]),
+        ),
+        (
             format!("horizon {}", c.horizon),
             "score.pos".to_string(),
             Some(vec![c.horizon, c.d_model]),
