@@ -829,6 +829,11 @@ fn the_longer_trained_base_loads_with_its_provenance_and_drives() {
         Path::new(env!("CARGO_MANIFEST_DIR")).join("checkpoints/navdp-tiny-long.safetensors");
     // 4500 steps of round 0, then 16 000 more from it (docs/RESULTS.md, sixth session).
     assert_eq!(checkpoint_meta(&ckpt)["pretrain_steps"], "16000");
+    drives(&ckpt, "dingo");
+}
+
+/// `ckpt` runs one closed-loop episode per scene kind with each of `robots`.
+fn drives(ckpt: &Path, robots: &str) {
     let o = xnavdp(&[
         "eval",
         "--checkpoint",
@@ -838,7 +843,7 @@ fn the_longer_trained_base_loads_with_its_provenance_and_drives() {
         "--episodes-per-scene",
         "1",
         "--robots",
-        "dingo",
+        robots,
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
 }
@@ -858,14 +863,5 @@ fn the_camera_mount_base_records_its_data_and_drives_every_robot() {
     let data: serde_json::Value =
         serde_json::from_str(meta["dataset_config"].as_str().unwrap()).unwrap();
     assert_eq!(data["camera_height_m"], serde_json::json!([0.35, 1.35]));
-    let o = xnavdp(&[
-        "eval",
-        "--checkpoint",
-        ckpt.to_str().unwrap(),
-        "--scenes",
-        "1",
-        "--episodes-per-scene",
-        "1",
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    drives(&ckpt, "dingo,go2,g1");
 }

@@ -535,14 +535,17 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
     }
     let vars = weights::broadcast_vars(&state.policy, &state.critic)?;
     let ports = open_ports(&run, weights::byte_len(&vars))?;
+    let publish = |state: &State| {
+        broadcast(
+            &ports,
+            &vars,
+            run.run_id,
+            state.counters.version,
+            state.rule.updates(),
+        )
+    };
     // Every actor waits for this blob before its first step: its rounds count from here.
-    broadcast(
-        &ports,
-        &vars,
-        run.run_id,
-        state.counters.version,
-        state.rule.updates(),
-    )?;
+    publish(&state)?;
     let mut connections_updated = Instant::now();
 
     let expect = Expect {
@@ -693,13 +696,7 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
             *count = count.saturating_sub(quota);
         }
         round_started = Instant::now();
-        broadcast(
-            &ports,
-            &vars,
-            run.run_id,
-            state.counters.version,
-            state.rule.updates(),
-        )?;
+        publish(&state)?;
 
         let sum = |f: fn(&Heartbeat) -> u64| beats.total(f);
         let seconds = start.elapsed().as_secs_f64();
