@@ -435,12 +435,24 @@ fn new_lines(path: &Path, offset: &mut u64) -> Vec<String> {
         return lines;
     }
     let mut reader = std::io::BufReader::new(file);
-    let mut line = String::new();
-    while reader.read_line(&mut line).is_ok_and(|n| n > 0) && line.ends_with('\n') {
+    let mut line = Vec::new();
+    // Bytes, not text: a line that is not UTF-8 must not stop the tail there.
+    while reader.read_until(b'\n', &mut line).is_ok_and(|n| n > 0) && line.ends_with(b"\n") {
         *offset += line.len() as u64;
-        lines.push(std::mem::take(&mut line));
+        lines.push(String::from_utf8_lossy(&line).into_owned());
+        line.clear();
     }
     lines
+}
+
+/// The learner's warnings (a damaged replay dump on resume) reach the user on the
+/// launcher's stderr, not only in its log.
+fn forward_warnings(log: &Path, offset: &mut u64, tty: bool) {
+    for line in new_lines(log, offset) {
+        if line.contains("warning:") {
+            eprint!("{}{line}", if tty { "\r\x1b[K" } else { "" });
+        }
+    }
 }
 
 fn newest_metrics(path: &Path, offset: &mut u64) -> Option<serde_json::Value> {
@@ -681,13 +693,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
             let log = p.log.clone();
             actors[i] = Some(spawn(args, log)?);
         }
-        // The learner's warnings (a damaged replay dump on resume) reach the user here,
-        // not only its log.
-        for line in new_lines(&learner.log, &mut log_offset) {
-            if line.contains("warning:") {
-                eprint!("{}{line}", if tty { "\r\x1b[K" } else { "" });
-            }
-        }
+        forward_warnings(&learner.log, &mut log_offset, tty);
         if let Some(m) = newest_metrics(&metrics, &mut offset) {
             let line = status_line(&m);
             if tty {
@@ -697,6 +703,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
             }
         }
     };
+    forward_warnings(&learner.log, &mut log_offset, tty);
     // A learner that finished sent the actors their shutdown; one that died did not.
     if !learner_status.success() {
         for p in actors.iter().flatten() {

@@ -282,49 +282,80 @@ impl Recovered {
 }
 
 /// Every whole transition record of a dump, in file order (decoded, not yet validated),
-/// and what was damaged. Only a file that is not MCAP at all, or cannot be read, is an
-/// error.
+/// and what was damaged; a file that is not MCAP at all comes back with no records and its
+/// damage. Only a file that cannot be read is an error.
 pub fn recover_transitions(path: &Path) -> Result<Recovered, DumpError> {
     let bytes = std::fs::read(path).map_err(|source| DumpError::Io {
         path: path.to_path_buf(),
         source,
     })?;
-    let keep = |out: &mut Recovered, index: usize, m: &mcap::Message| {
-        if m.channel.topic != TRANSITION_TOPIC {
-            return;
-        }
-        match decode_record(path, index, &m.channel.message_encoding, &m.data) {
-            Ok(t) => out.transitions.push(t),
-            Err(e) => {
-                out.corrupt += 1;
-                out.damage.get_or_insert(e.to_string());
-            }
+    // The MCAP reader is third-party code on damaged bytes: a panic in it is damage too.
+    Ok(
+        std::panic::catch_unwind(|| recover_from(path, &bytes)).unwrap_or_else(|_| Recovered {
+            damage: Some("the MCAP reader failed on its bytes".into()),
+            ..Recovered::default()
+        }),
+    )
+}
+
+/// One record of a chunk, and whether its own checksum vouches for it (v2).
+type Decoded = Result<(Transition, bool), String>;
+
+fn recover_from(path: &Path, bytes: &[u8]) -> Recovered {
+    let decode = |index: usize, m: &mcap::Message| -> Option<Decoded> {
+        (m.channel.topic == TRANSITION_TOPIC).then(|| {
+            let checked = m.channel.message_encoding != TRANSITION_ENCODING_V1;
+            decode_record(path, index, &m.channel.message_encoding, &m.data)
+                .map(|t| (t, checked))
+                .map_err(|e| e.to_string())
+        })
+    };
+    let mut out = Recovered::default();
+    let keep = |out: &mut Recovered, d: Decoded| match d {
+        Ok((t, _)) => out.transitions.push(t),
+        Err(e) => {
+            out.corrupt += 1;
+            out.damage.get_or_insert(e);
         }
     };
     // From start to end, checking every chunk's CRC: a whole file ends here.
-    let mut out = Recovered::default();
     let mut stopped = None;
     let options = mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs;
-    for (index, m) in mcap::MessageStream::new_with_options(&bytes, options)
-        .map_err(mcap_err(path))?
-        .enumerate()
-    {
-        match m {
-            Ok(m) => keep(&mut out, index, &m),
-            Err(e) => {
-                stopped = Some(format!("it has a damaged or cut-off part: {e}"));
-                break;
+    match mcap::MessageStream::new_with_options(bytes, options) {
+        Ok(stream) => {
+            for (index, m) in stream.enumerate() {
+                match m {
+                    Ok(m) => {
+                        if let Some(d) = decode(index, &m) {
+                            keep(&mut out, d);
+                        }
+                    }
+                    Err(e) => {
+                        stopped = Some(format!("it has a damaged or cut-off part: {e}"));
+                        break;
+                    }
+                }
             }
         }
+        Err(e) => stopped = Some(format!("it is not an MCAP file: {e}")),
     }
     let Some(damage) = stopped else {
-        return Ok(out);
+        // The reader ends cleanly at a record boundary: a file cut there lacks its end.
+        if mcap::read::footer(bytes).is_err() {
+            out.damage
+                .get_or_insert("it is cut short (no end of file)".into());
+        }
+        return out;
     };
-    // A damaged file that still has its index (written to the end): chunk by chunk, so a
-    // bad chunk loses only its own records; the records' checksums keep out wrong ones.
-    let Ok(Some(summary)) = mcap::Summary::read(&bytes) else {
-        out.damage = Some(damage);
-        return Ok(out);
+    // A damaged file that still has its index: chunk by chunk, so a bad chunk loses only
+    // its own records. A chunk's CRC is checked after its records are read, so in a chunk
+    // that fails only the records their own checksum vouches for are kept.
+    let summary = match mcap::Summary::read(bytes) {
+        Ok(Some(summary)) => summary,
+        _ => {
+            out.damage = Some(damage);
+            return out;
+        }
     };
     let mut out = Recovered {
         damage: Some(damage),
@@ -332,19 +363,40 @@ pub fn recover_transitions(path: &Path) -> Result<Recovered, DumpError> {
     };
     let mut index = 0;
     for chunk in &summary.chunk_indexes {
-        let before = out.transitions.len() as u64 + out.corrupt;
-        let failure = match summary.stream_chunk(&bytes, chunk) {
-            Ok(stream) => stream
-                .filter_map(|m| {
-                    index += 1;
-                    m.map(|m| keep(&mut out, index - 1, &m)).err()
-                })
-                .next(),
-            Err(e) => Some(e),
-        };
-        if failure.is_some() {
+        let in_file = chunk.chunk_length >= 9
+            && chunk
+                .chunk_start_offset
+                .checked_add(chunk.chunk_length)
+                .is_some_and(|end| end <= bytes.len() as u64);
+        let mut records: Vec<Decoded> = Vec::new();
+        let failed = !in_file
+            || match summary.stream_chunk(bytes, chunk) {
+                Ok(stream) => stream
+                    .filter_map(|m| {
+                        index += 1;
+                        match m {
+                            Ok(m) => {
+                                records.extend(decode(index - 1, &m));
+                                None
+                            }
+                            Err(e) => Some(e),
+                        }
+                    })
+                    .next()
+                    .is_some(),
+                Err(_) => true,
+            };
+        let mut read = 0u64;
+        for d in records {
+            if failed && !matches!(d, Ok((_, true))) {
+                continue;
+            }
+            read += 1;
+            keep(&mut out, d);
+        }
+        if failed {
             let listed = summary
-                .read_message_indexes(&bytes, chunk)
+                .read_message_indexes(bytes, chunk)
                 .ok()
                 .and_then(|ix| {
                     ix.iter()
@@ -352,11 +404,10 @@ pub fn recover_transitions(path: &Path) -> Result<Recovered, DumpError> {
                         .map(|(_, entries)| entries.len() as u64)
                 })
                 .unwrap_or(0);
-            let read = out.transitions.len() as u64 + out.corrupt - before;
             out.lost += listed.saturating_sub(read);
         }
     }
-    Ok(out)
+    out
 }
 
 /// Every transition record of a dump, in file order (decoded, not yet validated); any
@@ -558,6 +609,14 @@ mod tests {
         );
         assert_eq!(r.transitions[..], held[..r.transitions.len()]);
         assert!(read_transitions(&path).is_err());
+        // Cut at a record boundary, or nothing left: the reader ends cleanly, the missing
+        // end is the damage.
+        for len in [0, 8, whole.len() - 8] {
+            std::fs::write(&path, &whole[..len]).unwrap();
+            let r = recover_transitions(&path).unwrap();
+            assert!(!r.is_whole(), "a file cut to {len} bytes reads as whole");
+            assert_eq!(r.transitions[..], held[..r.transitions.len()]);
+        }
 
         // A flipped byte inside the data: never a wrong record; the damage is reported and
         // the other chunks are kept.

@@ -631,14 +631,18 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
         if ports.node.wait(Duration::from_millis(1)).is_err() {
             break "signal";
         }
-        // iceoryx2 hands the latest blob (history 1) to an actor that subscribed after the
-        // broadcast only when the publisher updates its connections: a started or restarted
-        // actor would otherwise wait a whole round for its first weights.
+        // iceoryx2 hands its history (the latest blob, a shutdown) to an actor that
+        // subscribed after the send only when the publisher updates its connections: a
+        // started or restarted actor would otherwise wait a whole round for its weights.
         if connections_updated.elapsed() >= Duration::from_millis(10) {
             ports
                 .weights
                 .update_connections()
                 .map_err(ipc("connect the weight subscribers"))?;
+            ports
+                .control
+                .update_connections()
+                .map_err(ipc("connect the control subscribers"))?;
             connections_updated = Instant::now();
         }
         for a in receive(&ports, &expect, &mut shards, &mut rejected)? {

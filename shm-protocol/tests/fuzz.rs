@@ -51,15 +51,17 @@ proptest! {
     #[test]
     fn a_mutated_or_cut_record_is_decoded_and_validated_or_refused(
         edits in vec((0..TRANSITION_BYTES, any::<u8>()), 0..24),
-        cut in 0..TRANSITION_BYTES + 16,
-        tail in vec(any::<u8>(), 0..16),
+        // Half the cases keep the length, so mutated records reach the validator.
+        resize in prop_oneof![Just(None), (0..TRANSITION_BYTES + 16, vec(any::<u8>(), 0..16)).prop_map(Some)],
     ) {
         let mut bytes = valid_record();
         for (at, byte) in edits {
             bytes[at] = byte;
         }
-        bytes.truncate(cut);
-        bytes.extend(tail);
+        if let Some((cut, tail)) = resize {
+            bytes.truncate(cut);
+            bytes.extend(tail);
+        }
         match file_format::decode(&bytes) {
             Ok(t) => {
                 prop_assert_eq!(bytes.len(), TRANSITION_BYTES);
@@ -80,6 +82,7 @@ proptest! {
     fn a_weight_blob_with_a_lying_header_is_refused(
         payload in vec(any::<u8>(), 0..256),
         magic_ok in any::<bool>(),
+        len_ok in any::<bool>(),
         byte_len in 0u64..512,
         sum_ok in any::<bool>(),
         run_ok in any::<bool>(),
@@ -91,13 +94,13 @@ proptest! {
             run_id: if run_ok { EXPECT.run_id } else { 8 },
             policy_version: 1,
             updates: 0,
-            byte_len,
+            byte_len: if len_ok { payload.len() as u64 } else { byte_len },
             checksum: if sum_ok { checksum(&payload) } else { checksum(&payload) ^ 1 },
             actor_updates: 0,
             _pad: 0,
         };
         let honest = magic_ok && version % 2 == 0 && run_ok && sum_ok
-            && byte_len == payload.len() as u64;
+            && header.byte_len == payload.len() as u64;
         let result = validate_weights(&header, &payload, EXPECT.run_id, payload.len() as u64);
         prop_assert_eq!(result.is_ok(), honest, "{:?}", result);
     }
