@@ -633,8 +633,9 @@ mod tests {
             assert!(is_prefix_of_held(&r.transitions), "a wrong record was kept");
             let accounted = r.transitions.len() as u64 + r.corrupt + r.lost;
             assert!(r.corrupt + r.lost >= 1, "{r:?}");
+            // The file keeps its index: every record is kept, skipped or counted lost.
             assert!(
-                r.transitions.len() >= 60 && accounted <= 120,
+                r.transitions.len() >= 60 && accounted == 120,
                 "{accounted}: {r:?}"
             );
             let e = read_transitions(&path).unwrap_err().to_string();
