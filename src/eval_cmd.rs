@@ -17,6 +17,7 @@ use xnavdp_policy::load::load_policy;
 use xnavdp_scenes::RobotId;
 use xnavdp_scenes::split::Split;
 
+use crate::progress::Progress;
 use crate::scenes_cmd::write_file;
 
 #[derive(Args)]
@@ -107,6 +108,8 @@ pub fn run(args: EvalArgs) -> Result<()> {
         config.episodes_per_scene,
         config.split.as_str()
     );
+    let progress = Progress::new("scene × robot jobs");
+    let tell = |done, total| progress.tell(done, total);
     let report = match args.held_out_every {
         Some(n) => {
             if n == 0 || config.split != Split::Train {
@@ -116,9 +119,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
                 hold_out_every: Some(n),
                 ..DatasetConfig::default()
             };
-            evaluate_on(planner.as_ref(), &data.held_out_scenes(), &config)?
+            evaluate_on(planner.as_ref(), &data.held_out_scenes(), &config, &tell)?
         }
-        None => evaluate(planner.as_ref(), &config)?,
+        None => evaluate(planner.as_ref(), &config, &tell)?,
     };
     let table = report.markdown(&method);
     println!("{table}");
@@ -193,7 +196,10 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
         config.envs,
         config.decisions
     );
-    let r = critic_probe::probe(&policy, critic.as_ref(), &config)?;
+    let progress = Progress::new("scene × robot jobs");
+    let r = critic_probe::probe(&policy, critic.as_ref(), &config, &|done, total| {
+        progress.tell(done, total)
+    })?;
     let opt =
         |v: Option<f64>, digits: usize| v.map_or("n/a".to_string(), |v| format!("{v:.digits$}"));
     println!(

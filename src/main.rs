@@ -6,6 +6,7 @@ mod eval_cmd;
 mod overrides;
 mod plot;
 mod pretrain_cmd;
+mod progress;
 mod replay_cmd;
 mod scenes_cmd;
 mod serve_cmd;

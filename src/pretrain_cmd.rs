@@ -9,7 +9,7 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
-use xnavdp_actor::dataset::{DatasetConfig, generate};
+use xnavdp_actor::dataset::{DatasetConfig, generate_counted};
 use xnavdp_deploy::dagger::{self, DaggerConfig, RoundStats};
 use xnavdp_deploy::eval::{EVAL_CANDIDATES, EvalConfig, evaluate_on};
 use xnavdp_deploy::policy_planner::PolicyPlanner;
@@ -20,9 +20,11 @@ use xnavdp_policy::load::{load_policy, read_model_config};
 use xnavdp_policy::model::Policy;
 use xnavdp_policy::{checkpoint, dataset};
 use xnavdp_scenes::RobotId;
+use xnavdp_scenes::split::SceneEntry;
 
 use crate::overrides;
 use crate::plot::{self, Series};
+use crate::progress::Progress;
 use crate::scenes_cmd::write_file;
 
 #[derive(Args)]
@@ -158,6 +160,26 @@ fn preset(name: &str) -> Result<RunConfig> {
         init: None,
         checkpoint_every: None,
     })
+}
+
+/// "home 21 000 poses from 24 scenes (875 each), …": how the data weighs the scene kinds.
+fn poses_by_kind(counts: &[(SceneEntry, usize)]) -> String {
+    let mut kinds: BTreeMap<String, (usize, usize)> = BTreeMap::new();
+    for (entry, n) in counts {
+        let k = kinds.entry(entry.kind.to_string()).or_default();
+        k.0 += n;
+        k.1 += 1;
+    }
+    kinds
+        .iter()
+        .map(|(kind, (poses, scenes))| {
+            format!(
+                "{kind} {poses} poses from {scenes} scenes ({} each)",
+                poses / scenes
+            )
+        })
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 /// The files of a run whose checkpoint is `out`.
@@ -309,19 +331,28 @@ pub fn run(args: PretrainArgs) -> Result<()> {
         (Some(path), _) => dataset::load(path)?,
         (None, Some(_)) => dataset::load(&files.expert_data())?,
         (None, None) => {
+            let each = match config.data.poses_per_scene {
+                Some(n) => format!(
+                    "{n} poses each, from at most {} episodes",
+                    config.data.episodes_per_scene
+                ),
+                None => format!("{} episodes each", config.data.episodes_per_scene),
+            };
             eprintln!(
-                "generating imitation data from the oracle ({} train scenes, {} episodes each)…",
+                "generating imitation data from the oracle ({} train scenes, {each})…",
                 config.data.data_scenes().len(),
-                config.data.episodes_per_scene
             );
             let t = Instant::now();
-            let data = generate(&config.data)?;
+            let progress = Progress::new("scenes");
+            let (data, counts) =
+                generate_counted(&config.data, &|done, total| progress.tell(done, total))?;
             dataset::save(&data, &files.expert_data())?;
             eprintln!(
-                "wrote {} samples to {} ({:.0} s)",
+                "wrote {} samples to {} ({:.0} s): {}",
                 data.len(),
                 files.expert_data().display(),
-                t.elapsed().as_secs_f64()
+                t.elapsed().as_secs_f64(),
+                poses_by_kind(&counts)
             );
             data
         }
@@ -384,12 +415,14 @@ pub fn run(args: PretrainArgs) -> Result<()> {
         if round > 0 {
             let t = Instant::now();
             let current = load_policy(&files.checkpoint(round - 1))?;
+            let progress = Progress::new("scenes");
             let (shard, s) = dagger::collect(
                 &current,
                 &config.data.data_scenes(),
                 beta,
                 &config.dagger,
                 config.data.seed.wrapping_add(round as u64),
+                &|done, total| progress.tell(done, total),
             )?;
             dataset::save(&shard, &files.shard(round))?;
             eprintln!(
@@ -439,6 +472,7 @@ pub fn run(args: PretrainArgs) -> Result<()> {
             let t = Instant::now();
             let planner =
                 PolicyPlanner::new(load_policy(&files.checkpoint(round))?, EVAL_CANDIDATES, 0);
+            let progress = Progress::new("held-out scenes");
             let report = evaluate_on(
                 &planner,
                 &held_out,
@@ -447,6 +481,7 @@ pub fn run(args: PretrainArgs) -> Result<()> {
                     episodes_per_scene: config.eval_episodes_per_scene,
                     ..EvalConfig::default()
                 },
+                &|done, total| progress.tell(done, total),
             )?;
             eprintln!(
                 "round {round}: SR {:.1} % ({} of {}) on the {} held-out train scenes, {:.0} s",

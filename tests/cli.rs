@@ -476,6 +476,10 @@ fn eval_writes_the_paper_table_for_the_oracle() {
         md.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
+    // Without a terminal, progress is a line per job here (two scenes, two robots).
+    for line in ["1/4 scene × robot jobs (25 %)", "4/4 scene × robot jobs (100 %)"] {
+        assert!(stderr(&o).contains(line), "{line}: {}", stderr(&o));
+    }
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     let sr = v["overall"]["sr"].as_f64().unwrap();
@@ -548,6 +552,10 @@ fn pretrain_writes_data_checkpoint_and_loss_curve_and_can_rerun_from_the_data() 
         "1",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
+    // One scene: its progress line, then how many poses each scene kind gave.
+    for line in ["1/1 scenes (100 %)", "home ", " poses from 1 scenes ("] {
+        assert!(stderr(&o).contains(line), "{line}: {}", stderr(&o));
+    }
     let data = dir.path().join("tiny.data.safetensors");
     assert!(out.exists() && data.exists());
     let csv = std::fs::read_to_string(dir.path().join("tiny.loss.csv")).unwrap();
@@ -808,6 +816,11 @@ fn probe_critic_reports_a_deterministic_ranking_and_the_filtering_score_alone_of
     let json = dir.path().join("base.json");
     let o = probe(&pretrained, "2", &json);
     assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("2/2 scene × robot jobs (100 %)"),
+        "{}",
+        stderr(&o)
+    );
     assert!(
         stderr(&o).contains("no critic in this checkpoint"),
         "{}",

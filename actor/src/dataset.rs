@@ -20,6 +20,7 @@ use xnavdp_scenes::{RobotBody, RobotId, RobotMap, SceneError};
 use crate::embodiment::Embodiment;
 use crate::locomotion::gaussian;
 use crate::oracle::{CHUNK_LEN, descend, expert_chunk_at, expert_grid, turn_sweep};
+use crate::progress::{JobCounter, Progress};
 
 /// How the data is drawn.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -31,6 +32,10 @@ pub struct DatasetConfig {
     /// The nominal robot (REFERENCE: pretraining is Dingo only).
     pub robot: RobotId,
     pub episodes_per_scene: usize,
+    /// Stop taking a scene's episodes once it has given this many poses (`episodes_per_scene`
+    /// is then the cap): a small home then weighs as much as a large commercial floor,
+    /// whose paths are several times longer. `None` takes every episode.
+    pub poses_per_scene: Option<usize>,
     /// Spacing of sampled poses along each expert path (m).
     pub stride_m: f64,
     /// Gaussian noise on the pose off the path (m) and on the heading off the path tangent
@@ -47,6 +52,9 @@ pub struct DatasetConfig {
     pub camera_height_m: Option<[f64; 2]>,
     pub camera_pitch_deg: Option<[f64; 2]>,
     pub camera_forward_m: Option<[f64; 2]>,
+    /// Share of the poses that keep the nominal robot's own mount when mount ranges are
+    /// set, so the nominal robot's view is not one mount among many.
+    pub nominal_mount_share: f64,
     pub seed: u64,
 }
 
@@ -57,6 +65,7 @@ impl Default for DatasetConfig {
             max_scenes: None,
             robot: RobotId::Dingo,
             episodes_per_scene: 8,
+            poses_per_scene: None,
             stride_m: 0.5,
             position_noise_m: 0.15,
             heading_noise_rad: 0.5,
@@ -64,6 +73,7 @@ impl Default for DatasetConfig {
             camera_height_m: None,
             camera_pitch_deg: None,
             camera_forward_m: None,
+            nominal_mount_share: 0.0,
             seed: 0,
         }
     }
@@ -80,11 +90,21 @@ pub enum DatasetError {
         range: [f64; 2],
         extra: &'static str,
     },
+    #[error("data.nominal_mount_share = {0} is not a share in [0, 1]")]
+    NominalShare(f64),
+    #[error("data.poses_per_scene = 0 leaves every scene out; give a positive count or none")]
+    NoPoses,
 }
 
 impl DatasetConfig {
-    /// Checks the camera-mount ranges.
+    /// Checks the camera-mount ranges and shares.
     pub fn validate(&self) -> Result<(), DatasetError> {
+        if !(0.0..=1.0).contains(&self.nominal_mount_share) {
+            return Err(DatasetError::NominalShare(self.nominal_mount_share));
+        }
+        if self.poses_per_scene == Some(0) {
+            return Err(DatasetError::NoPoses);
+        }
         let ranges = [
             (
                 "camera_height_m",
@@ -125,6 +145,10 @@ impl DatasetConfig {
     /// The camera mount of one pose: the nominal body's, or drawn from the configured
     /// ranges (from an RNG of its own, so poses and labels do not depend on the mounts).
     fn mount(&self, nominal: RobotBody, rng: &mut ChaCha8Rng) -> RobotBody {
+        // No draw at share 0, so data made before the share existed is made again unchanged.
+        if self.nominal_mount_share > 0.0 && rng.random_bool(self.nominal_mount_share) {
+            return nominal;
+        }
         let mut draw = |range: Option<[f64; 2]>, value: f64| match range {
             Some([lo, hi]) if lo < hi => rng.random_range(lo..=hi),
             Some([lo, _]) => lo,
@@ -165,29 +189,43 @@ impl DatasetConfig {
 
 /// Runs the expert over the split's scenes, scenes in parallel, in a fixed order.
 pub fn generate(config: &DatasetConfig) -> Result<Dataset, DatasetError> {
+    generate_counted(config, &|_, _| ()).map(|(data, _)| data)
+}
+
+/// [`generate`], telling `progress` of each scene done, with the number of poses each
+/// scene gave (in the data's order).
+pub fn generate_counted(
+    config: &DatasetConfig,
+    progress: Progress<'_>,
+) -> Result<(Dataset, Vec<(split::SceneEntry, usize)>), DatasetError> {
     use rayon::prelude::*;
     config.validate()?;
     let embodiment = Embodiment::builtin(config.robot);
-    let parts: Vec<Dataset> = config
-        .data_scenes()
+    let scenes = config.data_scenes();
+    let counter = JobCounter::new(scenes.len(), progress);
+    let parts: Vec<Dataset> = scenes
         .par_iter()
         .map(|(k, e)| {
-            scene_samples(
+            let part = scene_samples(
                 &e.generate(),
                 &embodiment,
                 config,
                 config.seed.wrapping_add(*k as u64),
-            )
+            );
+            counter.finished_one();
+            part
         })
         .collect::<Result<_, _>>()?;
     let camera = embodiment.intrinsics();
     // Plain data serialises.
     let mut all = Dataset::new(camera.width, camera.height);
     all.config = serde_json::to_string(config).expect("config serialises");
-    for p in parts {
+    let mut counts = Vec::with_capacity(parts.len());
+    for ((_, entry), p) in scenes.into_iter().zip(parts) {
+        counts.push((entry, p.len()));
         all.extend(p);
     }
-    Ok(all)
+    Ok((all, counts))
 }
 
 /// Nominal length of a chunk: [`CHUNK_LEN`] waypoints at the expert's 0.1 m spacing.
@@ -307,7 +345,11 @@ fn scene_samples(
     let g = map.geometry();
     let mut out = Dataset::new(camera.intrinsics.width, camera.intrinsics.height);
     let mut image = vec![0.0f32; camera.intrinsics.pixel_count()];
+    let enough = |out: &Dataset| config.poses_per_scene.is_some_and(|n| out.len() >= n);
     for episode in &episodes {
+        if enough(&out) {
+            break;
+        }
         let goal = g.require_cell(episode.goal)?;
         let field = CostToGo::from_goal(&grid, goal);
         let path = descend(&map, &grid, &field, episode.start, f64::INFINITY);
@@ -564,5 +606,80 @@ mod tests {
             let err = generate(&config).unwrap_err().to_string();
             assert!(err.contains("data.camera_height_m"), "{err}");
         }
+        // A nominal share keeps that share of the views the nominal robot's own.
+        let images = |d: &Dataset| {
+            let n = (d.width * d.height) as usize;
+            d.depth_mm
+                .chunks(n)
+                .map(<[u16]>::to_vec)
+                .collect::<Vec<_>>()
+        };
+        let all_nominal = DatasetConfig {
+            nominal_mount_share: 1.0,
+            ..drawn.clone()
+        };
+        assert_eq!(generate(&all_nominal).unwrap().depth_mm, nominal.depth_mm);
+        let half = generate(&DatasetConfig {
+            nominal_mount_share: 0.5,
+            ..drawn.clone()
+        })
+        .unwrap();
+        assert_eq!(half.waypoints, nominal.waypoints);
+        let kept = images(&half)
+            .iter()
+            .zip(images(&nominal))
+            .filter(|(a, b)| **a == *b)
+            .count();
+        assert!(
+            kept * 4 > half.len() && kept * 4 < half.len() * 3,
+            "{kept} of {} views nominal at share 0.5",
+            half.len()
+        );
+        for bad in [-0.1, 1.5, f64::NAN] {
+            let err = generate(&DatasetConfig {
+                nominal_mount_share: bad,
+                ..drawn.clone()
+            })
+            .unwrap_err()
+            .to_string();
+            assert!(err.contains("data.nominal_mount_share"), "{err}");
+        }
+    }
+
+    #[test]
+    fn a_pose_target_takes_each_scenes_first_episodes_until_it_is_met() {
+        let all = DatasetConfig {
+            episodes_per_scene: 6,
+            ..small()
+        };
+        let (full, full_counts) = generate_counted(&all, &|_, _| ()).unwrap();
+        let target = DatasetConfig {
+            poses_per_scene: Some(full_counts[0].1 / 3),
+            ..all.clone()
+        };
+        let (part, counts) = generate_counted(&target, &|_, _| ()).unwrap();
+        assert_eq!(counts.len(), full_counts.len());
+        let mut at = (0, 0);
+        for ((entry, n), (_, full_n)) in counts.iter().zip(&full_counts) {
+            assert!(
+                *n >= full_counts[0].1 / 3 && n < full_n,
+                "{}: {n} of {full_n} poses",
+                entry.id
+            );
+            // The same poses, in order: the scene's first episodes.
+            assert_eq!(
+                part.waypoints[at.0..at.0 + n],
+                full.waypoints[at.1..at.1 + n]
+            );
+            at = (at.0 + n, at.1 + full_n);
+        }
+        assert_eq!(counts.iter().map(|c| c.1).sum::<usize>(), part.len());
+        let err = generate(&DatasetConfig {
+            poses_per_scene: Some(0),
+            ..all
+        })
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("data.poses_per_scene"), "{err}");
     }
 }

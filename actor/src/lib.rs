@@ -12,5 +12,6 @@ pub mod locomotion;
 pub mod mpc;
 pub mod oracle;
 pub mod process;
+pub mod progress;
 pub mod reward;
 pub mod rollout;

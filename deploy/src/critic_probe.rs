@@ -14,6 +14,7 @@ use serde::Serialize;
 use xnavdp_actor::embodiment::Embodiment;
 use xnavdp_actor::env::{EnvConfig, EnvError, VecEnv};
 use xnavdp_actor::oracle::Oracle;
+use xnavdp_actor::progress::{JobCounter, Progress};
 use xnavdp_policy::critic::TwinCritic;
 use xnavdp_policy::model::Policy;
 use xnavdp_policy::perturb::{chunks_of, network_units};
@@ -193,6 +194,7 @@ pub fn probe(
     policy: &Policy,
     critic: Option<&TwinCritic>,
     config: &ProbeConfig,
+    progress: Progress<'_>,
 ) -> Result<ProbeReport, EnvError> {
     if config.envs == 0 || config.decisions == 0 || config.candidates < 2 {
         return Err(EnvError::Config(
@@ -203,6 +205,7 @@ pub fn probe(
     let jobs: Vec<(usize, RobotId)> = (0..scenes.len())
         .flat_map(|k| config.robots.iter().map(move |&r| (k, r)))
         .collect();
+    let counter = JobCounter::new(jobs.len(), progress);
     let per_job = jobs
         .into_par_iter()
         .map(|(k, robot)| {
@@ -214,7 +217,9 @@ pub fn probe(
             };
             let embodiment = Embodiment::builtin(robot);
             let mut env = VecEnv::new(scenes[k].generate(), env_config, &[embodiment])?;
-            probe_env(policy, critic, config, &mut env, k as u64)
+            let stats = probe_env(policy, critic, config, &mut env, k as u64);
+            counter.finished_one();
+            stats
         })
         .collect::<Result<Vec<Vec<StateStats>>, EnvError>>()?;
     Ok(report(

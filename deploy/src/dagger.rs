@@ -14,6 +14,7 @@ use xnavdp_actor::dataset::to_f32;
 use xnavdp_actor::embodiment::Embodiment;
 use xnavdp_actor::env::{EnvConfig, EnvError, VecEnv, wrap_angle};
 use xnavdp_actor::oracle::Oracle;
+use xnavdp_actor::progress::{JobCounter, Progress};
 use xnavdp_actor::rollout::run_first_episodes;
 use xnavdp_policy::dataset::{Dataset, SCORE_CANDIDATES};
 use xnavdp_policy::model::Policy;
@@ -147,14 +148,18 @@ pub fn collect(
     beta: f64,
     config: &DaggerConfig,
     seed: u64,
+    progress: Progress<'_>,
 ) -> Result<(Dataset, RoundStats), EnvError> {
     use rayon::prelude::*;
     config.validate().map_err(EnvError::Config)?;
+    let counter = JobCounter::new(scenes.len(), progress);
     let parts: Vec<(Dataset, RoundStats)> = scenes
         .par_iter()
         .map(|(k, entry)| {
             let scene_seed = seed.wrapping_mul(1_000_003).wrapping_add(*k as u64);
-            scene_round(policy, entry, beta, config, scene_seed)
+            let part = scene_round(policy, entry, beta, config, scene_seed);
+            counter.finished_one();
+            part
         })
         .collect::<Result<_, _>>()?;
     let c = policy.config();
@@ -320,12 +325,12 @@ mod tests {
             ..DaggerConfig::default()
         };
         let scenes = [(0, scene)];
-        let (data, stats) = collect(&policy, &scenes, 0.3, &config, 7).unwrap();
+        let (data, stats) = collect(&policy, &scenes, 0.3, &config, 7, &|_, _| ()).unwrap();
         assert_eq!(stats.episodes, 2);
         assert_eq!(stats.samples, data.len());
         assert!(stats.policy_decisions > stats.expert_decisions);
         assert_eq!(data.candidates.len(), data.len() * SCORE_CANDIDATES);
-        let (again, _) = collect(&policy, &scenes, 0.3, &config, 7).unwrap();
+        let (again, _) = collect(&policy, &scenes, 0.3, &config, 7, &|_, _| ()).unwrap();
         assert_eq!(data, again);
         // An env is recorded again only once it moved or turned: never, here, after its
         // first record; on every due decision without the thresholds.
@@ -340,10 +345,12 @@ mod tests {
             0.3,
             &thresholds(f64::INFINITY, f64::INFINITY),
             7,
+            &|_, _| (),
         )
         .unwrap();
         assert_eq!(once.len(), 2);
-        let (every, _) = collect(&policy, &scenes, 0.3, &thresholds(0.0, 0.0), 7).unwrap();
+        let (every, _) =
+            collect(&policy, &scenes, 0.3, &thresholds(0.0, 0.0), 7, &|_, _| ()).unwrap();
         assert!(
             every.len() > data.len(),
             "{} states without thresholds, {} with",

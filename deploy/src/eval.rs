@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 use xnavdp_actor::embodiment::Embodiment;
 use xnavdp_actor::env::{EnvConfig, EnvError, VecEnv};
 use xnavdp_actor::oracle::Oracle;
+use xnavdp_actor::progress::{JobCounter, Progress};
 use xnavdp_actor::reward::RewardConfig;
 use xnavdp_actor::rollout::{EpisodeOutcome, run_first_episodes};
 use xnavdp_scenes::split::{self, Split};
@@ -173,8 +174,17 @@ pub(crate) fn first_scenes(split: Split, n: Option<usize>) -> Vec<split::SceneEn
 }
 
 /// Runs `planner` on every (scene, robot) of the config, scenes in parallel.
-pub fn evaluate(planner: &dyn Planner, config: &EvalConfig) -> Result<EvalReport, EnvError> {
-    evaluate_on(planner, &first_scenes(config.split, config.scenes), config)
+pub fn evaluate(
+    planner: &dyn Planner,
+    config: &EvalConfig,
+    progress: Progress<'_>,
+) -> Result<EvalReport, EnvError> {
+    evaluate_on(
+        planner,
+        &first_scenes(config.split, config.scenes),
+        config,
+        progress,
+    )
 }
 
 /// Like [`evaluate`] on the given scenes (the config's split and scene count unused): the
@@ -183,6 +193,7 @@ pub fn evaluate_on(
     planner: &dyn Planner,
     scenes: &[split::SceneEntry],
     config: &EvalConfig,
+    progress: Progress<'_>,
 ) -> Result<EvalReport, EnvError> {
     use rayon::prelude::*;
     if config.episodes_per_scene == 0 || config.robots.is_empty() || scenes.is_empty() {
@@ -194,6 +205,7 @@ pub fn evaluate_on(
         .flat_map(|k| config.robots.iter().map(move |&r| (k, r)))
         .collect();
     let forks: Vec<Box<dyn Planner>> = jobs.iter().map(|_| planner.fork()).collect();
+    let counter = JobCounter::new(jobs.len(), progress);
     let results: Vec<(usize, RobotId, Vec<EpisodeOutcome>)> = jobs
         .into_par_iter()
         .zip(forks)
@@ -210,6 +222,7 @@ pub fn evaluate_on(
                 &[Embodiment::builtin(robot)],
             )?;
             let outcomes = run_first_episodes(&mut env, config.latency_s, |env| planner.plan(env))?;
+            counter.finished_one();
             Ok((k, robot, outcomes))
         })
         .collect::<Result<_, EnvError>>()?;
@@ -370,8 +383,8 @@ mod tests {
             seed: 5,
             ..EvalConfig::default()
         };
-        let a = evaluate(&OraclePlanner::default(), &config).unwrap();
-        let b = evaluate(&OraclePlanner::default(), &config).unwrap();
+        let a = evaluate(&OraclePlanner::default(), &config, &|_, _| ()).unwrap();
+        let b = evaluate(&OraclePlanner::default(), &config, &|_, _| ()).unwrap();
         assert_eq!(a, b, "same seed, same table");
         assert_eq!(a.overall.episodes, 2 * 2 * 3);
         assert!(a.overall.sr >= 0.75, "{}", a.markdown("oracle"));
@@ -399,7 +412,7 @@ mod tests {
             latency_s: 0.25,
             ..EvalConfig::default()
         };
-        let e = evaluate(&OraclePlanner::default(), &config)
+        let e = evaluate(&OraclePlanner::default(), &config, &|_, _| ())
             .unwrap_err()
             .to_string();
         assert!(e.contains("control steps"), "{e}");

@@ -1,0 +1,48 @@
+//! Progress of a long command: a bar with an ETA on a terminal, a line every 5 % in a log.
+
+use std::time::Instant;
+
+use indicatif::{ProgressBar, ProgressStyle};
+
+pub struct Progress {
+    bar: ProgressBar,
+    what: String,
+    start: Instant,
+}
+
+impl Progress {
+    /// A bar for jobs of `what` ("scenes", "scene × robot jobs"); its length comes with
+    /// the first job done.
+    pub fn new(what: &str) -> Progress {
+        let bar = ProgressBar::new(0).with_style(
+            ProgressStyle::with_template(
+                "{bar:30} {pos}/{len} {msg}  [{elapsed_precise} < {eta_precise}]",
+            )
+            .expect("the template is valid"),
+        );
+        bar.set_message(what.to_string());
+        Progress {
+            bar,
+            what: what.to_string(),
+            start: Instant::now(),
+        }
+    }
+
+    /// `done` of `total` jobs finished; each `done` comes once (from any thread).
+    pub fn tell(&self, done: usize, total: usize) {
+        self.bar.set_length(total as u64);
+        self.bar.set_position(done as u64);
+        if self.bar.is_hidden() && (done * 20 / total.max(1) > (done - 1) * 20 / total.max(1)) {
+            let elapsed = self.start.elapsed().as_secs_f64();
+            let left = elapsed / done as f64 * (total - done) as f64;
+            eprintln!(
+                "  {done}/{total} {} ({:.0} %), {elapsed:.0} s, about {left:.0} s left",
+                self.what,
+                100.0 * done as f64 / total as f64
+            );
+        }
+        if done == total {
+            self.bar.finish_and_clear();
+        }
+    }
+}
