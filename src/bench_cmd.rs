@@ -40,7 +40,7 @@ pub fn bench(args: BenchArgs) -> Result<()> {
     }
     eprintln!("measuring, about {:.0} s per figure…", args.seconds);
     let mut figures = xnavdp_scenes::bench::run(args.seconds);
-    figures.extend(xnavdp_actor::bench::run(args.seconds));
+    figures.extend(xnavdp_env::bench::run(args.seconds));
     // One thread, as the other figures: the actors run one env loop per core.
     let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
     let rates = pool.install(|| xnavdp_policy::bench::decision_rates(args.seconds))?;

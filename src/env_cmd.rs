@@ -4,10 +4,10 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
-use xnavdp_actor::chunk::{ChunkConfig, postprocess};
-use xnavdp_actor::embodiment::Embodiment;
-use xnavdp_actor::mpc::{Mpc, MpcConfig, track_chunk};
-use xnavdp_actor::oracle;
+use xnavdp_env::chunk::{ChunkConfig, postprocess};
+use xnavdp_env::embodiment::Embodiment;
+use xnavdp_env::mpc::{Mpc, MpcConfig, track_chunk};
+use xnavdp_env::oracle;
 use xnavdp_scenes::RobotId;
 use xnavdp_scenes::split::Split;
 

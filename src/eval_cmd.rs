@@ -4,13 +4,13 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use xnavdp_actor::dataset::DatasetConfig;
 use xnavdp_deploy::critic_probe::{self, ProbeConfig};
 use xnavdp_deploy::eval::{
     EVAL_CANDIDATES, EvalConfig, OraclePlanner, Planner, evaluate, evaluate_on,
 };
 use xnavdp_deploy::policy_planner::{Pick, PolicyPlanner};
 use xnavdp_deploy::rtc::RtcConfig;
+use xnavdp_env::dataset::DatasetConfig;
 use xnavdp_policy::checkpoint;
 use xnavdp_policy::critic::TwinCritic;
 use xnavdp_policy::load::load_policy;
@@ -48,7 +48,7 @@ pub struct EvalArgs {
     /// Simulated inference latency (s): each chunk runs this long before the next.
     #[arg(long, default_value_t = 0.4)]
     latency: f64,
-    /// RTC guidance toward the previous chunk (REFERENCE §6, the reference's η and steps).
+    /// RTC guidance toward the previous chunk (docs/METHOD.md §6, the reference's η and steps).
     #[arg(long, conflicts_with = "oracle")]
     rtc: bool,
     /// Which candidate runs: `filter` (the policy's filtering score, as deployed),

@@ -16,8 +16,8 @@ use clap::Args;
 use iceoryx2::prelude::*;
 use iceoryx2::service::ipc::Service as Ipc;
 use serde::{Deserialize, Serialize};
-use xnavdp_actor::env::EnvConfig;
 use xnavdp_actor::process::{ActorConfig, ActorRun, run_actor};
+use xnavdp_env::vec_env::EnvConfig;
 use xnavdp_learner::critic_update::CriticConfig;
 use xnavdp_learner::gqrm::{GqrmConfig, Method};
 use xnavdp_learner::process::{LearnerConfig, LearnerRun, run_learner};
@@ -75,7 +75,7 @@ fn start_checkpoint(dir: &Path, config: &TrainConfig) -> PathBuf {
 pub const SHIPPED_CHECKPOINT: &str = "checkpoints/navdp-tiny-mounts.safetensors";
 
 impl TrainConfig {
-    /// `paper`: REFERENCE §2–3 values. `quick`: the same algorithm scaled for a 2-core
+    /// `paper`: docs/METHOD.md §2–§3 values. `quick`: the same algorithm scaled for a 2-core
     /// machine (paper values in the comments).
     pub fn preset(name: &str) -> Result<TrainConfig> {
         let paper = TrainConfig {

@@ -477,7 +477,10 @@ fn eval_writes_the_paper_table_for_the_oracle() {
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     // Without a terminal, progress is a line per job here (two scenes, two robots).
-    for line in ["1/4 scene × robot jobs (25 %)", "4/4 scene × robot jobs (100 %)"] {
+    for line in [
+        "1/4 scene × robot jobs (25 %)",
+        "4/4 scene × robot jobs (100 %)",
+    ] {
         assert!(stderr(&o).contains(line), "{line}: {}", stderr(&o));
     }
     let v: serde_json::Value =

@@ -1,6 +1,6 @@
-//! The actor process (DESIGN "Processes and data flow", REFERENCE §2): one scene, M envs,
-//! the embodiment rotation, candidate generation with the newest weights, and every macro
-//! step written in place into loaned iceoryx2 memory and sent to the learner.
+//! The actor process (docs/ARCHITECTURE.md, "Processes and data flow", docs/METHOD.md §2): one
+//! scene, M envs, the embodiment rotation, candidate generation with the newest weights, and every
+//! macro step written in place into loaned iceoryx2 memory and sent to the learner.
 //!
 //! One decision, all envs at once:
 //! 1. sample G goal-conditioned and P no-goal chunks per env (one call, shared encodings);
@@ -39,10 +39,10 @@ use xnavdp_shm_protocol::{
     ServiceNames, Transition, flags, validate_weights,
 };
 
-use crate::embodiment::Embodiment;
-use crate::env::{EnvConfig, EnvError, Observation, StepResult, VecEnv};
+use xnavdp_env::embodiment::Embodiment;
+use xnavdp_env::vec_env::{EnvConfig, EnvError, Observation, StepResult, VecEnv};
 
-/// What an actor does (REFERENCE §2 values as defaults; the quick preset scales them).
+/// What an actor does (docs/METHOD.md §2 values as defaults; the quick preset scales them).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ActorConfig {
@@ -418,7 +418,7 @@ pub fn run_actor(run: ActorRun<'_>) -> Result<ActorSummary, ActorError> {
             last_beat = Instant::now();
         }
 
-        // Rotation (REFERENCE §2): switch at each env's next reset.
+        // Rotation (docs/METHOD.md §2): switch at each env's next reset.
         let robot = c.robot_at(run.actor_id, summary.steps);
         if robot != current_robot {
             for i in 0..m {

@@ -3,7 +3,7 @@
 //! goal-conditioned candidates and the oracle's own chunk are scored by min(Q1, Q2) and by
 //! the policy's filtering head, and each candidate's path progress is measured on the
 //! episode's cost-to-go field: Δ = cost-to-go now − cost-to-go at the point the robot would
-//! reach in one macro step at full speed (the Δ of REFERENCE §5's φ, without the physics).
+//! reach in one macro step at full speed (the Δ of docs/METHOD.md §5's φ, without the physics).
 //! A critic that knows where the goal is ranks the candidates like Δ (Spearman ρ near 1);
 //! one that does not gives ρ near 0. The filtering head is the baseline on the same states;
 //! without a critic (a pretrained base checkpoint) it is all the probe reports.
@@ -11,10 +11,10 @@
 use candle_core::Tensor;
 use rayon::prelude::*;
 use serde::Serialize;
-use xnavdp_actor::embodiment::Embodiment;
-use xnavdp_actor::env::{EnvConfig, EnvError, VecEnv};
-use xnavdp_actor::oracle::Oracle;
-use xnavdp_actor::progress::{JobCounter, Progress};
+use xnavdp_env::embodiment::Embodiment;
+use xnavdp_env::oracle::Oracle;
+use xnavdp_env::progress::{JobCounter, Progress};
+use xnavdp_env::vec_env::{EnvConfig, EnvError, VecEnv};
 use xnavdp_policy::critic::TwinCritic;
 use xnavdp_policy::model::Policy;
 use xnavdp_policy::perturb::{chunks_of, network_units};
@@ -25,7 +25,7 @@ use xnavdp_scenes::split::Split;
 use crate::eval::first_scenes;
 use crate::policy_planner::{env_err, observation_batch};
 
-const H: usize = xnavdp_actor::oracle::CHUNK_LEN;
+const H: usize = xnavdp_env::oracle::CHUNK_LEN;
 
 /// What to probe.
 #[derive(Clone, Debug, Serialize)]
@@ -51,7 +51,7 @@ pub struct ProbeReport {
     pub rho_q: Option<f64>,
     pub rho_filter: f64,
     /// Spearman ρ between Δ and the label the filtering head is trained on
-    /// ([`xnavdp_actor::dataset::chunk_score`], on the map): how well the head could rank
+    /// ([`xnavdp_env::dataset::chunk_score`], on the map): how well the head could rank
     /// if it learned its label perfectly.
     pub rho_label: f64,
     /// Share of the policy's candidates whose Q (filtering score) is below the oracle

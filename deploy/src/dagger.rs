@@ -4,18 +4,18 @@
 //! the oracle's chunk from the pose the robot reached — pressed against a wall, facing away
 //! from the goal, in a dead end — and, with probability β per decision, the oracle's chunk
 //! executed instead of the policy's (β-mixing, Ross et al. 2011). Beside each label the
-//! policy's own samples are scored ([`xnavdp_actor::dataset::chunk_score`]), so the filtering
+//! policy's own samples are scored ([`xnavdp_env::dataset::chunk_score`]), so the filtering
 //! score learns to rank what it ranks at inference.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use xnavdp_actor::dataset::to_f32;
-use xnavdp_actor::embodiment::Embodiment;
-use xnavdp_actor::env::{EnvConfig, EnvError, VecEnv, wrap_angle};
-use xnavdp_actor::oracle::Oracle;
-use xnavdp_actor::progress::{JobCounter, Progress};
-use xnavdp_actor::rollout::run_first_episodes;
+use xnavdp_env::dataset::to_f32;
+use xnavdp_env::embodiment::Embodiment;
+use xnavdp_env::oracle::Oracle;
+use xnavdp_env::progress::{JobCounter, Progress};
+use xnavdp_env::rollout::run_first_episodes;
+use xnavdp_env::vec_env::{EnvConfig, EnvError, VecEnv, wrap_angle};
 use xnavdp_policy::dataset::{Dataset, SCORE_CANDIDATES};
 use xnavdp_policy::model::Policy;
 use xnavdp_scenes::RobotId;
@@ -260,7 +260,7 @@ fn scene_round(
 mod tests {
     use super::*;
     use candle_core::Device;
-    use xnavdp_actor::dataset::{DatasetConfig, generate};
+    use xnavdp_env::dataset::{DatasetConfig, generate};
     use xnavdp_policy::config::PolicyConfig;
     use xnavdp_scenes::split::{self, Split};
 

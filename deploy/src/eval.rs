@@ -1,4 +1,4 @@
-//! Closed-loop evaluation on held-out scenes (REFERENCE §6): asynchronous execution — a new
+//! Closed-loop evaluation on held-out scenes (docs/METHOD.md §6): asynchronous execution — a new
 //! chunk whenever inference finishes, with a configured simulated latency so results are
 //! deterministic — SR and SPL (geodesic, plus the straight-line variant) in the paper's
 //! table layout with 95 % Wilson intervals, the `hard` subset, and every failure listed.
@@ -7,12 +7,12 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 
 use serde::{Deserialize, Serialize};
-use xnavdp_actor::embodiment::Embodiment;
-use xnavdp_actor::env::{EnvConfig, EnvError, VecEnv};
-use xnavdp_actor::oracle::Oracle;
-use xnavdp_actor::progress::{JobCounter, Progress};
-use xnavdp_actor::reward::RewardConfig;
-use xnavdp_actor::rollout::{EpisodeOutcome, run_first_episodes};
+use xnavdp_env::embodiment::Embodiment;
+use xnavdp_env::oracle::Oracle;
+use xnavdp_env::progress::{JobCounter, Progress};
+use xnavdp_env::reward::RewardConfig;
+use xnavdp_env::rollout::{EpisodeOutcome, run_first_episodes};
+use xnavdp_env::vec_env::{EnvConfig, EnvError, VecEnv};
 use xnavdp_scenes::split::{self, Split};
 use xnavdp_scenes::{RobotId, SceneKind};
 

@@ -1,11 +1,11 @@
 //! The diffusion policy as an evaluation planner: the "NavDP" row of the tables, and with
-//! RTC guidance the deployment loop of REFERENCE §6.
+//! RTC guidance the deployment loop of docs/METHOD.md §6.
 
 use std::sync::Arc;
 
 use candle_core::Tensor;
-use xnavdp_actor::env::{EnvError, VecEnv};
-use xnavdp_actor::oracle::Oracle;
+use xnavdp_env::oracle::Oracle;
+use xnavdp_env::vec_env::{EnvError, VecEnv};
 use xnavdp_policy::model::Policy;
 
 use crate::eval::Planner;
@@ -218,8 +218,8 @@ impl Planner for PolicyPlanner {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use xnavdp_actor::embodiment::Embodiment;
-    use xnavdp_actor::env::EnvConfig;
+    use xnavdp_env::embodiment::Embodiment;
+    use xnavdp_env::vec_env::EnvConfig;
     use xnavdp_policy::config::PolicyConfig;
     use xnavdp_scenes::RobotId;
     use xnavdp_scenes::split::{self, Split};

@@ -1,4 +1,4 @@
-//! The closed-loop side of RTC guidance (REFERENCE §6): remember each env's committed chunk in
+//! The closed-loop side of RTC guidance (docs/METHOD.md §6): remember each env's committed chunk in
 //! the world frame, express what is left of it in the current robot frame as the guidance
 //! target y with its prefix weights, and switch guidance off while the robot is stuck.
 

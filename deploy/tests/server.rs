@@ -9,11 +9,11 @@ use std::sync::Arc;
 
 use candle_core::{Device, Tensor};
 use serde_json::{Value, json};
-use xnavdp_actor::embodiment::Embodiment;
-use xnavdp_actor::env::{EnvConfig, VecEnv};
 use xnavdp_deploy::plan::plan;
 use xnavdp_deploy::server::client::{Frame, NavdpClient, Reply, step_parts};
 use xnavdp_deploy::server::{Server, ServerConfig, serve};
+use xnavdp_env::embodiment::Embodiment;
+use xnavdp_env::vec_env::{EnvConfig, VecEnv};
 use xnavdp_policy::load::load_policy;
 use xnavdp_policy::model::Policy;
 use xnavdp_scenes::RobotId;

@@ -1,4 +1,4 @@
-//! The critics' TD update (REFERENCE §3), DDP-style across replay shards: every update
+//! The critics' TD update (docs/METHOD.md §3), DDP-style across replay shards: every update
 //! draws one minibatch per shard, computes that shard's gradients (shards in parallel),
 //! averages them (the all-reduce mean), clips the global norm and takes one Adam step; the
 //! Polyak targets follow every `polyak_every` updates.
@@ -22,7 +22,7 @@ use xnavdp_shm_protocol::{CHUNK_LEN, DEPTH_HEIGHT, DEPTH_PIXELS, DEPTH_WIDTH, Tr
 use crate::optim::{Adam, clip_grad_norm, linear_decay, mean_gradients};
 use crate::replay::{Sampled, Shard};
 
-/// Hyperparameters of the critic update (REFERENCE §3 values as defaults).
+/// Hyperparameters of the critic update (docs/METHOD.md §3 values as defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct CriticConfig {

@@ -1,4 +1,4 @@
-//! The GQRM actor update (paper Sec. "GQRM", REFERENCE §4) and its two baselines, run on
+//! The GQRM actor update (paper Sec. "GQRM", docs/METHOD.md §4) and its two baselines, run on
 //! the learner's shards. For every sampled state s of every shard:
 //!
 //!   1. G(s): N perturbed candidates a0 of the current policy (no gradient), q = min(Q1, Q2)
@@ -90,7 +90,7 @@ pub enum TemperatureMode {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Targets {
-    /// Perturbed as the actors explore (REFERENCE §4).
+    /// Perturbed as the actors explore (docs/METHOD.md §4).
     Explore,
     /// The policy's own goal-conditioned samples, unperturbed (our diagnostic option: the
     /// actors still explore with the perturbation, the update reweights only the policy's
@@ -98,7 +98,7 @@ pub enum Targets {
     Unperturbed,
 }
 
-/// Hyperparameters of the actor update (REFERENCE §3–§4 values as defaults).
+/// Hyperparameters of the actor update (docs/METHOD.md §3–§4 values as defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct GqrmConfig {

@@ -1,4 +1,4 @@
-//! Imitation pretraining of the diffusion policy (NavDP-style, REFERENCE §1): the DDPM
+//! Imitation pretraining of the diffusion policy (NavDP-style, docs/METHOD.md §1): the DDPM
 //! denoising loss on the oracle's data, for the goal-conditioned branch and, on the same
 //! samples with the goal zeroed in embedding space, the no-goal branch; and the filtering
 //! score, regressed on the dataset's scored candidate chunks (NavDP trains its critic beside
@@ -278,7 +278,8 @@ impl<'a> Pretrainer<'a> {
         }
         let device = policy.device().clone();
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        // The nominal robot: pretraining data is embodiment-blind (REFERENCE §1).
+        // The nominal robot: pretraining data is embodiment-blind (docs/METHOD.md,
+        // Imitation pretraining).
         let ids = Tensor::zeros(config.batch, candle_core::DType::U32, &device)?;
         let mut losses = Vec::with_capacity(steps);
         for _ in 0..steps {

@@ -1,4 +1,4 @@
-//! The learner process (DESIGN "Processes and data flow"): receives and validates
+//! The learner process (docs/ARCHITECTURE.md, "Processes and data flow"): receives and validates
 //! transitions into one replay shard per actor, runs a round of critic updates after every
 //! `round_steps` vectorised steps of each live actor (the paper's synchronous mode; actors
 //! may run `max_policy_lag` rounds ahead), broadcasts the versioned weights, and writes
@@ -36,7 +36,7 @@ use crate::gqrm::{ActorStats, GqrmConfig};
 use crate::replay::Shard;
 use crate::update::{Gqrm, UpdateRule};
 
-/// What the learner does (REFERENCE §2–3 values as defaults).
+/// What the learner does (docs/METHOD.md §2–§3 values as defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LearnerConfig {
@@ -393,7 +393,7 @@ fn broadcast(
     vars: &[candle_core::Var],
     run_id: u64,
     version: u64,
-    updates: u64,
+    (updates, actor_updates): (u64, u64),
 ) -> Result<(), LearnerError> {
     let len = weights::byte_len(vars);
     let sample = ports
@@ -411,7 +411,7 @@ fn broadcast(
         updates,
         byte_len: len as u64,
         checksum: sum,
-        actor_updates: 0,
+        actor_updates: u32::try_from(actor_updates).unwrap_or(u32::MAX),
         _pad: 0,
     };
     sample.send().map_err(ipc("send the weight blob"))?;
@@ -541,7 +541,7 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
             &vars,
             run.run_id,
             state.counters.version,
-            state.rule.updates(),
+            (state.rule.updates(), state.rule.actor_updates()),
         )
     };
     // Every actor waits for this blob before its first step: its rounds count from here.

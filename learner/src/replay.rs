@@ -1,4 +1,4 @@
-//! Replay shards (REFERENCE §2): one per actor, a ring of the newest `capacity` transitions
+//! Replay shards (docs/METHOD.md §2): one per actor, a ring of the newest `capacity` transitions
 //! per env. The next observation of a transition is the next record of the same env's ring,
 //! so a transition can be sampled for TD once its successor has arrived, or when it is
 //! terminal (no bootstrap). A time-out is terminal for the episode but not for TD

@@ -1,6 +1,6 @@
 //! The learner's update rule: what one round does with the shards. The rule owns its
 //! optimisers, so a checkpoint stores and restores it as a whole. [`Gqrm`] is the paper's
-//! schedule (REFERENCE §3): critic updates on every update, after `critic_only_updates` an
+//! schedule (docs/METHOD.md §3): critic updates on every update, after `critic_only_updates` an
 //! actor update (GQRM, DPMD-original or SFT) after every `actor_every`-th.
 
 use candle_core::{Device, Tensor};
@@ -40,6 +40,8 @@ pub trait UpdateRule {
     ) -> Result<Option<RoundStats>, PolicyError>;
     /// Critic updates taken so far.
     fn updates(&self) -> u64;
+    /// Actor updates taken so far (0 during the critic-only warm-up).
+    fn actor_updates(&self) -> u64;
     /// The optimisers' state as named tensors (under `prefix`).
     fn state(&self, prefix: &str) -> Result<Vec<(String, Tensor)>, PolicyError>;
     /// Restores [`UpdateRule::state`] and the update count.
@@ -71,11 +73,6 @@ impl Gqrm {
             critic_config,
             actor: ActorUpdate::new(policy, config, perturb)?,
         })
-    }
-
-    /// Actor updates taken so far.
-    pub fn actor_updates(&self) -> u64 {
-        self.actor.opt.steps()
     }
 
     pub fn temperature(&self) -> f64 {
@@ -132,6 +129,10 @@ impl UpdateRule for Gqrm {
 
     fn updates(&self) -> u64 {
         self.critic_opt.steps()
+    }
+
+    fn actor_updates(&self) -> u64 {
+        self.actor.opt.steps()
     }
 
     fn state(&self, prefix: &str) -> Result<Vec<(String, Tensor)>, PolicyError> {

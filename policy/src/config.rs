@@ -1,4 +1,4 @@
-//! Hyperparameters of the diffusion policy (REFERENCE §1) and the crate's error type.
+//! Hyperparameters of the diffusion policy (docs/METHOD.md §1) and the crate's error type.
 //!
 //! `Default` is a small model that trains and samples quickly on a CPU; the paper-scale sizes
 //! are a matter of changing `d_model`, `decoder_layers` and friends.
@@ -51,7 +51,7 @@ pub enum PolicyError {
     Candle(#[from] candle_core::Error),
 }
 
-/// Sizes and constants of the policy network and its diffusion process (REFERENCE §1).
+/// Sizes and constants of the policy network and its diffusion process (docs/METHOD.md §1).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PolicyConfig {
@@ -59,7 +59,8 @@ pub struct PolicyConfig {
     pub depth_width: usize,
     /// Height in pixels of the depth image the encoder takes.
     pub depth_height: usize,
-    /// Depth in metres that maps to 1.0 after normalisation (valid depth is 0.1–5 m, §5).
+    /// Depth in metres that maps to 1.0 after normalisation (valid depth is 0.1–5 m, docs/METHOD.md
+    /// §5).
     pub depth_max_m: f64,
     /// Width of every token (memory and action tokens).
     pub d_model: usize,
@@ -73,7 +74,7 @@ pub struct PolicyConfig {
     pub obs_tokens: usize,
     /// H: waypoints per action chunk (24).
     pub horizon: usize,
-    /// Channels per waypoint: (x, y) (REFERENCE §1, "we: 2 channels").
+    /// Channels per waypoint: (x, y) (docs/METHOD.md §1, Departures).
     pub action_dim: usize,
     /// K: DDPM training and inference steps (10).
     pub diffusion_steps: usize,

@@ -1,4 +1,4 @@
-//! Chunk critics (REFERENCE §3): a network that scores an action chunk in a state, used
+//! Chunk critics (docs/METHOD.md §3): a network that scores an action chunk in a state, used
 //! twice over.
 //!
 //! - [`ChunkCritic`]: attention over the observation memory and the chunk's tokens
@@ -6,7 +6,7 @@
 //!   NavDP-style filtering score, trained in pretraining on clearance labels, with which the
 //!   pretrained baseline picks among its own samples.
 //! - [`TwinCritic`]: two independent Q(s, a) critics, each with its own Polyak target copy
-//!   (TD3-style; the reference shares a trunk, REFERENCE §3 "we"). Tensor names
+//!   (TD3-style; the reference shares a trunk, docs/METHOD.md §3, Departures). Tensor names
 //!   `critic.q{1,2}.…` and `critic.target{1,2}.…`, in their own [`VarMap`] so that the
 //!   policy's optimiser never sees them; a checkpoint stores them as part `critic`.
 //!
@@ -87,7 +87,7 @@ impl ChunkCritic {
     }
 }
 
-/// Twin critics with Polyak targets (REFERENCE §3).
+/// Twin critics with Polyak targets (docs/METHOD.md §3).
 pub struct TwinCritic {
     varmap: VarMap,
     q: [ChunkCritic; 2],
@@ -168,7 +168,7 @@ impl TwinCritic {
         Ok(named.into_iter().map(|(_, v)| v.clone()).collect())
     }
 
-    /// theta' <- tau * theta + (1 - tau) * theta' for both targets (REFERENCE §3).
+    /// theta' <- tau * theta + (1 - tau) * theta' for both targets (docs/METHOD.md §3).
     pub fn polyak(&self, tau: f64) -> Result<(), PolicyError> {
         let data =
             self.varmap.data().lock().map_err(|_| {

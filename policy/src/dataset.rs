@@ -1,14 +1,14 @@
-//! The imitation dataset as the policy trains on it (issue 4, REFERENCE §1): depth images,
-//! robot-frame goals and the expert's next 24 waypoints, plus scored candidate chunks for the
-//! filtering score (NavDP's critic data), as a safetensors file that training can reread (and
-//! PyTorch can open). The actor crate generates it.
+//! The imitation dataset as the policy trains on it (issue 4, docs/METHOD.md, Imitation
+//! pretraining): depth images, robot-frame goals and the expert's next 24 waypoints, plus scored
+//! candidate chunks for the filtering score (NavDP's critic data), as a safetensors file that
+//! training can reread (and PyTorch can open). The actor crate generates it.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
-/// Waypoints per label (REFERENCE §1).
+/// Waypoints per label (docs/METHOD.md §1).
 pub const CHUNK_LEN: usize = 24;
 /// Scored candidate chunks per sample: the expert's and perturbed ones.
 pub const SCORE_CANDIDATES: usize = 4;

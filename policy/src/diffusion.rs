@@ -1,5 +1,5 @@
 //! DDPM with the cosine schedule, epsilon prediction, x0 clipping and the "fixed small"
-//! posterior variance (REFERENCE §1), and the encoding of waypoints into network units.
+//! posterior variance (docs/METHOD.md §1), and the encoding of waypoints into network units.
 
 use candle_core::{D, Tensor};
 use rand::Rng;
@@ -13,9 +13,9 @@ pub struct Ddpm {
     alpha_bar: Vec<f64>,
 }
 
-/// Largest beta the cosine schedule may take (REFERENCE §1: "betas clipped at 0.999").
+/// Largest beta the cosine schedule may take (docs/METHOD.md §1: betas capped at 0.999).
 const MAX_BETA: f64 = 0.999;
-/// Predicted x0 is clipped to [-X0_CLIP, X0_CLIP] (REFERENCE §1).
+/// Predicted x0 is clipped to [-X0_CLIP, X0_CLIP] (docs/METHOD.md §1).
 const X0_CLIP: f64 = 1.0;
 
 /// alpha_bar(t) of the cosine schedule, t in [0, 1].
@@ -112,7 +112,7 @@ impl Ddpm {
         Ok((x0.broadcast_mul(&signal)? + eps.broadcast_mul(&noise)?)?)
     }
 
-    /// x0 predicted from x_k and the predicted noise, clipped to [-1, 1] (REFERENCE §1).
+    /// x0 predicted from x_k and the predicted noise, clipped to [-1, 1] (docs/METHOD.md §1).
     pub fn predict_x0(
         &self,
         x_k: &Tensor,
@@ -160,7 +160,7 @@ pub fn standard_normal<R: Rng + ?Sized>(rng: &mut R) -> f64 {
 }
 
 /// Waypoints in metres (robot frame, [..., H, 2]) to network units: per-step deltas times
-/// `scale` (REFERENCE §1: waypoint k = cumsum(delta)[k] / 4).
+/// `scale` (docs/METHOD.md §1: waypoint k = cumsum(delta)[k] / 4).
 pub fn waypoints_to_network(waypoints: &Tensor, scale: f64) -> Result<Tensor, PolicyError> {
     let dims = waypoints.dims();
     if dims.len() < 2 || dims[dims.len() - 2] == 0 {

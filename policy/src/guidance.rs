@@ -1,5 +1,5 @@
 //! RTC-style guidance of the goal-conditioned candidates toward the previously committed chunk
-//! (REFERENCE §6), after Black et al. 2025, "Real-time execution of action chunking flow
+//! (docs/METHOD.md §6), after Black et al. 2025, "Real-time execution of action chunking flow
 //! policies": on the low-noise steps, x_{k-1} = μ_k + σ_k z + sqrt(ᾱ_k) η J^T (W ⊙ (y − x̂0)),
 //! with J = ∂x̂0/∂x_k taken by one vector-Jacobian product through the denoiser.
 

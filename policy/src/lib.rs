@@ -1,5 +1,5 @@
 //! The NavDP-style diffusion navigation policy, shared by actor, learner and deploy
-//! (REFERENCE §1): depth and goal encoders, a transformer decoder over 24 action tokens,
+//! (docs/METHOD.md §1): depth and goal encoders, a transformer decoder over 24 action tokens,
 //! DDPM with K = 10, the frozen base and fine-tuned decoders with embodiment conditioning,
 //! batched sampling, the chunk critics (twin Q and the filtering score), and checkpoints.
 

@@ -118,7 +118,8 @@ pub fn read_model_config(
 /// The embodiment memory token stays off unless the checkpoint says `embodiment_token = on`:
 /// an untrained token changes the ft path (with zero FiLM and delta the ft path equals the
 /// base only without it), and on the shipped checkpoint it moves the samples' end points
-/// 1.18 m from the labels instead of 0.76 m. RL training that learns the token turns it on.
+/// 1.18 m from the labels instead of 0.76 m. Only the soft-prompt conditioning, which trains
+/// the token, writes `embodiment_token = on`.
 pub fn load_policy(path: &Path) -> Result<Policy, LoadError> {
     let (meta, config) = read_model_config(path)?;
     let mut policy = Policy::new(config, &Device::Cpu)?;

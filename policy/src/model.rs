@@ -1,4 +1,4 @@
-//! The policy network (REFERENCE §1): depth and point-goal encoders, the sinusoidal time
+//! The policy network (docs/METHOD.md §1): depth and point-goal encoders, the sinusoidal time
 //! embedding, the frozen `base` and fine-tuned `ft` transformer decoders over the H action
 //! tokens, and the embodiment conditioning of the `ft` path.
 //!
@@ -91,7 +91,7 @@ impl Part {
 pub enum Mode {
     /// Imitation pretraining: encoders, goal, time, the base decoder and the filtering score.
     Pretrain,
-    /// RL post-training: the ft decoder and the embodiment modules only (REFERENCE §1).
+    /// RL post-training: the ft decoder and the embodiment modules only (docs/METHOD.md §1).
     Rl,
 }
 
@@ -114,7 +114,7 @@ impl Mode {
 /// candidate. The time token is added per step by [`Policy::epsilon`].
 #[derive(Debug, Clone)]
 pub struct Memory {
-    /// [N, 1, d_model]; zeros for the no-goal branch (REFERENCE §1).
+    /// [N, 1, d_model]; zeros for the no-goal branch (docs/METHOD.md §1).
     goal: Tensor,
     /// [N, obs_tokens, d_model].
     obs: Tensor,
@@ -132,7 +132,7 @@ impl Memory {
     }
 
     /// The same observations with the goal token replaced by zeros in embedding space
-    /// (the goal-agnostic branch, REFERENCE §1).
+    /// (the goal-agnostic branch, docs/METHOD.md §1).
     pub fn without_goal(&self) -> Result<Memory, PolicyError> {
         Ok(Memory {
             goal: self.goal.zeros_like()?,
@@ -290,7 +290,7 @@ impl SimpleBackend for SeededVarMap {
     }
 }
 
-/// Small CNN on the normalised depth image → `obs_tokens` tokens (REFERENCE §1).
+/// Small CNN on the normalised depth image → `obs_tokens` tokens (docs/METHOD.md §1).
 #[derive(Debug, Clone)]
 struct DepthEncoder {
     convs: [Conv3x3; 3],
@@ -393,14 +393,14 @@ impl Decoder {
         }
         let mut h = self.norm.forward(&h, kernels)?;
         if let Some((dgamma, dbeta)) = film {
-            // REFERENCE §1 (c): h_e = (1 + dgamma) * h + dbeta.
+            // docs/METHOD.md §1, eq. 13: h_e = (1 + dgamma) * h + dbeta.
             h = (h.broadcast_mul(&(dgamma + 1.0)?)?).broadcast_add(dbeta)?;
         }
         self.head.forward(&h)
     }
 }
 
-/// Embodiment conditioning of the ft path (REFERENCE §1).
+/// Embodiment conditioning of the ft path (docs/METHOD.md §1).
 #[derive(Debug, Clone)]
 struct EmbodimentModules {
     /// z_e, [embodiments, embodiment_dim].
@@ -570,7 +570,7 @@ impl Policy {
     }
 
     /// Whether step k of a branch uses the ft decoder: only goal-conditioned steps
-    /// k < finetuned_steps (REFERENCE §1).
+    /// k < finetuned_steps (docs/METHOD.md §1).
     pub fn uses_ft(&self, k: usize, goal_conditioned: bool) -> bool {
         goal_conditioned && k < self.config.finetuned_steps
     }
@@ -596,7 +596,7 @@ impl Policy {
     }
 
     /// Encodes depth [B, 1, H, W] (metres) and an optional robot-frame goal [B, 2] (metres).
-    /// Without a goal the goal token is zeros in embedding space (REFERENCE §1).
+    /// Without a goal the goal token is zeros in embedding space (docs/METHOD.md §1).
     pub fn encode_observation(
         &self,
         depth: &Tensor,
@@ -623,7 +623,7 @@ impl Policy {
                         got: g.dims().to_vec(),
                     });
                 }
-                // REFERENCE §1: norm clipped to goal_clip_m, then in units of goal_scale_m.
+                // docs/METHOD.md §1: norm clipped to goal_clip_m, then in units of goal_scale_m.
                 let g = g.to_dtype(DType::F32)?;
                 let norm = g.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?;
                 let scale = (norm.clamp(c.goal_clip_m, f64::INFINITY)?.recip()?

@@ -1,4 +1,4 @@
-//! Candidate chunks of one decision (REFERENCE §2): the self-bootstrapped perturbation of
+//! Candidate chunks of one decision (docs/METHOD.md §2): the self-bootstrapped perturbation of
 //! the policy's own goal and no-goal samples, and the choice of the chunk to execute. The
 //! actor explores with it and the GQRM update (learner) draws its candidates with it.
 //!
@@ -232,7 +232,7 @@ pub fn perturbed_candidates<R: Rng>(
         .collect()
 }
 
-/// The policy's chunk units: per-step deltas × scale, clipped to [-1, 1] (REFERENCE §1).
+/// The policy's chunk units: per-step deltas × scale, clipped to [-1, 1] (docs/METHOD.md §1).
 pub fn network_units<const H: usize>(chunk: &[[f64; 2]], scale: f64) -> [[f32; 2]; H] {
     let mut out = [[0f32; 2]; H];
     let mut last = [0.0, 0.0];

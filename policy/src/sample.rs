@@ -1,4 +1,4 @@
-//! Batched DDPM sampling (REFERENCE §1): N candidates for each of B states in one call, each
+//! Batched DDPM sampling (docs/METHOD.md §1): N candidates for each of B states in one call, each
 //! observation encoded once, goal-conditioned and no-goal candidates denoised together.
 
 use std::time::{Duration, Instant};
@@ -44,7 +44,7 @@ fn noise(
 /// (depth [B, 1, H, W] in metres, goals [B, 2] in metres, one embodiment id per state). All noise
 /// comes from a ChaCha RNG seeded with `seed`, so the same call gives the same samples.
 ///
-/// Routing (REFERENCE §1): goal-conditioned candidates use the ft decoder with the embodiment
+/// Routing (docs/METHOD.md §1): goal-conditioned candidates use the ft decoder with the embodiment
 /// conditioning for k < finetuned_steps and the base above; no-goal candidates always use the
 /// base. Steps that use the base denoise both branches as one batch.
 pub fn sample(
@@ -168,7 +168,7 @@ pub fn sample_guided(
         };
         x = ddpm.step(&x, &eps, k, z.as_ref())?;
         if let Some(pull) = pull {
-            // eq. of REFERENCE §6: x_{k-1} = μ_k + σ_k z + sqrt(ᾱ_k) η g on the goal rows.
+            // eq. 15 (docs/METHOD.md §6): x_{k-1} = μ_k + σ_k z + sqrt(ᾱ_k) η g on the goal rows.
             let goal_rows = (x.narrow(0, 0, n_g)? + pull)?;
             x = if n_ng > 0 {
                 Tensor::cat(&[goal_rows, x.narrow(0, n_g, n_ng)?], 0)?
@@ -190,7 +190,7 @@ pub fn sample_guided(
 
 /// Benchmark: planning decisions per second on the CPU for a freshly initialised policy with
 /// `config`. One decision = one state's `candidates` samples through all K steps, half of
-/// them goal-conditioned and half no-goal (REFERENCE §2 draws both kinds per state); each call
+/// them goal-conditioned and half no-goal (docs/METHOD.md §2 draws both kinds per state); each call
 /// plans `batch` states. Runs for at least `seconds`.
 pub fn decisions_per_second(
     config: &PolicyConfig,

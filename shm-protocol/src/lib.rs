@@ -1,6 +1,6 @@
-//! Shared-memory message layouts between the actors and the learner (DESIGN "Processes and
-//! data flow"): `#[repr(C)]` records that actors write in place into loaned iceoryx2 memory,
-//! the service names of a run, the service limits of a fleet, and the validation of every
+//! Shared-memory message layouts between the actors and the learner (docs/ARCHITECTURE.md,
+//! "Processes and data flow"): `#[repr(C)]` records that actors write in place into loaned iceoryx2
+//! memory, the service names of a run, the service limits of a fleet, and the validation of every
 //! record a process receives.
 //!
 //! | service                      | payload                         | direction        |
@@ -25,7 +25,7 @@ pub const PROTOCOL_VERSION: u32 = 2;
 pub const DEPTH_WIDTH: usize = 64;
 pub const DEPTH_HEIGHT: usize = 48;
 pub const DEPTH_PIXELS: usize = DEPTH_WIDTH * DEPTH_HEIGHT;
-/// Waypoints of an executed chunk (REFERENCE §1).
+/// Waypoints of an executed chunk (docs/METHOD.md §1).
 pub const CHUNK_LEN: usize = 24;
 /// Largest finite reward a record may carry (the macro reward is clipped to ±100).
 pub const REWARD_LIMIT: f32 = 100.0;
@@ -34,7 +34,7 @@ pub const REWARD_LIMIT: f32 = 100.0;
 pub mod flags {
     /// The episode ended here, by any cause.
     pub const TERMINAL: u32 = 1;
-    /// It ended by time-out (bootstrap through it, REFERENCE §2 "we").
+    /// It ended by time-out (bootstrap through it, docs/METHOD.md §2, Departures).
     pub const TRUNCATED: u32 = 2;
     /// From an evaluation episode (best unperturbed candidate).
     pub const EVAL: u32 = 4;
@@ -102,7 +102,7 @@ impl RecordHeader {
     }
 }
 
-/// The macro reward's terms (REFERENCE §5), each summed over the macro step before scaling.
+/// The macro reward's terms (docs/METHOD.md §5), each summed over the macro step before scaling.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[type_name("xnavdp::RewardTerms")]
@@ -129,7 +129,7 @@ impl RewardTerms {
 }
 
 /// One macro step of one env: the observation before planning, the executed chunk and the
-/// macro reward (REFERENCE §2). The next observation is the next record of the same env.
+/// macro reward (docs/METHOD.md §2). The next observation is the next record of the same env.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[type_name("xnavdp::Transition")]
@@ -144,7 +144,7 @@ pub struct Transition {
     pub depth: [f32; DEPTH_PIXELS],
     /// The executed chunk in the policy's network units (scaled per-step deltas).
     pub chunk: [[f32; 2]; CHUNK_LEN],
-    /// R (REFERENCE §2).
+    /// R (docs/METHOD.md §2).
     pub reward: f32,
     pub terms: RewardTerms,
     /// Control steps executed (L).
@@ -289,7 +289,7 @@ pub struct WeightHeader {
     pub byte_len: u64,
     /// [`checksum`] of the payload.
     pub checksum: u64,
-    /// The actor update is active (after the critic-only warm-up).
+    /// Actor updates so far (saturating; 0 during the critic-only warm-up).
     pub actor_updates: u32,
     pub _pad: u32,
 }

@@ -5,7 +5,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use candle_core::{Device, Tensor};
-use xnavdp_actor::embodiment::Embodiment;
+use xnavdp_env::embodiment::Embodiment;
 use xnavdp_policy::model::Policy;
 use xnavdp_scenes::RobotId;
 

@@ -1,4 +1,4 @@
-//! The NavDP-compatible inference server (REFERENCE §6): the HTTP API NavDP's clients speak,
+//! The NavDP-compatible inference server (docs/METHOD.md §6): the HTTP API NavDP's clients speak,
 //! on top of the same planning decision as `xnavdp eval` ([`crate::plan`]).
 //!
 //! - `POST /navigator_reset` JSON {intrinsic 3x3, batch_size, stop_threshold?, embodiment?}
@@ -32,7 +32,7 @@ use axum::routing::{get, post};
 use candle_core::Tensor;
 use serde::Serialize;
 use serde_json::{Value, json};
-use xnavdp_actor::embodiment::Embodiment;
+use xnavdp_env::embodiment::Embodiment;
 use xnavdp_policy::model::Policy;
 use xnavdp_scenes::RobotId;
 use xnavdp_scenes::camera::{DEFAULT_MIN_DEPTH, Intrinsics, remap_depth};

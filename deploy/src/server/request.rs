@@ -1,4 +1,4 @@
-//! Decoding what NavDP clients send (REFERENCE §6): the reset JSON, and the step's multipart
+//! Decoding what NavDP clients send (docs/METHOD.md §6): the reset JSON, and the step's multipart
 //! parts — a JPEG colour image and a 16-bit PNG depth image (metres × 10000), each with the
 //! batch stacked vertically, the `goal_data` JSON and X-NavDP's optional `state_data`.
 

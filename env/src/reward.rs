@@ -1,7 +1,7 @@
-//! Rewards and terminations of one environment (REFERENCE §5, paper appendix "Reward and
+//! Rewards and terminations of one environment (docs/METHOD.md §5, paper appendix "Reward and
 //! Termination Design"): a [`RewardTracker`] fed after every control step yields the weighted
 //! per-step terms and any termination; [`progress_phi`] is the end-of-macro-step progress
-//! signal (eq. app_progress_reward) and [`macro_reward`] the replay reward (REFERENCE §2).
+//! signal (eq. app_progress_reward) and [`macro_reward`] the replay reward (docs/METHOD.md §2).
 
 use std::collections::VecDeque;
 use std::f64::consts::PI;
@@ -18,7 +18,7 @@ const PROGRESS_ETA: f64 = 4.0;
 const PROGRESS_CLIP: f64 = 15.0;
 /// Slope of the insufficient-progress penalty (eq. app_progress_reward).
 const PROGRESS_SLOPE: f64 = 1.5;
-/// Bound on |r_macro| (REFERENCE §2).
+/// Bound on |r_macro| (docs/METHOD.md §2).
 const MACRO_REWARD_CLIP: f64 = 100.0;
 
 /// Weights, thresholds and durations of the rewards and terminations; `Default` is the
@@ -116,7 +116,7 @@ pub struct StepInput {
     pub root_height: f64,
 }
 
-/// The per-step reward terms, each already weight · raw · dt (REFERENCE §5).
+/// The per-step reward terms, each already weight · raw · dt (docs/METHOD.md §5).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct RewardTerms {
     pub living: f64,
@@ -143,7 +143,7 @@ impl AddAssign for RewardTerms {
     }
 }
 
-/// Why an episode ended (REFERENCE §5). Collisions never end one.
+/// Why an episode ended (docs/METHOD.md §5). Collisions never end one.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub enum Termination {
     /// The arrival latch held for `arrival_hold`.
@@ -157,7 +157,8 @@ pub enum Termination {
 }
 
 impl Termination {
-    /// Only the time limit is a truncation, which the critic bootstraps through (REFERENCE §2).
+    /// Only the time limit is a truncation, which the critic bootstraps through (docs/METHOD.md
+    /// §2).
     pub fn is_truncation(self) -> bool {
         self == Self::TimeOut
     }
@@ -256,12 +257,12 @@ impl RewardTracker {
         }
     }
 
-    /// Living regulariser (REFERENCE §5): raw 1 every step.
+    /// Living regulariser (docs/METHOD.md §5): raw 1 every step.
     fn living(&self, dt: f64) -> f64 {
         self.config.living_weight * dt
     }
 
-    /// Goal arrival (REFERENCE §5): once latched, 1 + 1/(d + 0.5) − 5·speed every step, even
+    /// Goal arrival (docs/METHOD.md §5): once latched, 1 + 1/(d + 0.5) − 5·speed every step, even
     /// if the robot later leaves the latch conditions.
     fn goal_arrival(&mut self, input: &StepInput) -> f64 {
         let c = &self.config;
@@ -274,7 +275,7 @@ impl RewardTracker {
         c.arrival_weight * raw * input.dt
     }
 
-    /// Collision (REFERENCE §5): an impact farther than 1 m from the previous one costs −1,
+    /// Collision (docs/METHOD.md §5): an impact farther than 1 m from the previous one costs −1,
     /// one within 1 m is the n-th repeat and costs −0.9^n, so sustained pushing decays. The
     /// robot's root stands in for the contact point, and every impact moves the reference
     /// point, so sliding along a wall stays one decaying contact.
@@ -301,7 +302,7 @@ impl RewardTracker {
         c.collision_weight * raw * input.dt
     }
 
-    /// Immobility (REFERENCE §5): raw −1 while the robot stayed put over the 6 s window; off
+    /// Immobility (docs/METHOD.md §5): raw −1 while the robot stayed put over the 6 s window; off
     /// once arrival is latched, since standing at the goal is the task.
     fn immobility(&self, input: &StepInput) -> f64 {
         if self.arrival_latched() || !self.stayed_put(input.position, self.config.immobility_window)
@@ -311,7 +312,7 @@ impl RewardTracker {
         -self.config.immobility_weight * input.dt
     }
 
-    /// Humanoid stability (REFERENCE §5): raw 1 every step from the fall latch on.
+    /// Humanoid stability (docs/METHOD.md §5): raw 1 every step from the fall latch on.
     fn humanoid_stability(&mut self, input: &StepInput) -> f64 {
         if !self.humanoid {
             return 0.0;
@@ -323,7 +324,7 @@ impl RewardTracker {
         self.config.stability_weight * input.dt
     }
 
-    /// REFERENCE §5 terminations. Priority when several fall on one step: Arrived (success is
+    /// docs/METHOD.md §5 terminations. Priority when several fall on one step: Arrived (success is
     /// the outcome that matters) > Fallen (a fallen robot also lies still, the fall is the
     /// cause) > Immobile > TimeOut (a real end beats the truncation, so it is not
     /// bootstrapped through).
@@ -415,7 +416,7 @@ pub fn progress_phi(delta: f64, forward: bool, heading_change: f64) -> f64 {
     }
 }
 
-/// Macro-step reward (REFERENCE §2): clip((Σ r_env + r_prog) · 3κ / L, −100, 100) over the L
+/// Macro-step reward (docs/METHOD.md §2): clip((Σ r_env + r_prog) · 3κ / L, −100, 100) over the L
 /// executed control steps; 3κ/L puts every robot's full 3 s chunk on one scale. L = 0
 /// cannot follow a step and counts as 1 to stay finite.
 pub fn macro_reward(

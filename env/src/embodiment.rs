@@ -1,4 +1,4 @@
-//! The three embodiments as data: TOML files with documented defaults (`actor/embodiments/`),
+//! The three embodiments as data: TOML files with documented defaults (`env/embodiments/`),
 //! built in, and loadable from a user's file.
 
 use std::path::Path;
@@ -67,9 +67,9 @@ pub struct Embodiment {
     pub body: RobotBody,
     /// Mass (kg).
     pub mass: f64,
-    /// Control step (s): 0.1 wheeled, 0.04 legged (REFERENCE §5).
+    /// Control step (s): 0.1 wheeled, 0.04 legged (docs/METHOD.md §5).
     pub control_dt: f64,
-    /// Macro-reward normalisation (REFERENCE §2): 1 Dingo, 2.5 Go2 and G1.
+    /// Macro-reward normalisation (docs/METHOD.md §2): 1 Dingo, 2.5 Go2 and G1.
     pub kappa: f64,
     /// MPC horizon in control steps (3 s).
     pub mpc_horizon: usize,

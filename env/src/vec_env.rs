@@ -1,9 +1,9 @@
 //! The vectorised navigation environment: M envs in one scene sharing one rapier3d world.
 //!
-//! One `step` is one macro step (REFERENCE §2): every env's chunk is post-processed, tracked
+//! One `step` is one macro step (docs/METHOD.md §2): every env's chunk is post-processed, tracked
 //! by the MPC once, and its controls run open-loop for 3 s of physics at 0.01 s, through the
 //! robot's locomotion model; rewards are collected per control step and the progress reward
-//! at the end (REFERENCE §5). An env that terminates mid-step gets zero commands for the rest
+//! at the end (docs/METHOD.md §5). An env that terminates mid-step gets zero commands for the rest
 //! of it and is reset before the next one.
 
 use std::collections::HashMap;
@@ -37,9 +37,9 @@ use crate::reward::{
 pub struct EnvConfig {
     /// Envs in the scene (M); the paper uses 8 per process.
     pub envs: usize,
-    /// Length of one macro step (s): the chunk's open-loop execution (REFERENCE §2).
+    /// Length of one macro step (s): the chunk's open-loop execution (docs/METHOD.md §2).
     pub macro_step_s: f64,
-    /// Physics step (s), REFERENCE §5.
+    /// Physics step (s), docs/METHOD.md §5.
     pub physics_dt: f64,
     /// Episodes sampled per robot and scene, drawn from in turn.
     pub episode_pool: usize,
@@ -109,7 +109,7 @@ pub struct StepResult {
     pub observation: Observation,
     /// The chunk as executed: post-processed waypoints in the robot frame at planning time.
     pub chunk: Vec<[f64; 2]>,
-    /// R = clip((Σ r + r_prog) · 3κ / L, −100, 100) (REFERENCE §2).
+    /// R = clip((Σ r + r_prog) · 3κ / L, −100, 100) (docs/METHOD.md §2).
     pub reward: f64,
     /// The per-step terms (weight · raw · dt) summed over the macro step, before the
     /// macro scaling.
@@ -122,7 +122,7 @@ pub struct StepResult {
     pub steps: usize,
     /// The episode ended here (any cause, time-out included).
     pub terminal: bool,
-    /// It ended by time-out: bootstrap through it (REFERENCE §2, "we").
+    /// It ended by time-out: bootstrap through it (docs/METHOD.md §2, Departures).
     pub truncated: bool,
     /// After a time-out: where the robot ended and what it saw there, taken before the
     /// reset, for the bootstrap target. `None` otherwise.
@@ -358,7 +358,7 @@ impl VecEnv {
         self.slots[i].contact
     }
 
-    /// Switches an env's robot at its next reset (REFERENCE §2 rotation).
+    /// Switches an env's robot at its next reset (docs/METHOD.md §2 rotation).
     pub fn set_embodiment(&mut self, env: usize, embodiment: Embodiment) {
         self.slots[env].pending = Some(Arc::new(embodiment));
     }
@@ -426,7 +426,7 @@ impl VecEnv {
 
     /// Like [`VecEnv::step`], but executes only the first `seconds` of each chunk: the
     /// asynchronous execution of evaluation, where a new chunk replaces the old one whenever
-    /// inference finishes (REFERENCE §6). `seconds` must be a whole number of every env's
+    /// inference finishes (docs/METHOD.md §6). `seconds` must be a whole number of every env's
     /// control steps and at most the macro step.
     pub fn step_for(
         &mut self,
@@ -508,7 +508,7 @@ impl VecEnv {
                 if (k + 1) % run.steps_per_control != 0 {
                     continue;
                 }
-                // One control step done: the per-step rewards (REFERENCE §5).
+                // One control step done: the per-step rewards (docs/METHOD.md §5).
                 let body = &self.world.physics.bodies[slot.robot.body];
                 let lv = body.linvel();
                 let e = &slot.robot.embodiment;

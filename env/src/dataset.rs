@@ -1,10 +1,9 @@
-//! Imitation data from the oracle, like NavDP's embodiment-blind data (issue 4, REFERENCE §1):
-//! poses along and near expert paths of the nominal robot on the train scenes, the depth
-//! image there, the goal in the robot frame, and the label = the expert's next 24 waypoints
-//! in the robot frame; beside it, scored candidate chunks (the expert's and perturbed ones)
-//! that train the filtering score ([`chunk_score`]). Generated in parallel over scenes into the
-//! policy's
-//! [`Dataset`](xnavdp_policy::dataset::Dataset), which saves itself as safetensors.
+//! Imitation data from the oracle, like NavDP's embodiment-blind data (issue 4, docs/METHOD.md,
+//! Imitation pretraining): poses along and near expert paths of the nominal robot on the train
+//! scenes, the depth image there, the goal in the robot frame, and the label = the expert's next 24
+//! waypoints in the robot frame; beside it, scored candidate chunks (the expert's and perturbed
+//! ones) that train the filtering score ([`chunk_score`]). Generated in parallel over scenes into
+//! the policy's [`Dataset`](xnavdp_policy::dataset::Dataset), which saves itself as safetensors.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -29,7 +28,7 @@ pub struct DatasetConfig {
     pub split: Split,
     /// Use only the first `max_scenes` scenes of the split (all when `None`).
     pub max_scenes: Option<usize>,
-    /// The nominal robot (REFERENCE: pretraining is Dingo only).
+    /// The nominal robot (docs/METHOD.md, Imitation pretraining: Dingo only).
     pub robot: RobotId,
     pub episodes_per_scene: usize,
     /// Stop taking a scene's episodes once it has given this many poses (`episodes_per_scene`

@@ -1,10 +1,10 @@
-//! Post-processing of the chosen waypoint chunk before the MPC tracks it (REFERENCE §2):
+//! Post-processing of the chosen waypoint chunk before the MPC tracks it (docs/METHOD.md §2):
 //! validation, truncation of a backward start, kinematic feasibility (desired speed and the
 //! turning circles) and smoothing with a weighted cubic smoothing spline; plus the MPC's
-//! reference points along the result (REFERENCE §5).
+//! reference points along the result (docs/METHOD.md §5).
 //!
-//! Frame (REFERENCE §1): robot frame, x forward, y left, metres, the robot at the origin facing
-//! +x. The origin is the implicit first point of every polyline in this file: a chunk of H
+//! Frame (docs/METHOD.md §1): robot frame, x forward, y left, metres, the robot at the origin
+//! facing +x. The origin is the implicit first point of every polyline in this file: a chunk of H
 //! waypoints is the path origin → w_0 → … → w_{H-1}.
 
 use serde::{Deserialize, Serialize};
@@ -12,11 +12,11 @@ use serde::{Deserialize, Serialize};
 /// Segments shorter than this (m) have no direction; curvature and truncation skip them.
 const MIN_SEGMENT: f64 = 1e-9;
 
-/// Hyperparameters of the post-processing; `Default` = the reference values (REFERENCE §2).
+/// Hyperparameters of the post-processing; `Default` = the reference values (docs/METHOD.md §2).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ChunkConfig {
-    /// Top desired speed (m/s); also the MPC's |v| limit (REFERENCE §5).
+    /// Top desired speed (m/s); also the MPC's |v| limit (docs/METHOD.md §5).
     pub v_max: f64,
     /// Lowest desired speed (m/s), for short or sharply curved chunks.
     pub v_min: f64,
@@ -49,7 +49,7 @@ impl Default for ChunkConfig {
             w_max: 0.5,
             curvature_window: 12,
             turning_circle_factor: 0.85,
-            // One waypoint step of a unit network delta (REFERENCE §1: 0.25 m).
+            // One waypoint step of a unit network delta (docs/METHOD.md §1: 0.25 m).
             continuation_length: 0.25,
             smoothing: 0.005,
             weight_near: 1000.0,
@@ -149,7 +149,7 @@ pub fn validate(points: &[[f64; 2]]) -> Result<(), ChunkError> {
     }
 }
 
-/// The whole post-processing of REFERENCE §2, in its order: truncation, desired speed,
+/// The whole post-processing of docs/METHOD.md §2, in its order: truncation, desired speed,
 /// turning circles, smoothing.
 pub fn postprocess(
     points: &[[f64; 2]],
@@ -168,7 +168,7 @@ pub fn postprocess(
     })
 }
 
-/// REFERENCE §2 truncation. The backward prefix is the longest run of leading segments
+/// docs/METHOD.md §2 truncation. The backward prefix is the longest run of leading segments
 /// (starting with origin → w_0) whose x component is negative. If it is neither empty nor the
 /// whole chunk, the waypoints after it are replaced by a straight run-out of
 /// `continuation_length` along the prefix's last segment direction, the replaced waypoints
@@ -205,7 +205,7 @@ fn truncate(points: &[[f64; 2]], continuation_length: f64) -> (Vec<[f64; 2]>, bo
     (out, true)
 }
 
-/// REFERENCE §2 desired speed: v = min(clamp(v_max · min(L / full_speed_length, 1)),
+/// docs/METHOD.md §2 desired speed: v = min(clamp(v_max · min(L / full_speed_length, 1)),
 /// clamp(w_max / κ_max)), both clamped to [v_min, v_max], with L the path length from the
 /// origin and κ_max the largest curvature at the first `curvature_window` waypoints.
 pub fn desired_speed(points: &[[f64; 2]], config: &ChunkConfig) -> f64 {
@@ -249,7 +249,7 @@ fn max_curvature(points: &[[f64; 2]], window: usize) -> f64 {
     max
 }
 
-/// REFERENCE §2 turning circles: a unicycle at speed v with |w| ≤ w_max cannot reach the
+/// docs/METHOD.md §2 turning circles: a unicycle at speed v with |w| ≤ w_max cannot reach the
 /// inside of the two circles of radius v / w_max tangent to its heading, centred at (0, ±r);
 /// waypoints inside one are moved radially out onto it. (The circles touch only at the
 /// origin, so a point is inside at most one.)
@@ -278,7 +278,7 @@ fn push_out_of_turning_circles(points: &[[f64; 2]], radius: f64) -> Vec<[f64; 2]
         .collect()
 }
 
-/// REFERENCE §2 smoothing: a weighted cubic smoothing spline through origin, w_0, …, fitted to
+/// docs/METHOD.md §2 smoothing: a weighted cubic smoothing spline through origin, w_0, …, fitted to
 /// x(t) and y(t) separately, t = cumulative chord length. It minimises
 /// Σ_i ω_i |p_i − f(t_i)|² + λ ∫ |f''(t)|² dt with ω_i = max(weight_near · weight_decay^i,
 /// weight_far): the robot's position and the near waypoints, which the MPC executes first,
@@ -405,7 +405,7 @@ impl PentadiagonalLdl {
     }
 }
 
-/// REFERENCE §5 MPC reference: `n` points along origin → w_0 → … at arc lengths
+/// docs/METHOD.md §5 MPC reference: `n` points along origin → w_0 → … at arc lengths
 /// spacing, 2 · spacing, …, n · spacing (spacing = desired_v · control_dt), clamped at the
 /// chunk's end, so the tail repeats the last waypoint. A negative or NaN spacing counts as 0
 /// and an empty chunk as the origin alone.

@@ -4,8 +4,8 @@
 use serde::Serialize;
 use xnavdp_scenes::episode::Episode;
 
-use crate::env::{EnvError, VecEnv};
 use crate::reward::{RewardTerms, Termination};
+use crate::vec_env::{EnvError, VecEnv};
 
 /// One finished episode.
 #[derive(Clone, Debug, Serialize)]

@@ -6,9 +6,9 @@ use xnavdp_scenes::world::SceneWorld;
 use xnavdp_scenes::{RobotId, split};
 
 use crate::embodiment::Embodiment;
-use crate::env::{EnvConfig, VecEnv};
 use crate::mpc::{MpcSolver, solves_per_second};
 use crate::oracle::Oracle;
+use crate::vec_env::{EnvConfig, VecEnv};
 
 /// All figures; `seconds` per measurement. Environment figures run on one thread.
 pub fn run(seconds: f64) -> Vec<Figure> {

@@ -1,10 +1,10 @@
 //! Each reward term and each termination on a scripted scenario, through the whole stack:
 //! chunk post-processing, MPC, locomotion, rapier3d physics, rewards.
 
-use xnavdp_actor::embodiment::Embodiment;
-use xnavdp_actor::env::{EnvConfig, StepResult, VecEnv};
-use xnavdp_actor::oracle::Oracle;
-use xnavdp_actor::reward::Termination;
+use xnavdp_env::embodiment::Embodiment;
+use xnavdp_env::oracle::Oracle;
+use xnavdp_env::reward::Termination;
+use xnavdp_env::vec_env::{EnvConfig, StepResult, VecEnv};
 use xnavdp_scenes::episode::{Episode, EpisodeConfig};
 use xnavdp_scenes::{RobotId, SceneSpec};
 
@@ -221,7 +221,7 @@ fn robots_of_different_envs_never_touch() {
 
 #[test]
 fn the_oracle_reaches_the_goal_in_90_percent_of_test_episodes_for_every_robot() {
-    use xnavdp_actor::oracle::evaluate;
+    use xnavdp_env::oracle::evaluate;
     use xnavdp_scenes::split::Split;
     for robot in RobotId::ALL {
         // One episode in each of the 40 held-out scenes.
@@ -293,7 +293,7 @@ fn bad_chunks_and_embodiment_files_are_clear_errors() {
 
 #[test]
 fn an_episode_records_how_close_the_robot_came_to_the_goal() {
-    use xnavdp_actor::rollout::run_first_episodes;
+    use xnavdp_env::rollout::run_first_episodes;
     let task = episode([2.0, 3.0], 0.0, [4.5, 3.0]);
     let mut env = env_with(RobotId::Dingo, 1, std::slice::from_ref(&task));
     let mut oracle = Oracle::new();

@@ -1,4 +1,4 @@
-//! The nonlinear MPC that turns a post-processed chunk into (v, w) commands (REFERENCE §5):
+//! The nonlinear MPC that turns a post-processed chunk into (v, w) commands (docs/METHOD.md §5):
 //! unicycle dynamics integrated with explicit RK4, box limits on v and w, tracking cost
 //! Σ (p_k − ref_k)ᵀ Q (p_k − ref_k) + u_kᵀ R u_k, solved by a Gauss-Newton SQP.
 //!
@@ -53,7 +53,7 @@ pub enum MpcSolver {
     Dense,
 }
 
-/// MPC hyperparameters; `Default` = Dingo (REFERENCE §5: N = 30 at 0.1 s).
+/// MPC hyperparameters; `Default` = Dingo (docs/METHOD.md §5: N = 30 at 0.1 s).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct MpcConfig {
@@ -80,7 +80,7 @@ pub struct MpcConfig {
 }
 
 impl MpcConfig {
-    /// The REFERENCE §5 controller for a control step `dt` (s) and `horizon` steps.
+    /// The docs/METHOD.md §5 controller for a control step `dt` (s) and `horizon` steps.
     pub fn for_control_step(dt: f64, horizon: usize) -> Self {
         MpcConfig {
             horizon,
@@ -816,7 +816,7 @@ fn free_gain(quu: &Mat2, qux: &Mat23, free: [bool; 2]) -> Mat23 {
     }
 }
 
-/// One explicit RK4 step of the unicycle x' = v cos θ, y' = v sin θ, θ' = w (REFERENCE §5).
+/// One explicit RK4 step of the unicycle x' = v cos θ, y' = v sin θ, θ' = w (docs/METHOD.md §5).
 fn rk4(x: State, u: Control, dt: f64) -> State {
     let f = |s: State| [u[0] * s[2].cos(), u[0] * s[2].sin(), u[1]];
     let along = |k: State, h: f64| std::array::from_fn(|i| x[i] + h * k[i]);
@@ -937,7 +937,7 @@ fn symmetrize(m: &mut Mat3) {
 }
 
 /// Tracks a post-processed chunk from the robot's pose (the origin, facing +x): the reference
-/// is N points along it at arc-length spacing desired_speed · dt (REFERENCE §5).
+/// is N points along it at arc-length spacing desired_speed · dt (docs/METHOD.md §5).
 pub fn track_chunk(mpc: &mut Mpc, chunk: &ProcessedChunk) -> Result<MpcSolution, MpcError> {
     let config = mpc.config();
     let reference = reference_points(

@@ -7,10 +7,10 @@ use xnavdp_scenes::astar::{CostGrid, CostToGo};
 use xnavdp_scenes::{Cell, RobotId, RobotMap};
 
 use crate::dataset::chunk_score;
-use crate::env::{VecEnv, nearest_reachable};
 use crate::rollout::{EpisodeOutcome, run_first_episodes};
+use crate::vec_env::{VecEnv, nearest_reachable};
 
-/// Waypoints per chunk (REFERENCE §1).
+/// Waypoints per chunk (docs/METHOD.md §1).
 pub const CHUNK_LEN: usize = xnavdp_policy::dataset::CHUNK_LEN;
 /// Spacing of the oracle's waypoints along the path (m): a chunk covers 2.4 m, more than
 /// the 1.5 m a 3 s macro step drives at 0.5 m/s.
@@ -26,7 +26,7 @@ const BACK_OUT_M: f64 = 0.3;
 /// Radius of the turning arc (m): tight, so the turn stays within the robot's clearance.
 const TURN_RADIUS: f64 = 0.2;
 
-/// Clearance weight of the oracle's own planner: ten times the paper's 0.1 (REFERENCE §5),
+/// Clearance weight of the oracle's own planner: ten times the paper's 0.1 (docs/METHOD.md §5),
 /// so its paths keep to the middle of passages and meet doors square, which 3 s of
 /// open-loop tracking needs; the reward keeps the paper's cost.
 pub const CLEARANCE_WEIGHT: f64 = 1.0;
@@ -231,7 +231,7 @@ fn turning_arc(side: f64, angle: f64, direction: f64) -> Vec<[f64; 2]> {
 }
 
 /// Rounds the 45°-staircase of a grid path into a curve a robot can drive at speed: the
-/// chunk's desired speed falls with curvature (REFERENCE §2), and a raw grid corner every
+/// chunk's desired speed falls with curvature (docs/METHOD.md §2), and a raw grid corner every
 /// 0.1 m would cap it near the minimum. Densify to 5 cm, then two passes of a 0.25 m
 /// moving average with both ends pinned: enough to round the staircase, little enough not
 /// to cut the corners at doors.
@@ -359,8 +359,8 @@ pub fn run_scene(
     embodiment: &crate::embodiment::Embodiment,
     count: usize,
     seed: u64,
-) -> Result<Vec<EpisodeOutcome>, crate::env::EnvError> {
-    let config = crate::env::EnvConfig {
+) -> Result<Vec<EpisodeOutcome>, crate::vec_env::EnvError> {
+    let config = crate::vec_env::EnvConfig {
         envs: count,
         render_depth: false,
         seed,
@@ -380,7 +380,7 @@ pub fn evaluate(
     split: xnavdp_scenes::split::Split,
     episodes: usize,
     seed: u64,
-) -> Result<OracleReport, crate::env::EnvError> {
+) -> Result<OracleReport, crate::vec_env::EnvError> {
     use rayon::prelude::*;
     let embodiment = crate::embodiment::Embodiment::builtin(robot);
     let scenes = xnavdp_scenes::split::entries(split);
