@@ -1,12 +1,13 @@
 //! `xnavdp eval`: closed-loop SR/SPL on held-out scenes in the paper's table layout.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use xnavdp_deploy::critic_probe::{self, ProbeConfig};
 use xnavdp_deploy::eval::{
-    EVAL_CANDIDATES, EvalConfig, OraclePlanner, Planner, evaluate, evaluate_on,
+    EVAL_CANDIDATES, EvalConfig, OraclePlanner, Planner, SceneEpisodes, first_scenes, report,
+    run_episodes,
 };
 use xnavdp_deploy::policy_planner::{Pick, PolicyPlanner};
 use xnavdp_deploy::rtc::RtcConfig;
@@ -14,8 +15,9 @@ use xnavdp_env::dataset::DatasetConfig;
 use xnavdp_policy::checkpoint;
 use xnavdp_policy::critic::TwinCritic;
 use xnavdp_policy::load::load_policy;
-use xnavdp_scenes::RobotId;
-use xnavdp_scenes::split::Split;
+use xnavdp_scenes::render::{Overlay, render};
+use xnavdp_scenes::split::{SceneEntry, Split};
+use xnavdp_scenes::{RobotBody, RobotId, RobotMap};
 
 use crate::progress::Progress;
 use crate::scenes_cmd::write_file;
@@ -60,6 +62,39 @@ pub struct EvalArgs {
     json: Option<PathBuf>,
     #[arg(long)]
     markdown: Option<PathBuf>,
+    /// Write a top-down PNG of every episode here: the robot's free space, the path it
+    /// drove (blue, start green, end red), every committed chunk (orange), collisions
+    /// (black) and the goal (ring); the file name ends with the end cause.
+    #[arg(long, value_name = "DIR")]
+    trace: Option<PathBuf>,
+}
+
+/// `DIR/SCENE-ROBOT-EPISODE-CAUSE.png` for every episode.
+fn write_traces(dir: &Path, scenes: &[SceneEntry], episodes: &[SceneEpisodes]) -> Result<usize> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let mut written = 0;
+    for e in episodes {
+        let spec = scenes[e.scene].generate();
+        let map = RobotMap::build(&spec, RobotBody::of(e.robot));
+        for (i, o) in e.outcomes.iter().enumerate() {
+            let cause = match (o.success, o.termination) {
+                (true, _) => "success".to_string(),
+                (false, Some(t)) => format!("{t:?}").to_lowercase(),
+                (false, None) => "none".to_string(),
+            };
+            let overlay = Overlay {
+                map: Some(&map),
+                path: Some(&o.trace.path),
+                chunks: &o.trace.chunks,
+                marks: &o.trace.collisions,
+                goal: Some(o.episode.goal),
+            };
+            let png = dir.join(format!("{}-{}-{i}-{cause}.png", spec.id, e.robot));
+            render(&spec, overlay, 20.0).write_png(&png)?;
+            written += 1;
+        }
+    }
+    Ok(written)
 }
 
 pub fn run(args: EvalArgs) -> Result<()> {
@@ -110,19 +145,25 @@ pub fn run(args: EvalArgs) -> Result<()> {
     );
     let progress = Progress::new("scene × robot jobs");
     let tell = |done, total| progress.tell(done, total);
-    let report = match args.held_out_every {
+    let scenes = match args.held_out_every {
         Some(n) => {
             if n == 0 || config.split != Split::Train {
                 bail!("--held-out-every needs N ≥ 1 and --split train");
             }
-            let data = DatasetConfig {
+            DatasetConfig {
                 hold_out_every: Some(n),
                 ..DatasetConfig::default()
-            };
-            evaluate_on(planner.as_ref(), &data.held_out_scenes(), &config, &tell)?
+            }
+            .held_out_scenes()
         }
-        None => evaluate(planner.as_ref(), &config, &tell)?,
+        None => first_scenes(config.split, config.scenes),
     };
+    let episodes = run_episodes(planner.as_ref(), &scenes, &config, &tell)?;
+    let report = report(&scenes, &config, &episodes);
+    if let Some(dir) = &args.trace {
+        let n = write_traces(dir, &scenes, &episodes)?;
+        eprintln!("wrote {n} episode pictures to {}", dir.display());
+    }
     let table = report.markdown(&method);
     println!("{table}");
     if let Some(path) = args.json {

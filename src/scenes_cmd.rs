@@ -131,6 +131,7 @@ pub fn run(cmd: ScenesCommand) -> Result<()> {
                     None
                 },
                 path: planned.as_deref(),
+                ..Overlay::default()
             };
             render(&spec, overlay, px_per_m).write_png(&png)?;
             println!("wrote {}", png.display());

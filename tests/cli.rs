@@ -474,8 +474,41 @@ fn eval_writes_the_paper_table_for_the_oracle() {
         json.to_str().unwrap(),
         "--markdown",
         md.to_str().unwrap(),
+        "--trace",
+        dir.path().join("trace").to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
+    // One picture per episode, named by scene, robot, episode and end cause, with the
+    // driven path (blue) and the committed chunks (orange) drawn.
+    let mut pictures: Vec<_> = std::fs::read_dir(dir.path().join("trace"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    pictures.sort();
+    assert_eq!(pictures.len(), 4, "{pictures:?}");
+    for png in &pictures {
+        let name = png.file_name().unwrap().to_str().unwrap();
+        assert!(
+            name.starts_with("test-") && (name.contains("-dingo-0-") || name.contains("-g1-0-")),
+            "{name}"
+        );
+        let mut reader = png::Decoder::new(std::io::BufReader::new(
+            std::fs::File::open(png).unwrap(),
+        ))
+        .read_info()
+        .unwrap();
+        let mut rgb = vec![0; reader.output_buffer_size().unwrap()];
+        reader.next_frame(&mut rgb).unwrap();
+        let count = |c: [u8; 3]| rgb.chunks(3).filter(|p| *p == c).count();
+        // A robot that barely moved has its short path under the start and end dots.
+        let path_px = if name.ends_with("-success.png") { 20 } else { 0 };
+        assert!(
+            count([30, 80, 220]) > path_px && count([240, 140, 20]) > 20,
+            "{name}: path {} px, chunks {} px",
+            count([30, 80, 220]),
+            count([240, 140, 20])
+        );
+    }
     // Without a terminal, progress is a line per job here (two scenes, two robots).
     for line in [
         "1/4 scene × robot jobs (25 %)",

@@ -164,7 +164,7 @@ pub fn kind_name(robot: RobotId) -> &'static str {
 }
 
 /// The first `n` scenes of each kind of `split` (all without `n`), home before commercial.
-pub(crate) fn first_scenes(split: Split, n: Option<usize>) -> Vec<split::SceneEntry> {
+pub fn first_scenes(split: Split, n: Option<usize>) -> Vec<split::SceneEntry> {
     let mut scenes = Vec::new();
     for kind in [SceneKind::Home, SceneKind::Commercial] {
         let of_kind = split::entries(split).into_iter().filter(|e| e.kind == kind);
@@ -195,6 +195,25 @@ pub fn evaluate_on(
     config: &EvalConfig,
     progress: Progress<'_>,
 ) -> Result<EvalReport, EnvError> {
+    let episodes = run_episodes(planner, scenes, config, progress)?;
+    Ok(report(scenes, config, &episodes))
+}
+
+/// One robot's episodes in one scene (`scene` indexes the scenes evaluated).
+pub struct SceneEpisodes {
+    pub scene: usize,
+    pub robot: RobotId,
+    pub outcomes: Vec<EpisodeOutcome>,
+}
+
+/// Every episode of an evaluation, in a fixed order (scene, then robot), before they are
+/// summed into an [`EvalReport`] by [`report`].
+pub fn run_episodes(
+    planner: &dyn Planner,
+    scenes: &[split::SceneEntry],
+    config: &EvalConfig,
+    progress: Progress<'_>,
+) -> Result<Vec<SceneEpisodes>, EnvError> {
     use rayon::prelude::*;
     if config.episodes_per_scene == 0 || config.robots.is_empty() || scenes.is_empty() {
         return Err(EnvError::Config(
@@ -206,8 +225,7 @@ pub fn evaluate_on(
         .collect();
     let forks: Vec<Box<dyn Planner>> = jobs.iter().map(|_| planner.fork()).collect();
     let counter = JobCounter::new(jobs.len(), progress);
-    let results: Vec<(usize, RobotId, Vec<EpisodeOutcome>)> = jobs
-        .into_par_iter()
+    jobs.into_par_iter()
         .zip(forks)
         .map(|((k, robot), mut planner)| {
             let env_config = EnvConfig {
@@ -223,11 +241,27 @@ pub fn evaluate_on(
             )?;
             let outcomes = run_first_episodes(&mut env, config.latency_s, |env| planner.plan(env))?;
             counter.finished_one();
-            Ok((k, robot, outcomes))
+            Ok(SceneEpisodes {
+                scene: k,
+                robot,
+                outcomes,
+            })
         })
-        .collect::<Result<_, EnvError>>()?;
+        .collect()
+}
 
-    let all = || results.iter().flat_map(|(_, _, o)| o);
+/// The paper's table of `episodes` run on `scenes`.
+pub fn report(
+    scenes: &[split::SceneEntry],
+    config: &EvalConfig,
+    episodes: &[SceneEpisodes],
+) -> EvalReport {
+    let results: Vec<(usize, RobotId, &[EpisodeOutcome])> = episodes
+        .iter()
+        .map(|e| (e.scene, e.robot, e.outcomes.as_slice()))
+        .collect();
+
+    let all = || results.iter().flat_map(|(_, _, o)| o.iter());
     let mut robots = BTreeMap::new();
     for &robot in &config.robots {
         let mut cells = BTreeMap::new();
@@ -239,7 +273,7 @@ pub fn evaluate_on(
             let of = results
                 .iter()
                 .filter(|(k, r, _)| *r == robot && kind.is_none_or(|kind| scenes[*k].kind == kind))
-                .flat_map(|(_, _, o)| o);
+                .flat_map(|(_, _, o)| o.iter());
             cells.insert(name.to_string(), Rates::of(of));
         }
         robots.insert(kind_name(robot).to_string(), cells);
@@ -263,13 +297,13 @@ pub fn evaluate_on(
             });
         }
     }
-    Ok(EvalReport {
+    EvalReport {
         config: config.clone(),
         overall: Rates::of(all()),
         robots,
         hard: Rates::of(all().filter(|o| o.episode.hard)),
         failures,
-    })
+    }
 }
 
 impl EvalReport {

@@ -26,6 +26,30 @@ pub struct EpisodeOutcome {
     /// came within the arrival radius reached the goal but did not stop there.
     pub closest_m: f64,
     pub episode: Episode,
+    /// What the robot did, for pictures (`eval --trace`).
+    #[serde(skip)]
+    pub trace: EpisodeTrace,
+}
+
+/// An episode as driven, in world metres.
+#[derive(Clone, Debug, Default)]
+pub struct EpisodeTrace {
+    /// The robot's position at every decision (and where it ended, unless it was reset
+    /// first).
+    pub path: Vec<[f64; 2]>,
+    /// Every committed chunk as executed (post-processed), from the pose it was planned at.
+    pub chunks: Vec<Vec<[f64; 2]>>,
+    /// Where the robot was after each decision interval with a penalised impact.
+    pub collisions: Vec<[f64; 2]>,
+}
+
+/// `chunk` (robot frame at pose `(p, yaw)`) in world metres.
+fn to_world(p: [f64; 2], yaw: f64, chunk: &[[f64; 2]]) -> Vec<[f64; 2]> {
+    let (s, c) = yaw.sin_cos();
+    chunk
+        .iter()
+        .map(|w| [p[0] + c * w[0] - s * w[1], p[1] + s * w[0] + c * w[1]])
+        .collect()
 }
 
 /// Steps all envs, `seconds` of each new plan at a time, until each has ended one episode;
@@ -40,17 +64,28 @@ pub fn run_first_episodes(
     let mut acc: Vec<(f64, RewardTerms, f64, usize)> =
         vec![(0.0, RewardTerms::default(), 0.0, 0); n];
     let mut closest = vec![f64::INFINITY; n];
+    let mut traces = vec![EpisodeTrace::default(); n];
     let mut out: Vec<Option<EpisodeOutcome>> = vec![None; n];
     while out.iter().any(Option::is_none) {
         let chunks = plan(env)?;
+        let before: Vec<([f64; 2], f64)> = (0..n).map(|i| env.pose(i)).collect();
         for (i, r) in env.step_for(&chunks, seconds)?.into_iter().enumerate() {
             if out[i].is_some() {
                 continue;
             }
+            let (p0, yaw0) = before[i];
+            let trace = &mut traces[i];
+            trace.path.push(p0);
+            trace.chunks.push(to_world(p0, yaw0, &r.chunk));
             // After a terminal step the env has reset: its pose is the next episode's.
             if !r.terminal {
                 let (p, g) = (env.pose(i).0, r.episode.goal);
                 closest[i] = closest[i].min((p[0] - g[0]).hypot(p[1] - g[1]));
+                if r.collisions > 0 {
+                    trace.collisions.push(p);
+                }
+            } else if let Some(f) = &r.final_state {
+                trace.path.push(f.pose.0);
             }
             let a = &mut acc[i];
             a.0 += r.reward;
@@ -78,6 +113,7 @@ pub fn run_first_episodes(
                     path_length: r.path_length,
                     closest_m: closest[i],
                     episode: r.episode,
+                    trace: std::mem::take(&mut traces[i]),
                 });
             }
         }

@@ -14,6 +14,12 @@ pub struct Overlay<'a> {
     pub map: Option<&'a RobotMap>,
     /// A polyline in world metres, drawn in blue with the start green and the end red.
     pub path: Option<&'a [[f64; 2]]>,
+    /// Thin orange polylines in world metres under the path: an episode's committed chunks.
+    pub chunks: &'a [Vec<[f64; 2]>],
+    /// Black dots (world metres): where the robot collided.
+    pub marks: &'a [[f64; 2]],
+    /// A goal, drawn as a red ring.
+    pub goal: Option<[f64; 2]>,
 }
 
 /// An RGB raster with the floor's `min` corner at the bottom left.
@@ -72,32 +78,32 @@ pub fn render(spec: &SceneSpec, overlay: Overlay<'_>, px_per_m: f64) -> TopDownI
             }
         }
     }
+    let to_px = |q: [f64; 2]| {
+        (
+            (q[0] - spec.floor.min[0]) * px_per_m,
+            height as f64 - (q[1] - spec.floor.min[1]) * px_per_m,
+        )
+    };
+    for chunk in overlay.chunks {
+        img.polyline(chunk.iter().map(|&q| to_px(q)), 0.8, [240, 140, 20]);
+    }
+    if let Some(goal) = overlay.goal {
+        let (g, r) = (to_px(goal), (0.25 * px_per_m).max(4.0));
+        img.dot(g.0, g.1, r, [220, 30, 30]);
+        img.dot(g.0, g.1, r * 0.6, [245, 245, 245]);
+    }
     if let Some(path) = overlay.path {
-        let to_px = |q: [f64; 2]| {
-            (
-                (q[0] - spec.floor.min[0]) * px_per_m,
-                height as f64 - (q[1] - spec.floor.min[1]) * px_per_m,
-            )
-        };
-        for seg in path.windows(2) {
-            let (a, b) = (to_px(seg[0]), to_px(seg[1]));
-            let steps = ((b.0 - a.0).abs().max((b.1 - a.1).abs()).ceil() as usize).max(1);
-            for s in 0..=steps {
-                let t = s as f64 / steps as f64;
-                img.dot(
-                    a.0 + (b.0 - a.0) * t,
-                    a.1 + (b.1 - a.1) * t,
-                    1.5,
-                    [30, 80, 220],
-                );
-            }
-        }
+        img.polyline(path.iter().map(|&q| to_px(q)), 1.5, [30, 80, 220]);
         let r = (0.15 * px_per_m).max(3.0);
         if let (Some(&first), Some(&last)) = (path.first(), path.last()) {
             let (s, e) = (to_px(first), to_px(last));
             img.dot(s.0, s.1, r, [20, 170, 40]);
             img.dot(e.0, e.1, r, [220, 30, 30]);
         }
+    }
+    for &m in overlay.marks {
+        let c = to_px(m);
+        img.dot(c.0, c.1, (0.06 * px_per_m).max(2.0), [20, 20, 20]);
     }
     img
 }
@@ -127,6 +133,19 @@ impl TopDownImage {
         if px < self.width && py < self.height {
             let i = ((py * self.width + px) * 3) as usize;
             self.rgb[i..i + 3].copy_from_slice(&color);
+        }
+    }
+
+    /// Dots of radius `r` along the segments between pixel points.
+    fn polyline(&mut self, points: impl Iterator<Item = (f64, f64)>, r: f64, color: [u8; 3]) {
+        let points: Vec<(f64, f64)> = points.collect();
+        for seg in points.windows(2) {
+            let (a, b) = (seg[0], seg[1]);
+            let steps = ((b.0 - a.0).abs().max((b.1 - a.1).abs()).ceil() as usize).max(1);
+            for s in 0..=steps {
+                let t = s as f64 / steps as f64;
+                self.dot(a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t, r, color);
+            }
         }
     }
 
