@@ -232,9 +232,10 @@ pub struct LearnerArgs {
     resume: bool,
 }
 
-/// Actor `a` owns train scene (seed + a) mod 56.
+/// Actor `a` owns scene (seed + a) mod 56 of the train split in [`split::interleaved`]
+/// order, so that two actors already cover a home and a commercial scene.
 fn scene_of(c: &TrainConfig, a: u32) -> split::SceneEntry {
-    let scenes = split::entries(Split::Train);
+    let scenes = split::interleaved(Split::Train);
     let k = (c.seed as usize + a as usize) % scenes.len();
     scenes[k].clone()
 }

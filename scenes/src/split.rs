@@ -83,6 +83,23 @@ pub fn entries(split: Split) -> Vec<SceneEntry> {
         .collect()
 }
 
+/// The split's scenes with the kinds alternating (home, commercial, home, …) while both
+/// last, then the rest of the larger kind: the first n scenes of this order mix both kinds,
+/// so a fleet of a few actors trains on both.
+pub fn interleaved(split: Split) -> Vec<SceneEntry> {
+    let (homes, commercial): (Vec<_>, Vec<_>) = entries(split)
+        .into_iter()
+        .partition(|e| e.kind == SceneKind::Home);
+    let (mut homes, mut commercial) = (homes.into_iter(), commercial.into_iter());
+    let mut out = Vec::new();
+    loop {
+        match (homes.next(), commercial.next()) {
+            (None, None) => return out,
+            (h, c) => out.extend(h.into_iter().chain(c)),
+        }
+    }
+}
+
 /// The entry for an id such as `test-commercial-007`.
 pub fn entry(id: &str) -> Result<SceneEntry, SceneError> {
     let unknown = || SceneError::UnknownScene(id.to_string());

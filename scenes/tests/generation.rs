@@ -69,6 +69,24 @@ fn split_has_the_fixed_counts_and_ids() {
     );
     assert_eq!(train[0].id, "train-home-000");
     assert_eq!(train[47].id, "train-commercial-000");
+    // The interleaved order: both kinds from the start, every scene once.
+    let mixed = split::interleaved(Split::Train);
+    let ids = |v: &[split::SceneEntry]| v.iter().map(|e| e.id.clone()).collect::<Vec<_>>();
+    assert_eq!(
+        ids(&mixed[..4]),
+        [
+            "train-home-000",
+            "train-commercial-000",
+            "train-home-001",
+            "train-commercial-001"
+        ]
+    );
+    assert_eq!(mixed[17].id, "train-commercial-008");
+    assert_eq!(mixed[18].id, "train-home-009");
+    let (mut a, mut b) = (ids(&mixed), ids(&train));
+    a.sort();
+    b.sort();
+    assert_eq!(a, b);
     assert_eq!(test[39].id, "test-commercial-019");
     let mut seeds: Vec<u64> = train.iter().chain(&test).map(|e| e.seed).collect();
     seeds.sort_unstable();
