@@ -71,7 +71,12 @@ pub struct EvalArgs {
 
 /// `DIR/SCENE-ROBOT-EPISODE-CAUSE.png` for every episode.
 fn write_traces(dir: &Path, scenes: &[SceneEntry], episodes: &[SceneEpisodes]) -> Result<usize> {
-    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    // An earlier picture of the same episode may carry another cause in its name.
+    let earlier: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("cannot read {}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "png"))
+        .collect();
     let mut written = 0;
     for e in episodes {
         let spec = scenes[e.scene].generate();
@@ -89,7 +94,16 @@ fn write_traces(dir: &Path, scenes: &[SceneEntry], episodes: &[SceneEpisodes]) -
                 marks: &o.trace.collisions,
                 goal: Some(o.episode.goal),
             };
-            let png = dir.join(format!("{}-{}-{i}-{cause}.png", spec.id, e.robot));
+            let prefix = format!("{}-{}-{i}-", spec.id, e.robot);
+            for stale in earlier.iter().filter(|p| {
+                p.file_name()
+                    .and_then(|n| n.to_str())
+                    .is_some_and(|n| n.starts_with(&prefix))
+            }) {
+                std::fs::remove_file(stale)
+                    .with_context(|| format!("cannot remove {}", stale.display()))?;
+            }
+            let png = dir.join(format!("{prefix}{cause}.png"));
             render(&spec, overlay, 20.0).write_png(&png)?;
             written += 1;
         }
@@ -101,6 +115,11 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let robots = parse_robots(&args.robots)?;
     if !(args.latency.is_finite() && args.latency > 0.0) {
         bail!("--latency must be positive, got {}", args.latency);
+    }
+    // Before minutes of episodes, not after.
+    if let Some(dir) = &args.trace {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("--trace: cannot create {}", dir.display()))?;
     }
     let config = EvalConfig {
         split: args.split.parse().map_err(anyhow::Error::msg)?,
@@ -160,10 +179,6 @@ pub fn run(args: EvalArgs) -> Result<()> {
     };
     let episodes = run_episodes(planner.as_ref(), &scenes, &config, &tell)?;
     let report = report(&scenes, &config, &episodes);
-    if let Some(dir) = &args.trace {
-        let n = write_traces(dir, &scenes, &episodes)?;
-        eprintln!("wrote {n} episode pictures to {}", dir.display());
-    }
     let table = report.markdown(&method);
     println!("{table}");
     if let Some(path) = args.json {
@@ -171,6 +186,10 @@ pub fn run(args: EvalArgs) -> Result<()> {
     }
     if let Some(path) = args.markdown {
         write_file(&path, &table)?;
+    }
+    if let Some(dir) = &args.trace {
+        let n = write_traces(dir, &scenes, &episodes)?;
+        eprintln!("wrote {n} episode pictures to {}", dir.display());
     }
     Ok(())
 }

@@ -32,13 +32,15 @@ impl Progress {
     pub fn tell(&self, done: usize, total: usize) {
         self.bar.set_length(total as u64);
         self.bar.set_position(done as u64);
-        if self.bar.is_hidden() && (done * 20 / total.max(1) > (done - 1) * 20 / total.max(1)) {
+        if self.bar.is_hidden()
+            && (done * 20 / total.max(1) > done.saturating_sub(1) * 20 / total.max(1))
+        {
             let elapsed = self.start.elapsed().as_secs_f64();
-            let left = elapsed / done as f64 * (total - done) as f64;
+            let left = elapsed / done.max(1) as f64 * total.saturating_sub(done) as f64;
             eprintln!(
                 "  {done}/{total} {} ({:.0} %), {elapsed:.0} s, about {left:.0} s left",
                 self.what,
-                100.0 * done as f64 / total as f64
+                100.0 * done as f64 / total.max(1) as f64
             );
         }
         if done == total {

@@ -38,6 +38,10 @@ pub struct TrainConfig {
     /// How the fine-tuned path sees the embodiment (the paper's ablation).
     #[serde(default)]
     pub embodiment_conditioning: Conditioning,
+    /// Which train scene each actor owns; a `config.toml` without it is a run made before
+    /// the order alternated, and keeps the split order it ran with.
+    #[serde(default = "SceneOrder::earlier_runs")]
+    pub scene_order: SceneOrder,
     /// Stop after this many critic updates / minutes (the first reached).
     pub max_updates: Option<u64>,
     pub max_minutes: Option<f64>,
@@ -58,6 +62,24 @@ pub enum Conditioning {
     /// "Soft-prompt concat": z_e as one extra memory token only. The untrained token changes
     /// the ft path from the first step.
     SoftPrompt,
+}
+
+/// Which train scene actor `a` owns.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SceneOrder {
+    /// Scene seed + a of [`split::alternating`]: neighbouring actors cover a home and a
+    /// commercial floor (the presets).
+    Alternating,
+    /// Scene (seed + a) mod 56 in split order, homes first (47 of them): every run before
+    /// the eighth session, so every post-training figure in docs/RESULTS.md.
+    Split,
+}
+
+impl SceneOrder {
+    fn earlier_runs() -> SceneOrder {
+        SceneOrder::Split
+    }
 }
 
 /// The checkpoint a run's processes load: the pretrained one, or for the soft-prompt
@@ -84,6 +106,7 @@ impl TrainConfig {
             seed: 0,
             pretrained: SHIPPED_CHECKPOINT.into(),
             embodiment_conditioning: Conditioning::Film,
+            scene_order: SceneOrder::Alternating,
             max_updates: Some(10_000),
             max_minutes: None,
             max_restarts: 10,
@@ -232,12 +255,16 @@ pub struct LearnerArgs {
     resume: bool,
 }
 
-/// Actor `a` owns scene (seed + a) mod 56 of the train split in [`split::interleaved`]
-/// order, so that two actors already cover a home and a commercial scene.
+/// The train scene actor `a` owns ([`SceneOrder`]).
 fn scene_of(c: &TrainConfig, a: u32) -> split::SceneEntry {
-    let scenes = split::interleaved(Split::Train);
-    let k = (c.seed as usize + a as usize) % scenes.len();
-    scenes[k].clone()
+    let k = c.seed.wrapping_add(u64::from(a));
+    match c.scene_order {
+        SceneOrder::Alternating => split::alternating(Split::Train, k),
+        SceneOrder::Split => {
+            let scenes = split::entries(Split::Train);
+            scenes[(k % scenes.len() as u64) as usize].clone()
+        }
+    }
 }
 
 fn critic_seed(c: &TrainConfig) -> u64 {
@@ -777,5 +804,29 @@ mod tests {
         ] {
             assert!(quick.with_override(bad).is_err(), "{bad}");
         }
+    }
+
+    #[test]
+    fn two_actors_cover_both_scene_kinds_and_earlier_runs_keep_their_scenes() {
+        use xnavdp_scenes::SceneKind;
+        let quick = TrainConfig::preset("quick").unwrap();
+        for seed in [0, 30, 20_261_216, u64::MAX] {
+            let c = TrainConfig {
+                seed,
+                ..quick.clone()
+            };
+            let kinds = [scene_of(&c, 0).kind, scene_of(&c, 1).kind];
+            assert!(
+                kinds.contains(&SceneKind::Home) && kinds.contains(&SceneKind::Commercial),
+                "seed {seed}: {kinds:?}"
+            );
+        }
+        // A config.toml written before the field existed runs the split order it ran with.
+        let mut table: toml::Table = toml::from_str(&toml::to_string(&quick).unwrap()).unwrap();
+        table.remove("scene_order");
+        let earlier: TrainConfig = toml::from_str(&toml::to_string(&table).unwrap()).unwrap();
+        assert_eq!(earlier.scene_order, SceneOrder::Split);
+        assert_eq!(scene_of(&earlier, 0).id, "train-home-000");
+        assert_eq!(scene_of(&earlier, 1).id, "train-home-001");
     }
 }

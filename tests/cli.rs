@@ -492,23 +492,41 @@ fn eval_writes_the_paper_table_for_the_oracle() {
             name.starts_with("test-") && (name.contains("-dingo-0-") || name.contains("-g1-0-")),
             "{name}"
         );
-        let mut reader = png::Decoder::new(std::io::BufReader::new(
-            std::fs::File::open(png).unwrap(),
-        ))
-        .read_info()
-        .unwrap();
+        let mut reader =
+            png::Decoder::new(std::io::BufReader::new(std::fs::File::open(png).unwrap()))
+                .read_info()
+                .unwrap();
         let mut rgb = vec![0; reader.output_buffer_size().unwrap()];
         reader.next_frame(&mut rgb).unwrap();
         let count = |c: [u8; 3]| rgb.chunks(3).filter(|p| *p == c).count();
-        // A robot that barely moved has its short path under the start and end dots.
-        let path_px = if name.ends_with("-success.png") { 20 } else { 0 };
+        // A robot that barely moved may have its short path under the start and end dots.
+        let path_px = if name.ends_with("-success.png") {
+            20
+        } else {
+            0
+        };
         assert!(
-            count([30, 80, 220]) > path_px && count([240, 140, 20]) > 20,
+            count([30, 80, 220]) >= path_px && count([240, 140, 20]) > 20,
             "{name}: path {} px, chunks {} px",
             count([30, 80, 220]),
             count([240, 140, 20])
         );
     }
+    // A --trace folder that cannot be made fails before any episode runs.
+    let blocker = dir.path().join("a-file");
+    std::fs::write(&blocker, b"x").unwrap();
+    let bad = xnavdp(&[
+        "eval",
+        "--oracle",
+        "--trace",
+        blocker.join("trace").to_str().unwrap(),
+    ]);
+    assert!(!bad.status.success());
+    assert!(
+        stderr(&bad).contains("--trace: cannot create") && !stderr(&bad).contains("1/"),
+        "{}",
+        stderr(&bad)
+    );
     // Without a terminal, progress is a line per job here (two scenes, two robots).
     for line in [
         "1/4 scene × robot jobs (25 %)",

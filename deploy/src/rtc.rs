@@ -6,6 +6,7 @@ use std::collections::VecDeque;
 
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
+use xnavdp_env::frame::Frame;
 use xnavdp_policy::config::PolicyError;
 use xnavdp_policy::guidance::{Guidance, prefix_weights};
 use xnavdp_policy::perturb::network_units;
@@ -85,20 +86,8 @@ pub struct Pose2 {
 }
 
 impl Pose2 {
-    /// A robot-frame point of this pose in the world.
-    fn to_world(self, p: [f64; 2]) -> [f64; 2] {
-        let (s, c) = self.yaw.sin_cos();
-        [
-            self.xy[0] + c * p[0] - s * p[1],
-            self.xy[1] + s * p[0] + c * p[1],
-        ]
-    }
-
-    /// A world point in this pose's robot frame.
-    fn to_robot(self, p: [f64; 2]) -> [f64; 2] {
-        let (s, c) = self.yaw.sin_cos();
-        let d = [p[0] - self.xy[0], p[1] - self.xy[1]];
-        [c * d[0] + s * d[1], -s * d[0] + c * d[1]]
+    fn frame(self) -> Frame {
+        Frame::new(self.xy, self.yaw)
     }
 
     /// The yaw of an xyzw quaternion (roll and pitch ignored).
@@ -147,7 +136,10 @@ impl ChunkMemory {
 
     /// Remembers the chunk (robot frame at `pose`) the robot now executes.
     pub fn commit(&mut self, pose: Pose2, chunk: &[[f64; 2]]) {
-        self.committed = Some((pose.xy, chunk.iter().map(|&p| pose.to_world(p)).collect()));
+        self.committed = Some((
+            pose.xy,
+            chunk.iter().map(|&p| pose.frame().to_world(p)).collect(),
+        ));
     }
 
     /// What is left of the committed chunk in the frame of `pose`: the waypoints after the
@@ -155,11 +147,11 @@ impl ChunkMemory {
     /// with the last, and how many are real. `None` when nothing is left.
     pub fn remaining(&self, pose: Pose2, horizon: usize) -> Option<(Vec<[f64; 2]>, usize)> {
         let (origin, chunk) = self.committed.as_ref()?;
-        let local: Vec<[f64; 2]> = chunk.iter().map(|&p| pose.to_robot(p)).collect();
+        let local: Vec<[f64; 2]> = chunk.iter().map(|&p| pose.frame().to_robot(p)).collect();
         let norm = |p: [f64; 2]| p[0].hypot(p[1]);
         // Index 0 is the chunk's start, where the robot stood when it was committed.
         let mut nearest = 0;
-        let mut best = norm(pose.to_robot(*origin));
+        let mut best = norm(pose.frame().to_robot(*origin));
         for (i, &p) in local.iter().enumerate() {
             if norm(p) < best {
                 best = norm(p);

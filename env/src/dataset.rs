@@ -17,6 +17,7 @@ use xnavdp_scenes::split::{self, Split};
 use xnavdp_scenes::{RobotBody, RobotId, RobotMap, SceneError};
 
 use crate::embodiment::Embodiment;
+use crate::frame::Frame;
 use crate::locomotion::gaussian;
 use crate::oracle::{CHUNK_LEN, descend, expert_chunk_at, expert_grid, turn_sweep};
 use crate::progress::{JobCounter, Progress};
@@ -248,14 +249,16 @@ pub fn chunk_score(
     let g = map.geometry();
     let metres = |cell| field.length_cells_at(cell).map(|l| l * g.resolution);
     let start = metres(g.cell_at(p)?)?;
-    let (s, c) = yaw.sin_cos();
+    let frame = Frame::new(p, yaw);
     let mut reached = start;
     let mut closeness = 0.0;
     let mut valid = 0usize;
     let mut collided = false;
     for q in chunk {
-        let world = [p[0] + c * q[0] - s * q[1], p[1] + s * q[0] + c * q[1]];
-        let Some(cell) = g.cell_at(world).filter(|&cell| map.is_free(cell)) else {
+        let Some(cell) = g
+            .cell_at(frame.to_world(*q))
+            .filter(|&cell| map.is_free(cell))
+        else {
             collided = true;
             break;
         };
@@ -388,10 +391,8 @@ fn scene_samples(
                 &mut image,
             )?;
             out.push_depth_m(&image);
-            let (s, c) = yaw.sin_cos();
-            let (dx, dy) = (episode.goal[0] - p[0], episode.goal[1] - p[1]);
-            out.goals
-                .push([(c * dx + s * dy) as f32, (-s * dx + c * dy) as f32]);
+            let goal = Frame::new(p, yaw).to_robot(episode.goal);
+            out.goals.push([goal[0] as f32, goal[1] as f32]);
             out.waypoints.push(to_f32(&label));
             for (chunk, score) in scored {
                 out.candidates.push(chunk);

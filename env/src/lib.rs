@@ -8,6 +8,7 @@ pub mod bench;
 pub mod chunk;
 pub mod dataset;
 pub mod embodiment;
+pub mod frame;
 pub mod locomotion;
 pub mod mpc;
 pub mod oracle;

@@ -7,6 +7,7 @@ use xnavdp_scenes::astar::{CostGrid, CostToGo};
 use xnavdp_scenes::{Cell, RobotId, RobotMap};
 
 use crate::dataset::chunk_score;
+use crate::frame::Frame;
 use crate::rollout::{EpisodeOutcome, run_first_episodes};
 use crate::vec_env::{VecEnv, nearest_reachable};
 
@@ -112,11 +113,8 @@ pub fn local_path(
     yaw: f64,
 ) -> Vec<[f64; 2]> {
     let path = descend(map, grid, field, p, CHUNK_LEN as f64 * SPACING_M + 0.5);
-    let (s, c) = yaw.sin_cos();
-    let local = path.into_iter().map(|q| {
-        let (dx, dy) = (q[0] - p[0], q[1] - p[1]);
-        [c * dx + s * dy, -s * dx + c * dy]
-    });
+    let frame = Frame::new(p, yaw);
+    let local = path.into_iter().map(|q| frame.to_robot(q));
     std::iter::once([0.0, 0.0])
         .chain(local.skip_while(|q| q[0].hypot(q[1]) < SKIP_M))
         .collect()
@@ -157,13 +155,10 @@ pub fn expert_chunk_at(
     yaw: f64,
     contact: [f64; 2],
 ) -> Vec<[f64; 2]> {
-    let (s, c) = yaw.sin_cos();
     let f = contact;
     let norm = f[0].hypot(f[1]);
-    let push = [
-        (c * f[0] + s * f[1]) / norm.max(1e-9),
-        (-s * f[0] + c * f[1]) / norm.max(1e-9),
-    ];
+    let local = Frame::new(p, yaw).unrotate(f);
+    let push = [local[0] / norm.max(1e-9), local[1] / norm.max(1e-9)];
     if norm > 1e-6 && push[0] < -0.5 {
         let dir = push;
         return (1..=CHUNK_LEN)
@@ -200,12 +195,11 @@ fn clear_turn(map: &RobotMap, sweep: f64, p: [f64; 2], yaw: f64, bearing: f64) -
         turning_arc(-side, long_way.min(std::f64::consts::PI), 1.0),
         turning_arc(-side, long_way.min(std::f64::consts::PI), -1.0),
     ];
-    let (s, c) = yaw.sin_cos();
+    let frame = Frame::new(p, yaw);
     let g = map.geometry();
     let clear = |arc: &Vec<[f64; 2]>| {
-        arc.iter().all(|q| {
-            let w = [p[0] + c * q[0] - s * q[1], p[1] + s * q[0] + c * q[1]];
-            g.cell_at(w)
+        arc.iter().all(|&q| {
+            g.cell_at(frame.to_world(q))
                 .is_some_and(|cell| f64::from(map.clearance_at(cell)) >= sweep)
         })
     };

@@ -4,6 +4,7 @@
 use serde::Serialize;
 use xnavdp_scenes::episode::Episode;
 
+use crate::frame::Frame;
 use crate::reward::{RewardTerms, Termination};
 use crate::vec_env::{EnvError, VecEnv};
 
@@ -34,22 +35,13 @@ pub struct EpisodeOutcome {
 /// An episode as driven, in world metres.
 #[derive(Clone, Debug, Default)]
 pub struct EpisodeTrace {
-    /// The robot's position at every decision (and where it ended, unless it was reset
-    /// first).
+    /// The robot's position at every decision, then where it ended.
     pub path: Vec<[f64; 2]>,
-    /// Every committed chunk as executed (post-processed), from the pose it was planned at.
+    /// Every committed chunk, post-processed, from the pose it was planned at; the robot
+    /// drove only its first part (one decision interval) before the next replaced it.
     pub chunks: Vec<Vec<[f64; 2]>>,
     /// Where the robot was after each decision interval with a penalised impact.
     pub collisions: Vec<[f64; 2]>,
-}
-
-/// `chunk` (robot frame at pose `(p, yaw)`) in world metres.
-fn to_world(p: [f64; 2], yaw: f64, chunk: &[[f64; 2]]) -> Vec<[f64; 2]> {
-    let (s, c) = yaw.sin_cos();
-    chunk
-        .iter()
-        .map(|w| [p[0] + c * w[0] - s * w[1], p[1] + s * w[0] + c * w[1]])
-        .collect()
 }
 
 /// Steps all envs, `seconds` of each new plan at a time, until each has ended one episode;
@@ -76,16 +68,23 @@ pub fn run_first_episodes(
             let (p0, yaw0) = before[i];
             let trace = &mut traces[i];
             trace.path.push(p0);
-            trace.chunks.push(to_world(p0, yaw0, &r.chunk));
-            // After a terminal step the env has reset: its pose is the next episode's.
-            if !r.terminal {
-                let (p, g) = (env.pose(i).0, r.episode.goal);
-                closest[i] = closest[i].min((p[0] - g[0]).hypot(p[1] - g[1]));
-                if r.collisions > 0 {
-                    trace.collisions.push(p);
+            let frame = Frame::new(p0, yaw0);
+            trace
+                .chunks
+                .push(r.chunk.iter().map(|&w| frame.to_world(w)).collect());
+            // After a terminal step the env has reset: its pose is the next episode's, and
+            // where this one ended comes with the result.
+            let p = match r.end_pose {
+                Some((end, _)) => {
+                    trace.path.push(end);
+                    end
                 }
-            } else if let Some(f) = &r.final_state {
-                trace.path.push(f.pose.0);
+                None => env.pose(i).0,
+            };
+            let g = r.episode.goal;
+            closest[i] = closest[i].min((p[0] - g[0]).hypot(p[1] - g[1]));
+            if r.collisions > 0 {
+                trace.collisions.push(p);
             }
             let a = &mut acc[i];
             a.0 += r.reward;

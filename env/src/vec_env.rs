@@ -25,6 +25,7 @@ use xnavdp_scenes::{Cell, RobotId, RobotMap, SceneError, SceneSpec};
 
 use crate::chunk::{ChunkConfig, ChunkError, postprocess};
 use crate::embodiment::Embodiment;
+use crate::frame::Frame;
 use crate::locomotion::Locomotion;
 use crate::mpc::{Mpc, MpcConfig, MpcError, track_chunk};
 use crate::reward::{
@@ -127,6 +128,8 @@ pub struct StepResult {
     /// After a time-out: where the robot ended and what it saw there, taken before the
     /// reset, for the bootstrap target. `None` otherwise.
     pub final_state: Option<FinalState>,
+    /// Where a terminal step left the robot (world position, yaw), taken before the reset.
+    pub end_pose: Option<([f64; 2], f64)>,
     pub termination: Option<Termination>,
     pub success: bool,
     /// Path driven so far in this episode (m).
@@ -559,6 +562,7 @@ impl VecEnv {
                 terminal: termination.is_some(),
                 truncated: termination.is_some_and(|t| t.is_truncation()),
                 final_state: None,
+                end_pose: None,
                 termination,
                 success: termination == Some(Termination::Arrived),
                 path_length: slot.path_length,
@@ -584,6 +588,7 @@ impl VecEnv {
             .filter(|&i| results[i].terminal)
             .collect();
         for i in ended {
+            results[i].end_pose = Some(self.pose(i));
             self.reset(i)?;
         }
         self.render_missing();
@@ -616,14 +621,12 @@ impl VecEnv {
                         .render(caster, &pose, &mut depth)
                         .expect("depth buffer sized for the camera");
                 }
-                let g = slot.episode.goal;
-                let (dx, dy) = (g[0] - p[0], g[1] - p[1]);
-                let (s, c) = yaw.sin_cos();
+                let goal = Frame::new(p, yaw).to_robot(slot.episode.goal);
                 slot.observation = Some(Observation {
                     depth,
                     width: camera.intrinsics.width,
                     height: camera.intrinsics.height,
-                    goal: [(c * dx + s * dy) as f32, (-s * dx + c * dy) as f32],
+                    goal: [goal[0] as f32, goal[1] as f32],
                     embodiment: e.id,
                 });
             });
@@ -703,8 +706,7 @@ fn drive(world: &mut SceneWorld, robot: &Robot, v: crate::locomotion::BodyVeloci
     let body = &mut world.physics.bodies[robot.body];
     let q = body.rotation();
     let yaw = 2.0 * f64::from(q.z).atan2(f64::from(q.w));
-    let (s, c) = yaw.sin_cos();
-    let target = [c * v.forward - s * v.lateral, s * v.forward + c * v.lateral];
+    let target = Frame::new([0.0; 2], yaw).rotate([v.forward, v.lateral]);
     let lv = body.linvel();
     let m = robot.embodiment.mass;
     let mut impulse = [

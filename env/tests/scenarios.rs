@@ -313,3 +313,39 @@ fn an_episode_records_how_close_the_robot_came_to_the_goal() {
         stuck[0].closest_m
     );
 }
+
+#[test]
+fn an_episode_trace_holds_the_driven_path_and_world_frame_chunks() {
+    use xnavdp_env::rollout::run_first_episodes;
+    // Facing the goal at 45°, with nothing between: the oracle drives the diagonal.
+    let (start, goal) = ([2.0, 1.0], [4.0, 3.0]);
+    let task = episode(start, std::f64::consts::FRAC_PI_4, goal);
+    let mut env = env_with(RobotId::Dingo, 1, &[task]);
+    let mut oracle = Oracle::new();
+    let out = run_first_episodes(&mut env, 0.4, |env| Ok(vec![oracle.chunk(env, 0)])).unwrap();
+    assert!(out[0].success, "{:?}", out[0].termination);
+    let t = &out[0].trace;
+    // A position per decision, then where the episode ended.
+    assert_eq!(t.path.len(), t.chunks.len() + 1);
+    assert!((t.path[0][0] - start[0]).hypot(t.path[0][1] - start[1]) < 1e-6);
+    let end = t.path[t.path.len() - 1];
+    assert!((end[0] - goal[0]).hypot(end[1] - goal[1]) < 0.5, "{end:?}");
+    assert!(t.collisions.is_empty(), "{:?}", t.collisions);
+    // The first chunk, in world metres, starts at the robot and runs along the diagonal
+    // (in the robot frame, unrotated, it would run along +x instead).
+    let off_line = |q: [f64; 2]| ((q[0] - start[0]) - (q[1] - start[1])).abs() / 2f64.sqrt();
+    for q in &t.chunks[0] {
+        assert!(
+            off_line(*q) < 0.2,
+            "{q:?} is {} m off the diagonal",
+            off_line(*q)
+        );
+    }
+    for (chunk, p) in t.chunks.iter().zip(&t.path) {
+        let first = chunk[0];
+        assert!(
+            (first[0] - p[0]).hypot(first[1] - p[1]) < 0.35,
+            "{first:?} vs {p:?}"
+        );
+    }
+}

@@ -32,7 +32,7 @@ pub struct PretrainConfig {
     pub grad_clip: f64,
     /// Weight of the filtering score's MSE beside the two denoising losses.
     pub score_weight: f64,
-    /// What the filtering score regresses (docs/METHOD.md, "Filtering score").
+    /// What the filtering score regresses (docs/METHOD.md, "Filtering-score labels").
     pub score_loss: ScoreLoss,
     /// Seeds minibatches, diffusion steps and noise.
     pub seed: u64,

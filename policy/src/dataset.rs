@@ -1,7 +1,7 @@
 //! The imitation dataset as the policy trains on it (issue 4, docs/METHOD.md, Imitation
 //! pretraining): depth images, robot-frame goals and the expert's next 24 waypoints, plus scored
 //! candidate chunks for the filtering score (NavDP's critic data), as a safetensors file that
-//! training can reread (and PyTorch can open). The actor crate generates it.
+//! training can reread (and PyTorch can open). The env crate generates it (`env/src/dataset.rs`).
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};

@@ -83,21 +83,20 @@ pub fn entries(split: Split) -> Vec<SceneEntry> {
         .collect()
 }
 
-/// The split's scenes with the kinds alternating (home, commercial, home, …) while both
-/// last, then the rest of the larger kind: the first n scenes of this order mix both kinds,
-/// so a fleet of a few actors trains on both.
-pub fn interleaved(split: Split) -> Vec<SceneEntry> {
-    let (homes, commercial): (Vec<_>, Vec<_>) = entries(split)
+/// Scene `k` of an endless order that alternates the kinds, each wrapping round on its
+/// own: home 0, commercial 0, home 1, commercial 1, …; so any two neighbouring `k` cover
+/// both kinds.
+pub fn alternating(split: Split, k: u64) -> SceneEntry {
+    let kind = if k.is_multiple_of(2) {
+        SceneKind::Home
+    } else {
+        SceneKind::Commercial
+    };
+    let of_kind: Vec<SceneEntry> = entries(split)
         .into_iter()
-        .partition(|e| e.kind == SceneKind::Home);
-    let (mut homes, mut commercial) = (homes.into_iter(), commercial.into_iter());
-    let mut out = Vec::new();
-    loop {
-        match (homes.next(), commercial.next()) {
-            (None, None) => return out,
-            (h, c) => out.extend(h.into_iter().chain(c)),
-        }
-    }
+        .filter(|e| e.kind == kind)
+        .collect();
+    of_kind[(k / 2) as usize % of_kind.len()].clone()
 }
 
 /// The entry for an id such as `test-commercial-007`.

@@ -69,11 +69,14 @@ fn split_has_the_fixed_counts_and_ids() {
     );
     assert_eq!(train[0].id, "train-home-000");
     assert_eq!(train[47].id, "train-commercial-000");
-    // The interleaved order: both kinds from the start, every scene once.
-    let mixed = split::interleaved(Split::Train);
-    let ids = |v: &[split::SceneEntry]| v.iter().map(|e| e.id.clone()).collect::<Vec<_>>();
+    // The alternating order: any two neighbours cover both kinds, and each kind wraps
+    // round on its own.
+    let ids = |k: std::ops::Range<u64>| {
+        k.map(|k| split::alternating(Split::Train, k).id)
+            .collect::<Vec<_>>()
+    };
     assert_eq!(
-        ids(&mixed[..4]),
+        ids(0..4),
         [
             "train-home-000",
             "train-commercial-000",
@@ -81,13 +84,11 @@ fn split_has_the_fixed_counts_and_ids() {
             "train-commercial-001"
         ]
     );
-    assert_eq!(mixed[17].id, "train-commercial-008");
-    assert_eq!(mixed[18].id, "train-home-009");
-    let (mut a, mut b) = (ids(&mixed), ids(&train));
-    a.sort();
-    b.sort();
-    assert_eq!(a, b);
-    assert_eq!(test[39].id, "test-commercial-019");
+    assert_eq!(ids(17..19), ["train-commercial-008", "train-home-009"]);
+    assert_eq!(ids(19..20), ["train-commercial-000"]);
+    assert_eq!(ids(94..96), ["train-home-000", "train-commercial-002"]);
+    let seen: std::collections::BTreeSet<String> = ids(0..94).into_iter().collect();
+    assert_eq!(seen.len(), 56, "every train scene comes up");
     let mut seeds: Vec<u64> = train.iter().chain(&test).map(|e| e.seed).collect();
     seeds.sort_unstable();
     seeds.dedup();
