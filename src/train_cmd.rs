@@ -94,7 +94,7 @@ fn start_checkpoint(dir: &Path, config: &TrainConfig) -> PathBuf {
 /// The shipped pretrained base post-training starts from, relative to the repository
 /// (docs/RESULTS.md, seventh session; the post-training figures of earlier sessions started
 /// from `checkpoints/navdp-tiny.safetensors`).
-pub const SHIPPED_CHECKPOINT: &str = "checkpoints/navdp-tiny-mounts.safetensors";
+pub const SHIPPED_CHECKPOINT: &str = "checkpoints/navdp-tiny-onerun.safetensors";
 
 impl TrainConfig {
     /// `paper`: docs/METHOD.md §2–§3 values. `quick`: the same algorithm scaled for a 2-core

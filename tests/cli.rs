@@ -932,3 +932,21 @@ fn the_camera_mount_base_records_its_data_and_drives_every_robot() {
     assert_eq!(data["camera_height_m"], serde_json::json!([0.35, 1.35]));
     drives(&ckpt, "dingo,go2,g1");
 }
+
+#[test]
+fn the_one_run_base_records_its_recipe_and_drives_every_robot() {
+    let ckpt =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("checkpoints/navdp-tiny-onerun.safetensors");
+    // One pretraining run from scratch on camera-mount data, 24 000 steps (docs/RESULTS.md,
+    // eighth session).
+    let meta = checkpoint_meta(&ckpt);
+    assert_eq!(meta["pretrain_steps"], "24000");
+    assert_eq!(meta["pretrain_init"], "");
+    assert_eq!(meta["pretrain_samples"], "182402");
+    let data: serde_json::Value =
+        serde_json::from_str(meta["dataset_config"].as_str().unwrap()).unwrap();
+    assert_eq!(data["episodes_per_scene"], 200);
+    assert_eq!(data["nominal_mount_share"], 0.2);
+    assert_eq!(data["camera_pitch_deg"], serde_json::json!([6.0, 12.0]));
+    drives(&ckpt, "dingo,go2,g1");
+}
