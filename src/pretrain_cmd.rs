@@ -162,7 +162,8 @@ fn preset(name: &str) -> Result<RunConfig> {
     })
 }
 
-/// "home 21 000 poses from 24 scenes (875 each), …": how the data weighs the scene kinds.
+/// "commercial 43009 poses from 7 scenes (6144 each), home …": how the data weighs the
+/// scene kinds.
 fn poses_by_kind(counts: &[(SceneEntry, usize)]) -> String {
     let mut kinds: BTreeMap<String, (usize, usize)> = BTreeMap::new();
     for (entry, n) in counts {

@@ -173,22 +173,8 @@ pub fn first_scenes(split: Split, n: Option<usize>) -> Vec<split::SceneEntry> {
     scenes
 }
 
-/// Runs `planner` on every (scene, robot) of the config, scenes in parallel.
-pub fn evaluate(
-    planner: &dyn Planner,
-    config: &EvalConfig,
-    progress: Progress<'_>,
-) -> Result<EvalReport, EnvError> {
-    evaluate_on(
-        planner,
-        &first_scenes(config.split, config.scenes),
-        config,
-        progress,
-    )
-}
-
-/// Like [`evaluate`] on the given scenes (the config's split and scene count unused): the
-/// held-out train scenes of pretraining, for example.
+/// Runs `planner` on every (robot, scene) of `scenes` (the config's split and scene count
+/// unused: [`first_scenes`] gives them), scenes in parallel, and sums the table.
 pub fn evaluate_on(
     planner: &dyn Planner,
     scenes: &[split::SceneEntry],
@@ -409,6 +395,11 @@ mod tests {
         );
     }
 
+    fn oracle_table(config: &EvalConfig) -> Result<EvalReport, EnvError> {
+        let scenes = first_scenes(config.split, config.scenes);
+        evaluate_on(&OraclePlanner::default(), &scenes, config, &|_, _| ())
+    }
+
     #[test]
     fn the_oracle_table_is_deterministic_and_well_formed() {
         let config = EvalConfig {
@@ -417,8 +408,8 @@ mod tests {
             seed: 5,
             ..EvalConfig::default()
         };
-        let a = evaluate(&OraclePlanner::default(), &config, &|_, _| ()).unwrap();
-        let b = evaluate(&OraclePlanner::default(), &config, &|_, _| ()).unwrap();
+        let a = oracle_table(&config).unwrap();
+        let b = oracle_table(&config).unwrap();
         assert_eq!(a, b, "same seed, same table");
         assert_eq!(a.overall.episodes, 2 * 2 * 3);
         assert!(a.overall.sr >= 0.75, "{}", a.markdown("oracle"));
@@ -446,9 +437,7 @@ mod tests {
             latency_s: 0.25,
             ..EvalConfig::default()
         };
-        let e = evaluate(&OraclePlanner::default(), &config, &|_, _| ())
-            .unwrap_err()
-            .to_string();
+        let e = oracle_table(&config).unwrap_err().to_string();
         assert!(e.contains("control steps"), "{e}");
     }
 }

@@ -674,6 +674,23 @@ mod tests {
             at = (at.0 + n, at.1 + full_n);
         }
         assert_eq!(counts.iter().map(|c| c.1).sum::<usize>(), part.len());
+        // It stops at the first episode boundary past the target: exactly the poses of the
+        // fewest first episodes that reach it.
+        let target_n = full_counts[0].1 / 3;
+        let by_episodes: Vec<Vec<usize>> = (1..=6)
+            .map(|k| {
+                let config = DatasetConfig {
+                    episodes_per_scene: k,
+                    ..small()
+                };
+                let (_, c) = generate_counted(&config, &|_, _| ()).unwrap();
+                c.into_iter().map(|(_, n)| n).collect()
+            })
+            .collect();
+        for (j, (_, n)) in counts.iter().enumerate() {
+            let expected = by_episodes.iter().map(|c| c[j]).find(|&m| m >= target_n);
+            assert_eq!(Some(*n), expected, "scene {j}");
+        }
         let err = generate(&DatasetConfig {
             poses_per_scene: Some(0),
             ..all

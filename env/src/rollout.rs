@@ -23,8 +23,9 @@ pub struct EpisodeOutcome {
     pub collisions: usize,
     pub termination: Option<Termination>,
     pub path_length: f64,
-    /// The closest the robot came to the goal (planar, m) at any decision: a failure that
-    /// came within the arrival radius reached the goal but did not stop there.
+    /// The closest the robot came to the goal (planar, m) after any decision interval, the
+    /// last included: a failure that came within the arrival radius reached the goal but
+    /// did not stop there.
     pub closest_m: f64,
     pub episode: Episode,
     /// What the robot did, for pictures (`eval --trace`).
