@@ -55,7 +55,8 @@ pub struct EvalArgs {
     rtc: bool,
     /// Which candidate runs: `filter` (the policy's filtering score, as deployed),
     /// `progress` (the oracle's label on the map: privileged, how good the candidates are
-    /// under a perfect selector) or `first` (no selection).
+    /// under a perfect selector), `reach` (the same label with its progress read one macro
+    /// step along the chunk: privileged) or `first` (no selection).
     #[arg(long, default_value = "filter", conflicts_with = "oracle")]
     pick: String,
     #[arg(long)]
@@ -145,6 +146,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
                         "best of {EVAL_CANDIDATES} samples by the oracle's progress label: privileged"
                     )
                 }
+                Pick::Reach => format!(
+                    "best of {EVAL_CANDIDATES} samples by the oracle's label read one macro step along: privileged"
+                ),
                 Pick::First => "the first sample".to_string(),
             };
             let method = format!(
@@ -264,7 +268,7 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
         |v: Option<f64>, digits: usize| v.map_or("n/a".to_string(), |v| format!("{v:.digits$}"));
     println!(
         "{} states: Spearman ρ(progress, Q) {}, ρ(progress, filtering score) {:.3} \
-         (its training label: {:.3})\n\
+         (the label at the chunk's end: {:.3}, one macro step along: {:.3})\n\
          oracle chunk above the candidates by Q {}, by filtering score {:.3}, by progress {:.3}\n\
          progress Δ (0.1 m cells): candidates {:.2}, oracle {:.2}; candidates blocked {:.3}; Q spread {}\n\
          path length (m): candidates {:.2}, oracle {:.2}",
@@ -272,6 +276,7 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
         opt(r.rho_q, 3),
         r.rho_filter,
         r.rho_label,
+        r.rho_label_reach,
         opt(r.oracle_above_q, 3),
         r.oracle_above_filter,
         r.oracle_above_progress,

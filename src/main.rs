@@ -9,6 +9,7 @@ mod pretrain_cmd;
 mod progress;
 mod replay_cmd;
 mod scenes_cmd;
+mod score_cmd;
 mod serve_cmd;
 mod train_cmd;
 
@@ -49,6 +50,8 @@ enum Command {
     Eval(eval_cmd::EvalArgs),
     /// Does a run's critic rank chunks by their path progress? (oracle rollouts)
     ProbeCritic(eval_cmd::ProbeArgs),
+    /// Refit a base's filtering score on its own samples, labelled on the map.
+    FitScore(score_cmd::ScoreArgs),
     /// Inspect MCAP replay dumps.
     #[command(subcommand)]
     Replay(replay_cmd::ReplayCommand),
@@ -73,6 +76,7 @@ fn main() -> ExitCode {
         Command::Learner(args) => train_cmd::learner(args),
         Command::Eval(args) => eval_cmd::run(args),
         Command::ProbeCritic(args) => eval_cmd::probe(args),
+        Command::FitScore(args) => score_cmd::run(args),
         Command::Replay(cmd) => replay_cmd::run(cmd),
         Command::Serve(args) => serve_cmd::run(args),
     };

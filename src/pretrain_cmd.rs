@@ -360,7 +360,7 @@ pub fn run(args: PretrainArgs) -> Result<()> {
     };
     let expert_samples = data.len();
     for r in 1..=rounds_done.unwrap_or(0) {
-        data.extend(dataset::load(&files.shard(r))?);
+        data.extend(dataset::load(&files.shard(r))?)?;
     }
 
     let policy = Policy::new(config.policy.clone(), &candle_core::Device::Cpu)?;
@@ -436,7 +436,7 @@ pub fn run(args: PretrainArgs) -> Result<()> {
                 t.elapsed().as_secs_f64()
             );
             added = shard.len();
-            data.extend(shard);
+            data.extend(shard)?;
             stats = s;
         }
         let steps = if round == 0 {

@@ -300,6 +300,7 @@ pub fn actor(args: ActorArgs) -> Result<()> {
         scene: entry.generate(),
         checkpoint: &start_checkpoint(&args.run_dir, &config),
         critic_seed: critic_seed(&config),
+        critic_init: config.learner.critic.init,
         seed: config
             .seed
             .wrapping_mul(1_000_003)
@@ -334,6 +335,7 @@ pub fn learner(args: LearnerArgs) -> Result<()> {
         round_steps: config.actor.round_steps,
         pretrained: &start_checkpoint(&args.run_dir, &config),
         critic_seed: critic_seed(&config),
+        critic_init: config.learner.critic.init,
         seed: config.seed,
         run_dir: &args.run_dir,
         max_updates: config.max_updates,

@@ -950,3 +950,90 @@ fn the_one_run_base_records_its_recipe_and_drives_every_robot() {
     assert_eq!(data["camera_pitch_deg"], serde_json::json!([6.0, 12.0]));
     drives(&ckpt, "dingo,go2,g1");
 }
+
+#[test]
+fn fit_score_refits_only_the_score_keeps_its_data_and_refuses_bad_configs() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let base = root.join("checkpoints/navdp-tiny.safetensors");
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("fit.safetensors");
+    let fit = |extra: &[&str]| {
+        let mut args = vec![
+            "fit-score",
+            "--checkpoint",
+            base.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--seed",
+            "3",
+            "--set",
+            "max_scenes=1",
+            "--set",
+            "collect.envs_per_scene=1",
+            "--set",
+            "collect.robots=[\"go2\"]",
+            "--set",
+            "collect.candidates=4",
+            "--set",
+            "collect.scored=4",
+            "--set",
+            "fit.steps=3",
+            "--set",
+            "fit.batch=4",
+        ];
+        args.extend_from_slice(extra);
+        xnavdp(&args)
+    };
+    let o = fit(&[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    for line in [
+        "collecting on 1 train scenes with 1 robots",
+        "1/1 scenes (100 %)",
+    ] {
+        assert!(stderr(&o).contains(line), "{line}: {}", stderr(&o));
+    }
+    let data = xnavdp_policy::dataset::load(&dir.path().join("fit.data.safetensors")).unwrap();
+    assert!(!data.is_empty());
+    assert_eq!(data.scored_per_sample, 5);
+    let csv = std::fs::read_to_string(dir.path().join("fit.loss.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 1 + 3);
+    let meta = checkpoint_meta(&out);
+    assert_eq!(meta["score_fit_states"], data.len().to_string());
+    assert_eq!(meta["score_fit_base"], base.to_str().unwrap());
+    assert!(
+        meta["pretrain_config"].is_string(),
+        "the base's provenance stays"
+    );
+    // Every tensor but the score's is the base's, bit for bit; the score moved.
+    let load = |p: &Path| {
+        let (_, tensors) = xnavdp_policy::checkpoint::load(p, &candle_core::Device::Cpu).unwrap();
+        tensors
+            .into_iter()
+            .map(|(n, t)| (n, t.flatten_all().unwrap().to_vec1::<f32>().unwrap()))
+            .collect::<std::collections::BTreeMap<_, _>>()
+    };
+    let (before, after) = (load(&base), load(&out));
+    assert_eq!(
+        before.keys().collect::<Vec<_>>(),
+        after.keys().collect::<Vec<_>>()
+    );
+    let changed: Vec<&String> = before
+        .iter()
+        .filter(|(n, v)| after[*n] != **v)
+        .map(|(n, _)| n)
+        .collect();
+    assert!(!changed.is_empty());
+    assert!(
+        changed.iter().all(|n| n.starts_with("score.")),
+        "{changed:?}"
+    );
+    // A second call fits on the kept data.
+    let o = fit(&["--set", "fit.steps=2"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("fitting on"), "{}", stderr(&o));
+    for bad in ["collect.scored=9", "fit.temperature=0.0", "beta=1.5"] {
+        let o = fit(&["--set", bad]);
+        assert!(!o.status.success(), "{bad}");
+        assert!(stderr(&o).starts_with("error: "), "{bad}: {}", stderr(&o));
+    }
+}

@@ -24,7 +24,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use xnavdp_policy::config::PolicyError;
-use xnavdp_policy::critic::TwinCritic;
+use xnavdp_policy::critic::{CriticInit, TwinCritic};
 use xnavdp_policy::load::{LoadError, load_policy};
 use xnavdp_policy::model::Policy;
 use xnavdp_policy::perturb::{
@@ -159,6 +159,8 @@ pub struct ActorRun<'a> {
     pub checkpoint: &'a Path,
     /// Seeds the critics' initialisation: the learner uses the same.
     pub critic_seed: u64,
+    /// How the critics start (the learner uses the same).
+    pub critic_init: CriticInit,
     pub seed: u64,
     /// The first sequence number: a restarted actor continues above its predecessor's.
     pub sequence_start: u64,
@@ -349,7 +351,7 @@ pub fn run_actor(run: ActorRun<'_>) -> Result<ActorSummary, ActorError> {
             pc.depth_width, pc.depth_height
         )));
     }
-    let critic = TwinCritic::new(&pc, run.critic_seed, policy.device())?;
+    let critic = TwinCritic::for_policy(&policy, run.critic_seed, run.critic_init)?;
     let vars = weights::broadcast_vars(&policy, &critic)?;
     let blob_len = weights::byte_len(&vars) as u64;
     let mut brain = Brain {

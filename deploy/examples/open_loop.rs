@@ -20,13 +20,13 @@ use anyhow::{Context, Result, bail};
 use candle_core::{Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use xnavdp_deploy::critic_probe::spearman;
 use xnavdp_deploy::eval::EVAL_CANDIDATES as SAMPLES;
 use xnavdp_deploy::plan::plan;
 use xnavdp_env::vec_env::wrap_angle;
 use xnavdp_policy::dataset::{self, CHUNK_LEN};
 use xnavdp_policy::diffusion::waypoints_to_network;
 use xnavdp_policy::load::load_policy;
+use xnavdp_policy::rank::spearman;
 
 const BATCH: usize = 20;
 

@@ -18,6 +18,7 @@ use xnavdp_env::vec_env::{EnvConfig, EnvError, VecEnv};
 use xnavdp_policy::critic::TwinCritic;
 use xnavdp_policy::model::Policy;
 use xnavdp_policy::perturb::{chunks_of, network_units};
+use xnavdp_policy::rank::spearman;
 use xnavdp_policy::sample::sample;
 use xnavdp_scenes::RobotId;
 use xnavdp_scenes::split::Split;
@@ -54,6 +55,9 @@ pub struct ProbeReport {
     /// ([`xnavdp_env::dataset::chunk_score`], on the map): how well the head could rank
     /// if it learned its label perfectly.
     pub rho_label: f64,
+    /// The same for the label read one macro step along the chunk
+    /// ([`xnavdp_env::dataset::chunk_label`] at [`EnvConfig::macro_reach_m`]).
+    pub rho_label_reach: f64,
     /// Share of the policy's candidates whose Q (filtering score) is below the oracle
     /// chunk's: 1 = the oracle's chunk always ranks first.
     pub oracle_above_q: Option<f64>,
@@ -70,36 +74,6 @@ pub struct ProbeReport {
     pub length_oracle: f64,
     /// Mean within-state std of Q over the candidates.
     pub q_spread: Option<f64>,
-}
-
-/// Average ranks (ties share their mean rank).
-fn ranks(v: &[f64]) -> Vec<f64> {
-    let mut order: Vec<usize> = (0..v.len()).collect();
-    order.sort_by(|&a, &b| v[a].total_cmp(&v[b]));
-    let mut r = vec![0.0; v.len()];
-    let mut i = 0;
-    while i < order.len() {
-        let mut j = i;
-        while j + 1 < order.len() && v[order[j + 1]] == v[order[i]] {
-            j += 1;
-        }
-        for &k in &order[i..=j] {
-            r[k] = (i + j) as f64 / 2.0;
-        }
-        i = j + 1;
-    }
-    r
-}
-
-/// Spearman's ρ, `None` when either side is constant.
-pub fn spearman(a: &[f64], b: &[f64]) -> Option<f64> {
-    let (ra, rb) = (ranks(a), ranks(b));
-    let n = ra.len() as f64;
-    let (ma, mb) = (ra.iter().sum::<f64>() / n, rb.iter().sum::<f64>() / n);
-    let cov: f64 = ra.iter().zip(&rb).map(|(x, y)| (x - ma) * (y - mb)).sum();
-    let va: f64 = ra.iter().map(|x| (x - ma).powi(2)).sum();
-    let vb: f64 = rb.iter().map(|y| (y - mb).powi(2)).sum();
-    (va > 0.0 && vb > 0.0).then(|| cov / (va * vb).sqrt())
 }
 
 /// The share of `others` strictly below `x` (ties count half).
@@ -150,6 +124,7 @@ struct StateStats {
     rho_q: Option<f64>,
     rho_filter: Option<f64>,
     rho_label: Option<f64>,
+    rho_label_reach: Option<f64>,
     oracle_above_q: Option<f64>,
     oracle_above_filter: f64,
     oracle_above_progress: f64,
@@ -175,6 +150,7 @@ fn report(states: &[StateStats], with_critic: bool) -> ProbeReport {
         rho_q: with_critic.then(|| mean_defined(|s| s.rho_q)),
         rho_filter: mean_defined(|s| s.rho_filter),
         rho_label: mean_defined(|s| s.rho_label),
+        rho_label_reach: mean_defined(|s| s.rho_label_reach),
         oracle_above_q: with_critic.then(|| mean_defined(|s| s.oracle_above_q)),
         oracle_above_filter: mean(|s| s.oracle_above_filter),
         oracle_above_progress: mean(|s| s.oracle_above_progress),
@@ -282,7 +258,7 @@ fn probe_env(
             .score(&memory, &x)
             .and_then(|t| Ok(t.to_vec1::<f32>()?))
             .map_err(env_err)?;
-        let reach = env.config().chunk.v_max * env.config().macro_step_s;
+        let reach = env.config().macro_reach_m();
         for i in 0..b {
             let (xy, yaw) = env.pose(i);
             let now = env.cost_to_goal(i);
@@ -321,13 +297,17 @@ fn probe_env(
                 .filter(|d| d.is_finite())
                 .collect();
             let lengths: Vec<f64> = chunks[i].iter().map(|ch| path_length(ch)).collect();
-            let labels: Option<Vec<f64>> = oracle
-                .score_chunks(env, i, &chunks[i][..n])
-                .map(|l| l.into_iter().map(f64::from).collect());
+            let mut labels_at = |at| -> Option<Vec<f64>> {
+                oracle
+                    .score_chunks(env, i, &chunks[i][..n], at)
+                    .map(|l| l.into_iter().map(f64::from).collect())
+            };
+            let (labels, labels_reach) = (labels_at(None), labels_at(Some(reach)));
             stats.push(StateStats {
                 rho_q: qs.as_ref().and_then(|qs| spearman(cand_progress, &qs[..n])),
                 rho_filter: spearman(cand_progress, &fs[..n]),
                 rho_label: labels.and_then(|l| spearman(cand_progress, &l)),
+                rho_label_reach: labels_reach.and_then(|l| spearman(cand_progress, &l)),
                 oracle_above_q: qs.as_ref().map(|qs| share_below(qs[n], &qs[..n])),
                 oracle_above_filter: share_below(fs[n], &fs[..n]),
                 oracle_above_progress: share_below(oracle_progress, cand_progress),
@@ -350,20 +330,6 @@ fn probe_env(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn spearman_of_monotone_reversed_and_tied_rankings() {
-        let a = [1.0, 2.0, 3.0, 4.0];
-        assert_eq!(spearman(&a, &[10.0, 20.0, 30.0, 40.0]), Some(1.0));
-        assert_eq!(spearman(&a, &[4.0, 3.0, 2.0, 1.0]), Some(-1.0));
-        assert_eq!(spearman(&a, &[5.0; 4]), None);
-        // Ties share their mean rank: ranks (0, 1.5, 1.5, 3) against (0, 1, 2, 3).
-        let r = spearman(&a, &[0.0, 1.0, 1.0, 2.0]).unwrap();
-        assert!((r - 0.9486832980505138).abs() < 1e-12, "{r}");
-        // −∞ (a chunk into an obstacle) ranks last.
-        let r = spearman(&[f64::NEG_INFINITY, 1.0, 2.0], &[0.0, 1.0, 2.0]).unwrap();
-        assert_eq!(r, 1.0);
-    }
 
     #[test]
     fn points_along_a_chunk_by_arc_length() {

@@ -10,7 +10,7 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use xnavdp_env::dataset::to_f32;
+use xnavdp_env::dataset::{LabelAt, to_f32};
 use xnavdp_env::embodiment::Embodiment;
 use xnavdp_env::oracle::Oracle;
 use xnavdp_env::progress::{JobCounter, Progress};
@@ -37,8 +37,16 @@ pub struct DaggerConfig {
     /// Envs per scene in a round (each runs at least one episode).
     pub envs_per_scene: usize,
     /// The policy's samples per decision: the best by its filtering score is executed, as
-    /// in evaluation, and the first [`SCORE_CANDIDATES`] − 1 are scored as candidates.
+    /// in evaluation, and the first `scored` are scored as candidates.
     pub candidates: usize,
+    /// The policy's samples scored per recorded state beside the oracle's chunk:
+    /// [`SCORE_CANDIDATES`] − 1 for pretraining's aggregate; a filtering-score fit scores
+    /// many more.
+    pub scored: usize,
+    /// Where the labels read progress.
+    pub label: LabelAt,
+    /// The robots that drive, one per env in turn (pretraining: the nominal robot).
+    pub robots: Vec<RobotId>,
     /// Record every n-th decision of an env (consecutive decisions 0.4 s apart are near
     /// duplicates).
     pub record_every: usize,
@@ -64,6 +72,9 @@ impl Default for DaggerConfig {
             beta_decay: 0.5,
             envs_per_scene: 3,
             candidates: 4,
+            scored: SCORE_CANDIDATES - 1,
+            label: LabelAt::ChunkEnd,
+            robots: vec![RobotId::Dingo],
             record_every: 2,
             min_move_m: 0.1,
             min_turn_rad: 0.2,
@@ -95,11 +106,14 @@ impl DaggerConfig {
         if self.envs_per_scene == 0 || self.record_every == 0 {
             return Err("dagger envs_per_scene and record_every must be at least 1".into());
         }
-        if self.candidates < SCORE_CANDIDATES - 1 {
+        if self.scored == 0 || self.candidates < self.scored {
             return Err(format!(
-                "dagger candidates must be at least {} (the scored samples)",
-                SCORE_CANDIDATES - 1
+                "dagger candidates ({}) must be at least scored ({}), and scored at least 1",
+                self.candidates, self.scored
             ));
+        }
+        if self.robots.is_empty() {
+            return Err("dagger robots must name at least one robot".into());
         }
         if !(self.min_move_m >= 0.0 && self.min_turn_rad >= 0.0) {
             return Err(format!(
@@ -163,10 +177,15 @@ pub fn collect(
         })
         .collect::<Result<_, _>>()?;
     let c = policy.config();
-    let mut data = Dataset::new(c.depth_width as u32, c.depth_height as u32);
+    let mut data = Dataset::with_scored(
+        c.depth_width as u32,
+        c.depth_height as u32,
+        config.scored + 1,
+    );
     let mut stats = RoundStats::default();
     for (d, s) in parts {
-        data.extend(d);
+        data.extend(d)
+            .map_err(|e| EnvError::Config(e.to_string()))?;
         stats.add(&s);
     }
     Ok((data, stats))
@@ -185,15 +204,21 @@ fn scene_round(
         seed,
         ..EnvConfig::default()
     };
-    let mut env = VecEnv::new(
-        entry.generate(),
-        env_config,
-        &[Embodiment::builtin(RobotId::Dingo)],
-    )?;
+    let robots: Vec<Embodiment> = config
+        .robots
+        .iter()
+        .map(|&r| Embodiment::builtin(r))
+        .collect();
+    let reach = config.label.reach_m(&env_config);
+    let mut env = VecEnv::new(entry.generate(), env_config, &robots)?;
     let mut oracle = Oracle::new();
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xda66e7);
     let c = policy.config();
-    let mut data = Dataset::new(c.depth_width as u32, c.depth_height as u32);
+    let mut data = Dataset::with_scored(
+        c.depth_width as u32,
+        c.depth_height as u32,
+        config.scored + 1,
+    );
     let mut stats = RoundStats::default();
     let mut decision = 0usize;
     let mut last_record: Vec<Option<([f64; 2], f64)>> = vec![None; env.len()];
@@ -224,10 +249,10 @@ fn scene_round(
             });
             if due && moved {
                 last_record[i] = Some((p, yaw));
-                let own = (0..SCORE_CANDIDATES - 1).map(|j| decided.candidate(i, j));
+                let own = (0..config.scored).map(|j| decided.candidate(i, j));
                 let scored: Vec<Vec<[f64; 2]>> =
                     std::iter::once(expert.clone()).chain(own).collect();
-                if let Some(scores) = oracle.score_chunks(env, i, &scored) {
+                if let Some(scores) = oracle.score_chunks(env, i, &scored, reach) {
                     let o = observations[i];
                     data.push_depth_m(&o.depth);
                     data.goals.push(o.goal);
@@ -293,6 +318,14 @@ mod tests {
                 ..c.clone()
             },
             DaggerConfig {
+                scored: 0,
+                ..c.clone()
+            },
+            DaggerConfig {
+                robots: Vec::new(),
+                ..c.clone()
+            },
+            DaggerConfig {
                 min_move_m: f64::NAN,
                 ..c.clone()
             },
@@ -304,6 +337,41 @@ mod tests {
         for b in bad {
             assert!(b.validate().is_err(), "{b:?}");
         }
+    }
+
+    #[test]
+    fn a_score_fit_round_scores_many_samples_per_state_with_every_robot() {
+        let policy = Policy::new(PolicyConfig::tiny(), &Device::Cpu).unwrap();
+        let scenes = [(0, split::entries(Split::Train).remove(0))];
+        let config = DaggerConfig {
+            envs_per_scene: 2,
+            candidates: 8,
+            scored: 6,
+            label: LabelAt::MacroStep,
+            robots: vec![RobotId::Dingo, RobotId::G1],
+            ..DaggerConfig::default()
+        };
+        let (data, stats) = collect(&policy, &scenes, 0.5, &config, 3, &|_, _| ()).unwrap();
+        assert_eq!(stats.episodes, 2);
+        assert!(!data.is_empty());
+        assert_eq!(data.scored_per_sample, 7);
+        assert_eq!(data.candidates.len(), data.len() * 7);
+        // The oracle's chunk comes first, labelled like the policy's samples beside it.
+        for i in 0..data.len() {
+            let (chunks, labels) = data.scored(i);
+            assert_eq!(chunks[0], data.waypoints[i]);
+            assert!(labels.iter().all(|l| l.is_finite()));
+        }
+        // The second env drives G1: with Dingo alone the same seed gives other states.
+        let dingo = DaggerConfig {
+            robots: vec![RobotId::Dingo],
+            ..config.clone()
+        };
+        let (alone, _) = collect(&policy, &scenes, 0.5, &dingo, 3, &|_, _| ()).unwrap();
+        assert_ne!(alone, data);
+        let mut wider = config.clone();
+        wider.scored = 9;
+        assert!(wider.validate().unwrap_err().contains("scored"));
     }
 
     /// The nearest valid depth reading of sample `i` (m).

@@ -21,6 +21,9 @@ pub enum Pick {
     /// The best by the oracle's filtering label (geodesic progress and safety on the map):
     /// privileged, a diagnostic only — how far the candidates carry a perfect selector.
     Progress,
+    /// The same with the label's progress read one macro step along the chunk
+    /// ([`xnavdp_env::dataset::chunk_label`] at [`xnavdp_env::vec_env::EnvConfig::macro_reach_m`]): privileged.
+    Reach,
     /// The first sample: no selection at all.
     First,
 }
@@ -31,8 +34,11 @@ impl std::str::FromStr for Pick {
         match s {
             "filter" => Ok(Pick::Filter),
             "progress" => Ok(Pick::Progress),
+            "reach" => Ok(Pick::Reach),
             "first" => Ok(Pick::First),
-            other => Err(format!("unknown pick {other:?}: filter, progress or first")),
+            other => Err(format!(
+                "unknown pick {other:?}: filter, progress, reach or first"
+            )),
         }
     }
 }
@@ -190,7 +196,8 @@ impl Planner for PolicyPlanner {
         let chosen = match self.pick {
             Pick::Filter => decision.chosen(),
             Pick::First => (0..env.len()).map(|i| decision.candidate(i, 0)).collect(),
-            Pick::Progress => {
+            Pick::Progress | Pick::Reach => {
+                let reach = (self.pick == Pick::Reach).then(|| env.config().macro_reach_m());
                 let oracle = &mut self.oracle;
                 (0..env.len())
                     .map(|i| {
@@ -198,7 +205,7 @@ impl Planner for PolicyPlanner {
                             .map(|j| decision.candidate(i, j))
                             .collect();
                         let j = oracle
-                            .score_chunks(env, i, &candidates)
+                            .score_chunks(env, i, &candidates, reach)
                             .and_then(|s| xnavdp_policy::perturb::argmax(&s))
                             .unwrap_or(0);
                         candidates.swap_remove(j)
@@ -242,17 +249,22 @@ mod tests {
         let planner = PolicyPlanner::new(policy, 8, 11);
         // Same seed and call count: the three planners sample the same candidates.
         let run = |pick| planner.fork_with(pick).plan(&env).unwrap();
-        let (filter, progress, first) = (run(Pick::Filter), run(Pick::Progress), run(Pick::First));
+        let (filter, first) = (run(Pick::Filter), run(Pick::First));
         let mut oracle = Oracle::new();
-        for i in 0..env.len() {
-            let chunks = [progress[i].clone(), filter[i].clone(), first[i].clone()];
-            let labels = oracle.score_chunks(&env, i, &chunks).unwrap();
-            assert!(
-                labels[0] >= labels[1] && labels[0] >= labels[2],
-                "env {i}: progress pick {labels:?}"
-            );
+        let reach = env.config().macro_reach_m();
+        for (pick, at) in [(Pick::Progress, None), (Pick::Reach, Some(reach))] {
+            let best = run(pick);
+            for i in 0..env.len() {
+                let chunks = [best[i].clone(), filter[i].clone(), first[i].clone()];
+                let labels = oracle.score_chunks(&env, i, &chunks, at).unwrap();
+                assert!(
+                    labels[0] >= labels[1] && labels[0] >= labels[2],
+                    "env {i}: {pick:?} pick {labels:?}"
+                );
+            }
         }
         assert_eq!("progress".parse::<Pick>(), Ok(Pick::Progress));
+        assert_eq!("reach".parse::<Pick>(), Ok(Pick::Reach));
         assert!("best".parse::<Pick>().is_err());
     }
 }

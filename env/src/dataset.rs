@@ -84,6 +84,8 @@ impl Default for DatasetConfig {
 pub enum DatasetError {
     #[error(transparent)]
     Scene(#[from] SceneError),
+    #[error(transparent)]
+    Data(#[from] xnavdp_policy::dataset::DatasetError),
     #[error("data.{field} = {range:?} is not a range [low, high] of finite numbers{extra}")]
     MountRange {
         field: &'static str,
@@ -223,7 +225,7 @@ pub fn generate_counted(
     let mut counts = Vec::with_capacity(parts.len());
     for ((_, entry), p) in scenes.into_iter().zip(parts) {
         counts.push((entry, p.len()));
-        all.extend(p);
+        all.extend(p)?;
     }
     Ok((all, counts))
 }
@@ -246,6 +248,43 @@ pub fn chunk_score(
     yaw: f64,
     chunk: &[[f64; 2]],
 ) -> Option<f32> {
+    chunk_label(map, field, p, yaw, chunk, None)
+}
+
+/// Where a filtering-score label reads a chunk's progress ([`chunk_label`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LabelAt {
+    /// At the chunk's end (the expert data's label, [`chunk_score`]).
+    #[default]
+    ChunkEnd,
+    /// One macro step along it at full speed ([`crate::vec_env::EnvConfig::macro_reach_m`]).
+    MacroStep,
+}
+
+impl LabelAt {
+    /// The `reach_m` of [`chunk_label`] for envs configured as `env`.
+    pub fn reach_m(self, env: &crate::vec_env::EnvConfig) -> Option<f64> {
+        match self {
+            LabelAt::ChunkEnd => None,
+            LabelAt::MacroStep => Some(env.macro_reach_m()),
+        }
+    }
+}
+
+/// [`chunk_score`] with its progress read where `reach_m` says: `None`, at the chunk's last
+/// free waypoint over the nominal reach (the expert data's label); `Some(r)`, at the last free
+/// waypoint within arc length `r` over `r` (the part of the chunk one macro step drives at
+/// full speed, where the critic probe reads its progress Δ). Safety is read over the whole
+/// chunk either way.
+pub fn chunk_label(
+    map: &RobotMap,
+    field: &CostToGo,
+    p: [f64; 2],
+    yaw: f64,
+    chunk: &[[f64; 2]],
+    reach_m: Option<f64>,
+) -> Option<f32> {
     let g = map.geometry();
     let metres = |cell| field.length_cells_at(cell).map(|l| l * g.resolution);
     let start = metres(g.cell_at(p)?)?;
@@ -254,7 +293,10 @@ pub fn chunk_score(
     let mut closeness = 0.0;
     let mut valid = 0usize;
     let mut collided = false;
+    let (mut arc, mut last) = (0.0, [0.0, 0.0]);
     for q in chunk {
+        arc += (q[0] - last[0]).hypot(q[1] - last[1]);
+        last = *q;
         let Some(cell) = g
             .cell_at(frame.to_world(*q))
             .filter(|&cell| map.is_free(cell))
@@ -266,12 +308,14 @@ pub fn chunk_score(
             collided = true;
             break;
         };
-        reached = l;
+        if reach_m.is_none_or(|r| arc <= r) {
+            reached = l;
+        }
         let margin = f64::from(map.clearance_at(cell)) - map.body.footprint_radius;
         closeness += (1.0 - margin / NEAR_M).max(0.0);
         valid += 1;
     }
-    let progress = (start - reached) / CHUNK_REACH_M;
+    let progress = (start - reached) / reach_m.unwrap_or(CHUNK_REACH_M);
     let near = if valid > 0 {
         closeness / valid as f64
     } else {
@@ -475,6 +519,38 @@ mod tests {
         let right = chunk_score(&map, &field, p, yaw, &arc(-0.8)).unwrap();
         assert!(left > right + 0.3, "left {left}, right {right}");
         assert!(chunk_score(&map, &field, [-1.0, 1.0], 0.0, &arc(0.8)).is_none());
+    }
+
+    #[test]
+    fn the_macro_step_label_reads_progress_where_one_macro_step_ends() {
+        let map = walled_room();
+        let (_, field) = field_to(&map, [5.5, 3.3]);
+        let (p, yaw) = ([0.5, 3.3], 0.0);
+        // Out 1.5 m towards the goal and most of the way back, against a short 0.8 m chunk.
+        let hook: Vec<[f64; 2]> = (1..=CHUNK_LEN)
+            .map(|k| match k {
+                ..=15 => [0.1 * k as f64, 0.0],
+                _ => [1.5 - 0.13 * (k - 15) as f64, 0.05],
+            })
+            .collect();
+        let short: Vec<[f64; 2]> = (1..=8).map(|k| [0.1 * k as f64, 0.0]).collect();
+        let reach = Some(crate::vec_env::EnvConfig::default().macro_reach_m());
+        assert_eq!(reach, Some(1.5));
+        let label = |c: &[[f64; 2]], at| chunk_label(&map, &field, p, yaw, c, at).unwrap();
+        assert!(
+            label(&hook, None) < label(&short, None),
+            "at the end, the short one"
+        );
+        assert!(
+            label(&hook, reach) > label(&short, reach) + 0.3,
+            "a step along, the hook"
+        );
+        assert_eq!(
+            label(&hook, None),
+            chunk_score(&map, &field, p, yaw, &hook).unwrap()
+        );
+        assert_eq!(LabelAt::MacroStep.reach_m(&Default::default()), reach);
+        assert_eq!(LabelAt::ChunkEnd.reach_m(&Default::default()), None);
     }
 
     #[test]

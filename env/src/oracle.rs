@@ -6,7 +6,7 @@ use std::collections::HashMap;
 use xnavdp_scenes::astar::{CostGrid, CostToGo};
 use xnavdp_scenes::{Cell, RobotId, RobotMap};
 
-use crate::dataset::chunk_score;
+use crate::dataset::chunk_label;
 use crate::frame::Frame;
 use crate::rollout::{EpisodeOutcome, run_first_episodes};
 use crate::vec_env::{VecEnv, nearest_reachable};
@@ -56,19 +56,21 @@ impl Oracle {
         expert_chunk(env, i, map, grid, field)
     }
 
-    /// The filtering-score label ([`chunk_score`]) of robot-frame `chunks` driven from env
-    /// `i`'s pose, on this oracle's cost-to-go field; `None` off the map.
+    /// The filtering-score label ([`chunk_label`], progress read at `reach_m`) of robot-frame
+    /// `chunks` driven from env `i`'s pose, on this oracle's cost-to-go field; `None` off the
+    /// map.
     pub fn score_chunks(
         &mut self,
         env: &VecEnv,
         i: usize,
         chunks: &[Vec<[f64; 2]>],
+        reach_m: Option<f64>,
     ) -> Option<Vec<f32>> {
         let (p, yaw) = env.pose(i);
         let (map, _, field) = self.plan_inputs(env, i);
         chunks
             .iter()
-            .map(|c| chunk_score(map, field, p, yaw, c))
+            .map(|c| chunk_label(map, field, p, yaw, c, reach_m))
             .collect()
     }
 

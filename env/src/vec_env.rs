@@ -69,6 +69,14 @@ impl Default for EnvConfig {
     }
 }
 
+impl EnvConfig {
+    /// How far one macro step drives at full speed (m): where the critic probe reads a
+    /// chunk's progress and the reach label ([`crate::dataset::chunk_label`]) reads it too.
+    pub fn macro_reach_m(&self) -> f64 {
+        self.chunk.v_max * self.macro_step_s
+    }
+}
+
 /// What went wrong in the environment.
 #[derive(Debug, thiserror::Error)]
 pub enum EnvError {

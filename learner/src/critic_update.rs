@@ -13,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use xnavdp_policy::config::PolicyError;
-use xnavdp_policy::critic::TwinCritic;
+use xnavdp_policy::critic::{CriticInit, TwinCritic};
 use xnavdp_policy::diffusion::waypoints_to_network;
 use xnavdp_policy::model::Policy;
 use xnavdp_policy::sample::sample;
@@ -38,6 +38,8 @@ pub struct CriticConfig {
     pub grad_clip: f64,
     /// Transitions per shard per update (24).
     pub minibatch: usize,
+    /// How the critics start: fresh (default) or copies of the base's filtering score.
+    pub init: CriticInit,
 }
 
 impl Default for CriticConfig {
@@ -51,6 +53,7 @@ impl Default for CriticConfig {
             lr_decay_updates: 10_000,
             grad_clip: 5.0,
             minibatch: 24,
+            init: CriticInit::Fresh,
         }
     }
 }

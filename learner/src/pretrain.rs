@@ -6,13 +6,15 @@
 //! fine-tuned copy is synced from the base at the end.
 
 use candle_core::{Device, Tensor};
+use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use xnavdp_policy::config::PolicyError;
-use xnavdp_policy::dataset::{CHUNK_LEN, Dataset, SCORE_CANDIDATES};
+use xnavdp_policy::dataset::{CHUNK_LEN, Dataset};
 use xnavdp_policy::diffusion::{standard_normal, waypoints_to_network};
 use xnavdp_policy::model::{Mode, Policy};
+use xnavdp_policy::rank::mean_within_state;
 
 use crate::optim::{Adam, AdamConfig, clip_grad_norm, linear_decay};
 
@@ -34,6 +36,8 @@ pub struct PretrainConfig {
     pub score_weight: f64,
     /// What the filtering score regresses (docs/METHOD.md, "Filtering-score labels").
     pub score_loss: ScoreLoss,
+    /// τ of [`ScoreLoss::Listwise`], in label units.
+    pub score_temperature: f64,
     /// Seeds minibatches, diffusion steps and noise.
     pub seed: u64,
 }
@@ -49,6 +53,7 @@ impl Default for PretrainConfig {
             grad_clip: 5.0,
             score_weight: 1.0,
             score_loss: ScoreLoss::Absolute,
+            score_temperature: 0.25,
             seed: 0,
         }
     }
@@ -64,6 +69,10 @@ pub enum ScoreLoss {
     /// the mean score: inference only ranks one state's samples, so the head need not
     /// spend its capacity on how good the state is.
     WithinState,
+    /// Listwise ranking: the cross-entropy of softmax(score) against softmax(label / τ) over
+    /// each state's candidates: only the order within a state and how clearly one candidate
+    /// beats another count, not the label's scale or a collision's size.
+    Listwise,
 }
 
 impl PretrainConfig {
@@ -157,7 +166,7 @@ fn minibatch(
 ) -> Result<Minibatch, PretrainError> {
     let (h, w) = (data.height as usize, data.width as usize);
     let b = index.len();
-    let m = SCORE_CANDIDATES;
+    let m = data.scored_per_sample;
     let mut depth = Vec::with_capacity(b * h * w);
     let mut goal = Vec::with_capacity(b * 2);
     let mut wp: Vec<f32> = Vec::with_capacity(b * CHUNK_LEN * 2);
@@ -302,11 +311,15 @@ impl<'a> Pretrainer<'a> {
             // Eq. L_dp for both branches on the same samples.
             let denoise =
                 ((with_goal - &eps)?.sqr()?.mean_all()? + (no_goal - &eps)?.sqr()?.mean_all()?)?;
-            let predicted = policy.score(
-                &memory.repeat_interleave(SCORE_CANDIDATES)?,
-                &batch.candidates,
+            let m = data.scored_per_sample;
+            let predicted = policy.score(&memory.repeat_interleave(m)?, &batch.candidates)?;
+            let score = score_loss(
+                config.score_loss,
+                &predicted,
+                &batch.scores,
+                m,
+                config.score_temperature,
             )?;
-            let score = score_loss(config.score_loss, &(predicted - &batch.scores)?)?;
             let loss = (&denoise + (&score * config.score_weight)?)?;
             let mut grads = loss.backward()?;
             clip_grad_norm(&mut grads, &self.vars, config.grad_clip)?;
@@ -323,21 +336,191 @@ impl<'a> Pretrainer<'a> {
     }
 }
 
-/// The score loss of residuals [B * M] (prediction − label), state-major.
-fn score_loss(kind: ScoreLoss, residual: &Tensor) -> candle_core::Result<Tensor> {
+/// The score loss of predictions against labels, both [B * M] state-major, M per state.
+fn score_loss(
+    kind: ScoreLoss,
+    predicted: &Tensor,
+    label: &Tensor,
+    m: usize,
+    temperature: f64,
+) -> candle_core::Result<Tensor> {
     match kind {
-        ScoreLoss::Absolute => residual.sqr()?.mean_all(),
+        ScoreLoss::Absolute => (predicted - label)?.sqr()?.mean_all(),
         ScoreLoss::WithinState => {
-            let r = residual.reshape(((), SCORE_CANDIDATES))?;
+            let r = (predicted - label)?.reshape(((), m))?;
             r.broadcast_sub(&r.mean_keepdim(1)?)?.sqr()?.mean_all()
         }
+        ScoreLoss::Listwise => {
+            let log_softmax = |x: &Tensor| -> candle_core::Result<Tensor> {
+                let max = x.max_keepdim(1)?.detach();
+                let shifted = x.broadcast_sub(&max)?;
+                shifted.broadcast_sub(&shifted.exp()?.sum_keepdim(1)?.log()?)
+            };
+            let target = log_softmax(&(label.reshape(((), m))? / temperature)?)?.exp()?;
+            let log_p = log_softmax(&predicted.reshape(((), m))?)?;
+            (target * log_p)?.sum(1)?.neg()?.mean_all()
+        }
     }
+}
+
+/// Hyperparameters of a filtering-score fit (docs/METHOD.md, "Filtering-score fit"): the
+/// score alone trained on many of the policy's own samples per state, the encoders frozen.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ScoreFitConfig {
+    pub steps: usize,
+    /// States per step (each with all its scored candidates).
+    pub batch: usize,
+    pub lr: f64,
+    pub lr_final: f64,
+    pub warmup: usize,
+    pub grad_clip: f64,
+    pub loss: ScoreLoss,
+    /// τ of [`ScoreLoss::Listwise`], in label units.
+    pub temperature: f64,
+    /// The share of states kept out of the fit to measure it on.
+    pub validation: f64,
+    /// Measure on the kept-out states every this many steps (and before the first).
+    pub validate_every: usize,
+    /// Seeds the kept-out states and the minibatches.
+    pub seed: u64,
+}
+
+impl Default for ScoreFitConfig {
+    fn default() -> Self {
+        ScoreFitConfig {
+            steps: 3000,
+            batch: 32,
+            lr: 3e-4,
+            lr_final: 3e-5,
+            warmup: 100,
+            grad_clip: 5.0,
+            loss: ScoreLoss::Listwise,
+            temperature: 0.25,
+            validation: 0.05,
+            validate_every: 250,
+            seed: 0,
+        }
+    }
+}
+
+/// What a fit did: the loss of every step, and at every measurement (step, mean Spearman ρ
+/// between the score and the label over each kept-out state's candidates).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct ScoreFit {
+    pub losses: Vec<f32>,
+    pub validation: Vec<(usize, f64)>,
+}
+
+/// Trains only the filtering score of `policy` on `data`'s scored candidates, the
+/// observation encoding detached (the policy's samples stay exactly what they were); calls
+/// `progress(step, loss, ρ)` after every step, ρ at the steps that measured it.
+pub fn fit_score(
+    policy: &Policy,
+    data: &Dataset,
+    config: &ScoreFitConfig,
+    mut progress: impl FnMut(usize, f32, Option<f64>),
+) -> Result<ScoreFit, PretrainError> {
+    let c = policy.config();
+    if data.is_empty() || config.batch == 0 || config.validate_every == 0 {
+        return Err(PretrainError::Data(
+            "a score fit needs a non-empty dataset and a batch and validate_every of at least 1"
+                .into(),
+        ));
+    }
+    if !(0.0..1.0).contains(&config.validation) {
+        return Err(PretrainError::Data(format!(
+            "the validation share {} must lie in [0, 1)",
+            config.validation
+        )));
+    }
+    if (data.width as usize, data.height as usize) != (c.depth_width, c.depth_height) {
+        return Err(PretrainError::Data(format!(
+            "the dataset's depth is {}x{}, the policy's camera {}x{}",
+            data.width, data.height, c.depth_width, c.depth_height
+        )));
+    }
+    let schedule = PretrainConfig {
+        steps: config.steps,
+        lr: config.lr,
+        lr_final: config.lr_final,
+        warmup: config.warmup,
+        ..PretrainConfig::default()
+    };
+    let vars = policy.trainable_vars(Mode::Score)?;
+    let mut opt = Adam::new(vars.clone(), AdamConfig::default())?;
+    let device = policy.device().clone();
+    let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
+    let mut order: Vec<usize> = (0..data.len()).collect();
+    order.shuffle(&mut rng);
+    let kept = ((data.len() as f64 * config.validation) as usize).min(data.len() - 1);
+    let (kept, train) = order.split_at(kept);
+    let m = data.scored_per_sample;
+    let scores_of = |index: &[usize]| -> Result<Tensor, PretrainError> {
+        let batch = minibatch(data, index, c.action_scale, &device)?;
+        let memory = policy
+            .encode_observation(&batch.depth, Some(&batch.goal))?
+            .detach();
+        Ok(policy.score(&memory.repeat_interleave(m)?, &batch.candidates)?)
+    };
+    let measure = || -> Result<Option<f64>, PretrainError> {
+        if kept.is_empty() {
+            return Ok(None);
+        }
+        let (mut predicted, mut labels) = (Vec::new(), Vec::new());
+        for part in kept.chunks(config.batch) {
+            predicted.extend(
+                scores_of(part)?
+                    .to_vec1::<f32>()?
+                    .into_iter()
+                    .map(f64::from),
+            );
+            labels.extend(
+                part.iter()
+                    .flat_map(|&i| data.scored(i).1.iter().map(|&l| f64::from(l))),
+            );
+        }
+        Ok(Some(mean_within_state(&predicted, &labels, m).0))
+    };
+    let mut fit = ScoreFit::default();
+    if let Some(rho) = measure()? {
+        fit.validation.push((0, rho));
+    }
+    for step in 0..config.steps {
+        let index: Vec<usize> = (0..config.batch)
+            .map(|_| train[rng.random_range(0..train.len())])
+            .collect();
+        let predicted = scores_of(&index)?;
+        let labels: Vec<f32> = index
+            .iter()
+            .flat_map(|&i| data.scored(i).1.to_vec())
+            .collect();
+        let labels = Tensor::from_vec(labels, index.len() * m, &device)?;
+        let loss = score_loss(config.loss, &predicted, &labels, m, config.temperature)?;
+        let mut grads = loss.backward()?;
+        clip_grad_norm(&mut grads, &vars, config.grad_clip)?;
+        opt.step(&grads, schedule.lr_at(step))?;
+        let value = loss.to_scalar::<f32>()?;
+        fit.losses.push(value);
+        let rho = if (step + 1) % config.validate_every == 0 || step + 1 == config.steps {
+            let rho = measure()?;
+            if let Some(r) = rho {
+                fit.validation.push((step + 1, r));
+            }
+            rho
+        } else {
+            None
+        };
+        progress(step, value, rho);
+    }
+    Ok(fit)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use xnavdp_policy::config::PolicyConfig;
+    use xnavdp_policy::dataset::SCORE_CANDIDATES;
 
     /// A tiny synthetic dataset: a wall at a distance that sets how far the straight label
     /// goes, so depth and label are related and the loss can fall; candidates are the label
@@ -394,7 +577,7 @@ mod tests {
         let m = SCORE_CANDIDATES;
         let residual = |r: Vec<f32>| Tensor::from_vec(r, 2 * m, &Device::Cpu).unwrap();
         let loss = |kind, r: Vec<f32>| {
-            score_loss(kind, &residual(r))
+            score_loss(kind, &residual(r), &residual(vec![0.0; 2 * m]), m, 0.25)
                 .unwrap()
                 .to_scalar::<f32>()
                 .unwrap()
@@ -458,6 +641,136 @@ mod tests {
                 .unwrap();
             assert_eq!(diff.to_scalar::<f32>().unwrap(), 0.0, "{name}");
         }
+    }
+
+    /// `n` states of `m` candidates bent by a random amount each; the label prefers the
+    /// least bent where the depth says a wall is near (d = 1), the most bent elsewhere, so
+    /// ranking them needs the state.
+    fn ranked(n: usize, m: usize, config: &PolicyConfig) -> Dataset {
+        let (w, h) = (config.depth_width as u32, config.depth_height as u32);
+        let mut data = Dataset::with_scored(w, h, m);
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        for i in 0..n {
+            let d = if i % 2 == 0 { 1.0 } else { 4.0 };
+            data.depth_mm
+                .extend(std::iter::repeat_n((d * 1000.0) as u16, (w * h) as usize));
+            data.goals.push([2.0, 0.0]);
+            let mut wp = [[0.0f32; 2]; CHUNK_LEN];
+            for (k, p) in wp.iter_mut().enumerate() {
+                *p = [0.08 * (k + 1) as f32, 0.0];
+            }
+            data.waypoints.push(wp);
+            for _ in 0..m {
+                let bend: f32 = rng.random_range(-0.04..0.04);
+                let mut c = wp;
+                for (k, p) in c.iter_mut().enumerate() {
+                    p[1] = bend * (k + 1) as f32;
+                }
+                data.candidates.push(c);
+                data.scores
+                    .push(if d < 2.0 { -bend.abs() } else { bend.abs() } * 10.0);
+            }
+        }
+        data
+    }
+
+    #[test]
+    fn a_score_fit_learns_the_order_and_changes_nothing_but_the_score() {
+        let config = PolicyConfig::tiny();
+        let policy = Policy::new(config.clone(), &Device::Cpu).unwrap();
+        let before: Vec<(String, Tensor)> = {
+            let vars = policy.varmap().data().lock().unwrap();
+            vars.iter()
+                .map(|(n, v)| (n.clone(), v.as_tensor().copy().unwrap()))
+                .collect()
+        };
+        let data = ranked(64, 6, &config);
+        let fit_config = ScoreFitConfig {
+            steps: 300,
+            batch: 8,
+            lr: 3e-3,
+            lr_final: 3e-4,
+            warmup: 20,
+            validation: 0.25,
+            validate_every: 100,
+            ..ScoreFitConfig::default()
+        };
+        let mut measured = Vec::new();
+        let fit = fit_score(&policy, &data, &fit_config, |step, _, rho| {
+            if let Some(r) = rho {
+                measured.push((step + 1, r));
+            }
+        })
+        .unwrap();
+        assert_eq!(fit.losses.len(), 300);
+        assert_eq!(fit.validation[1..], measured[..]);
+        assert_eq!(fit.validation.len(), 4);
+        let (start, end) = (fit.validation[0].1, fit.validation[3].1);
+        assert!(start.abs() < 0.5 && end > 0.8, "ρ {start} -> {end}");
+        let vars = policy.varmap().data().lock().unwrap();
+        for (name, old) in &before {
+            let diff = (vars[name].as_tensor() - old)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            if name.starts_with("score.") {
+                continue;
+            }
+            assert_eq!(diff, 0.0, "{name} changed");
+        }
+        let moved = before
+            .iter()
+            .filter(|(n, _)| n.starts_with("score."))
+            .any(|(n, old)| {
+                (vars[n].as_tensor() - old)
+                    .unwrap()
+                    .abs()
+                    .unwrap()
+                    .max_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+                    > 0.0
+            });
+        assert!(moved, "the score did not train");
+        drop(vars);
+        let bad = ScoreFitConfig {
+            validation: 1.0,
+            ..fit_config
+        };
+        assert!(fit_score(&policy, &data, &bad, |_, _, _| ()).is_err());
+    }
+
+    #[test]
+    fn the_listwise_loss_is_the_cross_entropy_of_the_two_softmaxes() {
+        let t = |v: Vec<f32>| Tensor::from_vec(v, 4, &Device::Cpu).unwrap();
+        let loss = |p: Vec<f32>, l: Vec<f32>| {
+            score_loss(ScoreLoss::Listwise, &t(p), &t(l), 2, 0.5)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        };
+        // Per state: target softmax(l / 0.5), loss −Σ target · log softmax(p).
+        let want = |p: [f32; 2], l: [f32; 2]| {
+            let e = [(l[0] / 0.5).exp(), (l[1] / 0.5).exp()];
+            let q = [e[0] / (e[0] + e[1]), e[1] / (e[0] + e[1])];
+            let z = (p[0].exp() + p[1].exp()).ln();
+            -(q[0] * (p[0] - z) + q[1] * (p[1] - z))
+        };
+        let got = loss(vec![0.0, 1.0, 3.0, -2.0], vec![1.0, 0.0, 0.5, 0.5]);
+        let expected = (want([0.0, 1.0], [1.0, 0.0]) + want([3.0, -2.0], [0.5, 0.5])) / 2.0;
+        assert!((got - expected).abs() < 1e-5, "{got} vs {expected}");
+        // A shift of a state's scores or labels changes nothing; the right order costs less.
+        let shifted = loss(vec![10.0, 11.0, 0.0, -5.0], vec![1.0, 0.0, 9.5, 9.5]);
+        assert!((got - shifted).abs() < 1e-4, "{got} vs {shifted}");
+        assert!(
+            loss(vec![2.0, 0.0, 0.0, 0.0], vec![1.0, 0.0, 0.0, 0.0])
+                < loss(vec![0.0, 2.0, 0.0, 0.0], vec![1.0, 0.0, 0.0, 0.0])
+        );
     }
 
     #[test]

@@ -18,7 +18,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use xnavdp_policy::checkpoint::{self, CheckpointError};
 use xnavdp_policy::config::PolicyError;
-use xnavdp_policy::critic::TwinCritic;
+use xnavdp_policy::critic::{CriticInit, TwinCritic};
 use xnavdp_policy::load::{EMBODIMENT_TOKEN_KEY, LoadError, load_policy};
 use xnavdp_policy::model::{Part, Policy};
 use xnavdp_policy::perturb::PerturbConfig;
@@ -118,6 +118,8 @@ pub struct LearnerRun<'a> {
     pub round_steps: u64,
     pub pretrained: &'a Path,
     pub critic_seed: u64,
+    /// How the critics start (the learner uses the same).
+    pub critic_init: CriticInit,
     pub seed: u64,
     /// metrics.jsonl, checkpoints/ and learner.json go here.
     pub run_dir: &'a Path,
@@ -506,7 +508,7 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
             pc.depth_width, pc.depth_height
         )));
     }
-    let critic = TwinCritic::new(&pc, run.critic_seed, policy.device())?;
+    let critic = TwinCritic::for_policy(&policy, run.critic_seed, run.critic_init)?;
     let rule: Box<dyn UpdateRule> = Box::new(Gqrm::new(
         &policy,
         &critic,

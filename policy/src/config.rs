@@ -94,6 +94,10 @@ pub struct PolicyConfig {
     /// The ablation's "soft-prompt concat" variant: embodiment memory token only, no delta MLP
     /// and no FiLM.
     pub soft_prompt_only: bool,
+    /// The filtering score and the critics also see every waypoint's position (the running
+    /// sum of the chunk's deltas), not only the deltas (docs/METHOD.md, "Filtering-score
+    /// fit"): where a chunk goes is what its progress depends on.
+    pub score_positions: bool,
     /// Seed of the parameter initialisation.
     pub seed: u64,
 }
@@ -119,6 +123,7 @@ impl Default for PolicyConfig {
             goal_scale_m: 25.0,
             action_scale: 4.0,
             soft_prompt_only: false,
+            score_positions: false,
             seed: 0,
         }
     }

@@ -18,7 +18,7 @@ use candle_nn::{Init, VarBuilder, VarMap};
 
 use crate::config::{PolicyConfig, PolicyError};
 use crate::layers::{DecoderLayer, Kernels, Linear, Norm, add_trailing, linear};
-use crate::model::{Memory, copy_prefix, seeded_builder};
+use crate::model::{Memory, Policy, copy_prefix, seeded_builder};
 
 /// Attention layers of every critic.
 pub const CRITIC_LAYERS: usize = 1;
@@ -27,6 +27,11 @@ pub const CRITIC_LAYERS: usize = 1;
 #[derive(Debug, Clone)]
 pub struct ChunkCritic {
     input: Linear,
+    /// [d_model, 2], zeros at initialisation, with `score_positions`: the embedding of each
+    /// waypoint's position (metres) added to its delta's.
+    positions: Option<Tensor>,
+    /// Network units per metre (the chunk's deltas are in network units).
+    action_scale: f64,
     /// [H, d_model].
     pos: Tensor,
     layers: Vec<DecoderLayer>,
@@ -51,8 +56,14 @@ impl ChunkCritic {
         let layers = (0..CRITIC_LAYERS)
             .map(|i| DecoderLayer::new(c, vb.pp("layers").pp(i)))
             .collect::<candle_core::Result<_>>()?;
+        let positions = c
+            .score_positions
+            .then(|| vb.get_with_hints((d, c.action_dim), "positions", Init::Const(0.0)))
+            .transpose()?;
         Ok(Self {
             input: linear(c.action_dim, d, vb.pp("input"))?,
+            positions,
+            action_scale: c.action_scale,
             pos,
             layers,
             norm: Norm::new(d, vb.pp("norm"))?,
@@ -78,6 +89,10 @@ impl ChunkCritic {
         }
         let mem = memory.tokens()?;
         let mut x = add_trailing(&self.input.forward(chunk)?, &self.pos)?;
+        if let Some(w) = &self.positions {
+            let metres = (chunk.cumsum(1)? / self.action_scale)?;
+            x = (x + metres.broadcast_matmul(&w.t()?)?)?;
+        }
         for layer in &self.layers {
             x = layer.forward(&x, &mem, &self.open, Kernels::Differentiable)?;
         }
@@ -98,6 +113,19 @@ impl std::fmt::Debug for TwinCritic {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("TwinCritic").finish_non_exhaustive()
     }
+}
+
+/// How the twin critics start (docs/METHOD.md §3, "Initialisation").
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CriticInit {
+    /// Fresh random weights from the critic seed.
+    #[default]
+    Fresh,
+    /// Both critics and their targets copies of the policy's filtering score (the same
+    /// network shape): Q starts out ranking chunks as the score does. The reference code
+    /// warm-starts its critic from the pretrained policy in the same spirit.
+    Score,
 }
 
 const ONLINE: [&str; 2] = ["critic.q1.", "critic.q2."];
@@ -122,6 +150,39 @@ impl TwinCritic {
             ChunkCritic::new(config, vb.pp("critic").pp("target2"))?,
         ];
         Ok(Self { varmap, q, target })
+    }
+
+    /// The critics for `policy` as `init` says (seeded by `seed` either way, so the
+    /// variables exist with the same names and shapes).
+    pub fn for_policy(policy: &Policy, seed: u64, init: CriticInit) -> Result<Self, PolicyError> {
+        let critic = TwinCritic::new(policy.config(), seed, policy.device())?;
+        if init == CriticInit::Score {
+            critic.copy_score(policy)?;
+        }
+        Ok(critic)
+    }
+
+    /// Sets every critic and target variable to the policy's `score.` variable of the same
+    /// name.
+    fn copy_score(&self, policy: &Policy) -> Result<(), PolicyError> {
+        let score =
+            policy.varmap().data().lock().map_err(|_| {
+                PolicyError::InvalidRequest("policy variable map lock poisoned".into())
+            })?;
+        let data =
+            self.varmap.data().lock().map_err(|_| {
+                PolicyError::InvalidRequest("critic variable map lock poisoned".into())
+            })?;
+        for prefix in ONLINE.iter().chain(&TARGET) {
+            for (name, var) in data.iter().filter(|(n, _)| n.starts_with(prefix)) {
+                let from = format!("score.{}", &name[prefix.len()..]);
+                let source = score.get(&from).ok_or_else(|| {
+                    PolicyError::InvalidRequest(format!("the policy has no {from} for {name}"))
+                })?;
+                var.set(&source.as_tensor().detach())?;
+            }
+        }
+        Ok(())
     }
 
     /// Every variable (online and target), for checkpoints.
@@ -191,7 +252,6 @@ impl TwinCritic {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::Policy;
     use crate::model::tests::max_abs_diff;
 
     fn memory(policy: &Policy, n: usize) -> Memory {
@@ -293,5 +353,81 @@ mod tests {
         let chunk = Tensor::zeros((2, 12, 2), candle_core::DType::F32, &Device::Cpu).unwrap();
         let e = critic.q(&m, &chunk).unwrap_err();
         assert!(e.to_string().contains("critic chunk"), "{e}");
+    }
+
+    #[test]
+    fn a_critic_started_from_the_score_scores_as_the_score_does() {
+        let policy = Policy::new(PolicyConfig::tiny(), &Device::Cpu).unwrap();
+        let c = policy.config();
+        let mem = memory(&policy, 5);
+        let x = Tensor::rand(-1f32, 1.0, (5, c.horizon, c.action_dim), &Device::Cpu).unwrap();
+        let score = policy.score(&mem, &x).unwrap();
+        let warm = TwinCritic::for_policy(&policy, 7, CriticInit::Score).unwrap();
+        let (q1, q2) = warm.q(&mem, &x).unwrap();
+        for v in [&q1, &q2, &warm.target_min(&mem, &x).unwrap()] {
+            assert_eq!(max_abs_diff(v, &score), 0.0);
+        }
+        let fresh = TwinCritic::for_policy(&policy, 7, CriticInit::Fresh).unwrap();
+        let (f1, _) = fresh.q(&mem, &x).unwrap();
+        assert!(max_abs_diff(&f1, &score) > 1e-3);
+        let names = |t: &TwinCritic| -> Vec<String> {
+            let mut v: Vec<String> = t.varmap().data().lock().unwrap().keys().cloned().collect();
+            v.sort();
+            v
+        };
+        assert_eq!(names(&warm), names(&fresh));
+        // Copies, not aliases: training the critic leaves the score as it was.
+        let var = warm.trainable_vars().unwrap().remove(0);
+        var.set(&var.as_tensor().affine(2.0, 1.0).unwrap()).unwrap();
+        assert_eq!(max_abs_diff(&policy.score(&mem, &x).unwrap(), &score), 0.0);
+    }
+
+    #[test]
+    fn waypoint_positions_start_at_zero_then_train_and_carry_into_the_critics() {
+        let policy = Policy::new(PolicyConfig::tiny(), &Device::Cpu).unwrap();
+        let wider = policy.with_score_positions().unwrap();
+        assert!(wider.config().score_positions && !policy.config().score_positions);
+        let c = policy.config();
+        let mem = memory(&policy, 4);
+        let x = Tensor::rand(-1f32, 1.0, (4, c.horizon, c.action_dim), &Device::Cpu).unwrap();
+        let (narrow, wide) = (
+            policy.score(&mem, &x).unwrap(),
+            wider.score(&mem, &x).unwrap(),
+        );
+        assert_eq!(max_abs_diff(&narrow, &wide), 0.0);
+        let vars = wider.trainable_vars(crate::model::Mode::Score).unwrap();
+        let w = vars
+            .iter()
+            .find(|v| {
+                v.dims() == [c.d_model, c.action_dim]
+                    && v.as_tensor()
+                        .abs()
+                        .unwrap()
+                        .sum_all()
+                        .unwrap()
+                        .to_scalar::<f32>()
+                        .unwrap()
+                        == 0.0
+            })
+            .expect("the zero position embedding is a score variable");
+        let grads = wider
+            .score(&mem, &x)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        assert!(
+            grads.get(w.as_tensor()).is_some(),
+            "no gradient reaches the positions"
+        );
+        // (Not a constant: the layer norms remove a shift shared by every feature.)
+        w.set(&Tensor::randn(0f32, 1.0, (c.d_model, c.action_dim), &Device::Cpu).unwrap())
+            .unwrap();
+        assert!(max_abs_diff(&wider.score(&mem, &x).unwrap(), &narrow) > 1e-4);
+        // The critics take the same shape and a warm start copies the positions too.
+        let warm = TwinCritic::for_policy(&wider, 1, CriticInit::Score).unwrap();
+        let (q1, _) = warm.q(&mem, &x).unwrap();
+        assert_eq!(max_abs_diff(&q1, &wider.score(&mem, &x).unwrap()), 0.0);
     }
 }

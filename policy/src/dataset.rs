@@ -27,6 +27,8 @@ pub enum DatasetError {
     NotSafetensors { path: PathBuf, reason: String },
     #[error("{path}: {reason}")]
     Invalid { path: PathBuf, reason: String },
+    #[error("cannot join datasets: {0}")]
+    Join(String),
 }
 
 /// Samples in memory: depth in millimetres (0 = no reading), goals and waypoints in metres.
@@ -39,7 +41,11 @@ pub struct Dataset {
     pub goals: Vec<[f32; 2]>,
     /// The expert's next [`CHUNK_LEN`] waypoints in the robot frame.
     pub waypoints: Vec<[[f32; 2]; CHUNK_LEN]>,
-    /// [`SCORE_CANDIDATES`] robot-frame chunks per sample, sample-major.
+    /// Scored candidates per sample (M): [`SCORE_CANDIDATES`] in the expert data and the
+    /// DAgger rounds, more in the data of a filtering-score fit (many policy samples per
+    /// state).
+    pub scored_per_sample: usize,
+    /// M robot-frame chunks per sample, sample-major.
     pub candidates: Vec<[[f32; 2]; CHUNK_LEN]>,
     /// The filtering-score label of each candidate, same order.
     pub scores: Vec<f32>,
@@ -48,11 +54,18 @@ pub struct Dataset {
 }
 
 impl Dataset {
-    /// No samples yet, of `width` × `height` depth images.
+    /// No samples yet, of `width` × `height` depth images, [`SCORE_CANDIDATES`] scored
+    /// candidates each.
     pub fn new(width: u32, height: u32) -> Dataset {
+        Dataset::with_scored(width, height, SCORE_CANDIDATES)
+    }
+
+    /// No samples yet, `scored_per_sample` scored candidates each.
+    pub fn with_scored(width: u32, height: u32, scored_per_sample: usize) -> Dataset {
         Dataset {
             width,
             height,
+            scored_per_sample,
             depth_mm: Vec::new(),
             goals: Vec::new(),
             waypoints: Vec::new(),
@@ -72,17 +85,31 @@ impl Dataset {
 
     /// Sample `i`'s scored candidates and their labels.
     pub fn scored(&self, i: usize) -> (&[[[f32; 2]; CHUNK_LEN]], &[f32]) {
-        let r = i * SCORE_CANDIDATES..(i + 1) * SCORE_CANDIDATES;
+        let m = self.scored_per_sample;
+        let r = i * m..(i + 1) * m;
         (&self.candidates[r.clone()], &self.scores[r])
     }
 
-    /// Appends every sample of `other` (same image size).
-    pub fn extend(&mut self, other: Dataset) {
+    /// Appends every sample of `other`; the image size and candidates per sample must agree.
+    pub fn extend(&mut self, other: Dataset) -> Result<(), DatasetError> {
+        let shape = |d: &Dataset| (d.width, d.height, d.scored_per_sample);
+        if shape(self) != shape(&other) {
+            return Err(DatasetError::Join(format!(
+                "{}x{} depth with {} scored candidates per sample against {}x{} with {}",
+                self.width,
+                self.height,
+                self.scored_per_sample,
+                other.width,
+                other.height,
+                other.scored_per_sample
+            )));
+        }
         self.depth_mm.extend(other.depth_mm);
         self.goals.extend(other.goals);
         self.waypoints.extend(other.waypoints);
         self.candidates.extend(other.candidates);
         self.scores.extend(other.scores);
+        Ok(())
     }
 
     /// Appends one depth image given in metres (stored in millimetres, 0 = no reading).
@@ -110,7 +137,7 @@ fn bytes_of<T: Copy>(v: &[T], f: impl Fn(T) -> Vec<u8>) -> Vec<u8> {
 
 /// Writes `PATH` atomically (via `PATH.tmp`): tensors `depth_mm` (U16, N×H×W), `goal`
 /// (F32, N×2), `waypoints` (F32, N×24×2), `candidates` (F32, N×M×24×2) and `scores` (F32,
-/// N×M) with M = [`SCORE_CANDIDATES`], the format and config in the metadata.
+/// N×M) with M = [`Dataset::scored_per_sample`], the format and config in the metadata.
 pub fn save(data: &Dataset, path: &Path) -> Result<(), DatasetError> {
     let n = data.len();
     let (h, w) = (data.height as usize, data.width as usize);
@@ -124,11 +151,18 @@ pub fn save(data: &Dataset, path: &Path) -> Result<(), DatasetError> {
     let wps = bytes_of(&data.waypoints, chunk_bytes);
     let cands = bytes_of(&data.candidates, chunk_bytes);
     let scores = bytes_of(&data.scores, |v| v.to_le_bytes().to_vec());
-    let m = SCORE_CANDIDATES;
+    let m = data.scored_per_sample;
     let invalid = |reason: String| DatasetError::Invalid {
         path: path.to_path_buf(),
         reason,
     };
+    if data.candidates.len() != n * m || data.scores.len() != n * m {
+        return Err(invalid(format!(
+            "{} candidates and {} scores for {n} samples of {m}",
+            data.candidates.len(),
+            data.scores.len()
+        )));
+    }
     let views = [
         (
             "depth_mm",
@@ -218,8 +252,9 @@ pub fn load(path: &Path) -> Result<Dataset, DatasetError> {
     let (ds, gs, ws) = (depth.shape(), goal.shape(), wps.shape());
     let (cs, ss) = (cands.shape(), scores.shape());
     let n = gs.first().copied().unwrap_or(0);
-    let m = SCORE_CANDIDATES;
-    if ds.len() != 3
+    let m = cs.get(1).copied().unwrap_or(0);
+    if m == 0
+        || ds.len() != 3
         || ds[0] != n
         || gs != [n, 2]
         || ws != [n, CHUNK_LEN, 2]
@@ -228,7 +263,7 @@ pub fn load(path: &Path) -> Result<Dataset, DatasetError> {
     {
         return Err(invalid(format!(
             "shapes disagree: depth_mm {ds:?}, goal {gs:?}, waypoints {ws:?}, candidates {cs:?}, \
-             scores {ss:?} (expected [N, H, W], [N, 2], [N, {CHUNK_LEN}, 2], [N, {m}, {CHUNK_LEN}, 2], [N, {m}])"
+             scores {ss:?} (expected [N, H, W], [N, 2], [N, {CHUNK_LEN}, 2], [N, M, {CHUNK_LEN}, 2], [N, M] with M ≥ 1)"
         )));
     }
     let f32s = |b: &[u8]| -> Vec<f32> {
@@ -279,6 +314,7 @@ pub fn load(path: &Path) -> Result<Dataset, DatasetError> {
             .collect(),
         goals: goals.chunks_exact(2).map(|c| [c[0], c[1]]).collect(),
         waypoints: chunks(&flat),
+        scored_per_sample: m,
         candidates: chunks(&cand_flat),
         scores,
         config: meta.get("config").cloned().unwrap_or_default(),
@@ -296,6 +332,7 @@ mod tests {
             depth_mm: (0..12).map(|v| v * 400).collect(),
             goals: vec![[1.0, -2.0], [0.5, 0.25]],
             waypoints: vec![[[0.1, 0.0]; CHUNK_LEN], [[0.0, -0.1]; CHUNK_LEN]],
+            scored_per_sample: SCORE_CANDIDATES,
             candidates: (0..2 * SCORE_CANDIDATES)
                 .map(|i| [[0.1 * i as f32, -0.05]; CHUNK_LEN])
                 .collect(),
@@ -341,5 +378,34 @@ mod tests {
             load(&dir.path().join("absent")),
             Err(DatasetError::Io { .. })
         ));
+    }
+
+    #[test]
+    fn any_number_of_scored_candidates_round_trips_and_mixed_counts_do_not_join() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("scored.safetensors");
+        let mut data = tiny();
+        data.scored_per_sample = 2 * SCORE_CANDIDATES;
+        data.goals.truncate(1);
+        data.waypoints.truncate(1);
+        data.depth_mm.truncate(6);
+        save(&data, &path).unwrap();
+        let back = load(&path).unwrap();
+        assert_eq!(back, data);
+        assert_eq!(back.scored(0).0.len(), 2 * SCORE_CANDIDATES);
+        let err = tiny().extend(back).unwrap_err();
+        assert!(err.to_string().contains("scored candidates"), "{err}");
+        let mut short = tiny();
+        short.scores.pop();
+        assert!(
+            save(&short, &path)
+                .unwrap_err()
+                .to_string()
+                .contains("scores")
+        );
+        let mut twice = tiny();
+        twice.extend(tiny()).unwrap();
+        assert_eq!(twice.len(), 4);
+        assert_eq!(twice.scored(3).1, tiny().scored(1).1);
     }
 }

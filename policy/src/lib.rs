@@ -15,5 +15,6 @@ pub mod layers;
 pub mod load;
 pub mod model;
 pub mod perturb;
+pub mod rank;
 pub mod sample;
 pub mod weights;

@@ -93,6 +93,8 @@ pub enum Mode {
     Pretrain,
     /// RL post-training: the ft decoder and the embodiment modules only (docs/METHOD.md §1).
     Rl,
+    /// A filtering-score fit: the score alone.
+    Score,
 }
 
 impl Mode {
@@ -106,6 +108,7 @@ impl Mode {
                 Part::Score,
             ],
             Mode::Rl => &[Part::Ft, Part::Embodiment],
+            Mode::Score => &[Part::Score],
         }
     }
 }
@@ -532,6 +535,28 @@ impl Policy {
             causal,
             embodiment_token: true,
         })
+    }
+
+    /// This policy with [`PolicyConfig::score_positions`] on: every variable copied, the new
+    /// position embedding zero, so every output is exactly what it was until the score
+    /// trains.
+    pub fn with_score_positions(&self) -> Result<Policy, PolicyError> {
+        let config = PolicyConfig {
+            score_positions: true,
+            ..self.config.clone()
+        };
+        let mut wider = Policy::new(config, &self.device)?;
+        wider.set_embodiment_token(self.embodiment_token());
+        let poisoned = || PolicyError::InvalidRequest("policy variable map lock poisoned".into());
+        let from = self.varmap.data().lock().map_err(|_| poisoned())?;
+        let to = wider.varmap.data().lock().map_err(|_| poisoned())?;
+        for (name, var) in to.iter() {
+            if let Some(source) = from.get(name) {
+                var.set(&source.as_tensor().detach())?;
+            }
+        }
+        drop(to);
+        Ok(wider)
     }
 
     /// The configuration the policy was built with.
