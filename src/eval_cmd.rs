@@ -270,7 +270,8 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
         "{} states: Spearman ρ(progress, Q) {}, ρ(progress, filtering score) {:.3} \
          (the label at the chunk's end: {:.3}, one macro step along: {:.3})\n\
          oracle chunk above the candidates by Q {}, by filtering score {:.3}, by progress {:.3}\n\
-         progress Δ (0.1 m cells): candidates {:.2}, oracle {:.2}; candidates blocked {:.3}; Q spread {}\n\
+         progress Δ (0.1 m cells): candidates {:.2}, oracle {:.2}, within a state's candidates \
+         ±{:.2}; candidates blocked {:.3}; Q spread {}\n\
          path length (m): candidates {:.2}, oracle {:.2}",
         r.states,
         opt(r.rho_q, 3),
@@ -282,6 +283,7 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
         r.oracle_above_progress,
         r.progress_candidates,
         r.progress_oracle,
+        r.progress_spread,
         r.blocked,
         opt(r.q_spread, 4),
         r.length_candidates,

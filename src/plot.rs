@@ -253,7 +253,10 @@ pub fn write_training_plots(metrics: &Path, out: &Path) -> Result<Vec<PathBuf>> 
         (
             "actor_loss",
             Axis::Log,
-            vec![(col(&["actor", "loss"]), BLUE)],
+            vec![
+                (col(&["actor", "loss"]), BLUE),
+                (col(&["actor", "anchor"]), ORANGE),
+            ],
         ),
         (
             "temperature",

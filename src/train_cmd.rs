@@ -150,6 +150,9 @@ impl TrainConfig {
                         lr_final: 1.5e-5,         // 1e-5
                         lr_decay_updates: 1000,   // 10,000
                         critic_only_updates: 400, // 100
+                        // Not in the paper: without it the update collapses the base to a
+                        // robot that stands still (RESULTS, tenth session).
+                        anchor: 10.0,
                         ..GqrmConfig::default()
                     },
                     replay_warmup: 8,     // 192

@@ -864,6 +864,8 @@ fn probe_critic_reports_a_deterministic_ranking_and_the_filtering_score_alone_of
     }
     // The oracle follows the least-cost path: its chunks gain ground on the cost-to-go.
     assert!(r["progress_oracle"].as_f64().unwrap() > 2.0, "{r}");
+    // The policy's candidates differ in how far they get.
+    assert!(r["progress_spread"].as_f64().unwrap() > 0.0, "{r}");
 
     // A base checkpoint has no critic: the filtering score's figures only.
     let pretrained = root.join("checkpoints/navdp-tiny.safetensors");

@@ -74,6 +74,10 @@ pub struct ProbeReport {
     pub length_oracle: f64,
     /// Mean within-state std of Q over the candidates.
     pub q_spread: Option<f64>,
+    /// Mean within-state std of Δ over the candidates in free space: the signal a critic
+    /// must resolve (×0.0075 per cost unit in macro reward for forward progress,
+    /// docs/METHOD.md §5 and §2).
+    pub progress_spread: f64,
 }
 
 /// The share of `others` strictly below `x` (ties count half).
@@ -134,6 +138,7 @@ struct StateStats {
     length_candidates: f64,
     length_oracle: f64,
     q_spread: Option<f64>,
+    progress_spread: f64,
 }
 
 /// Means over the states (ρ over the states where it is defined; the Q figures `None`
@@ -160,7 +165,15 @@ fn report(states: &[StateStats], with_critic: bool) -> ProbeReport {
         length_candidates: mean(|s| s.length_candidates),
         length_oracle: mean(|s| s.length_oracle),
         q_spread: with_critic.then(|| mean_defined(|s| s.q_spread)),
+        progress_spread: mean(|s| s.progress_spread),
     }
+}
+
+/// Population standard deviation (0 for an empty slice).
+fn std_dev(v: &[f64]) -> f64 {
+    let n = v.len().max(1) as f64;
+    let mean = v.iter().sum::<f64>() / n;
+    (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n).sqrt()
 }
 
 /// Probes `critic` (when there is one) and `policy`'s filtering head on the states of oracle
@@ -316,10 +329,8 @@ fn probe_env(
                 blocked: (n - finite.len()) as f64 / n as f64,
                 length_candidates: lengths[..n].iter().sum::<f64>() / n as f64,
                 length_oracle: lengths[n],
-                q_spread: qs.as_ref().map(|qs| {
-                    let q_mean = qs[..n].iter().sum::<f64>() / n as f64;
-                    (qs[..n].iter().map(|v| (v - q_mean).powi(2)).sum::<f64>() / n as f64).sqrt()
-                }),
+                q_spread: qs.as_ref().map(|qs| std_dev(&qs[..n])),
+                progress_spread: std_dev(&finite),
             });
         }
         env.step(&oracle_chunks)?;
@@ -339,5 +350,7 @@ mod tests {
         assert_eq!(point_at(&chunk, 10.0), [1.0, 2.0]);
         assert_eq!(path_length(&chunk), 3.0);
         assert_eq!(share_below(2.0, &[1.0, 2.0, 3.0, 0.0]), 0.625);
+        assert_eq!(std_dev(&[1.0, 3.0]), 1.0);
+        assert_eq!(std_dev(&[]), 0.0);
     }
 }

@@ -11,9 +11,10 @@
 //!
 //!   cargo run --release -p xnavdp-learner --example self_distill -- \
 //!       checkpoints/navdp-tiny.safetensors runs/quick/replay/shard-0.mcap sft|goal \
-//!       [updates] [lr] [rl|ft|embodiment]
+//!       [updates] [lr] [rl|ft|embodiment] [anchor]
 //!
-//! The last argument restricts which of the RL-trainable variables change.
+//! The third optional argument restricts which of the RL-trainable variables change; the
+//! fourth is the anchor's weight β (`learner.actor.anchor`, 0 = off).
 
 use anyhow::{Context, Result, bail};
 use candle_core::Var;
@@ -21,7 +22,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use xnavdp_learner::dump::read_transitions;
 use xnavdp_learner::gqrm::{
-    GqrmConfig, Groups, Method, candidate_weights, draw_groups, normalised_scores,
+    Anchor, GqrmConfig, Groups, Method, candidate_weights, draw_groups, normalised_scores,
     weighted_denoising_loss,
 };
 use xnavdp_learner::optim::{Adam, clip_grad_norm};
@@ -57,7 +58,8 @@ fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().collect();
     let [_, checkpoint, dump, mode, rest @ ..] = args.as_slice() else {
         bail!(
-            "usage: self_distill CHECKPOINT SHARD.mcap sft|goal [updates] [lr] [rl|ft|embodiment]"
+            "usage: self_distill CHECKPOINT SHARD.mcap sft|goal [updates] [lr] [rl|ft|embodiment] \
+             [anchor]"
         );
     };
     let method = match mode.as_str() {
@@ -67,7 +69,13 @@ fn main() -> Result<()> {
     };
     let updates: usize = rest.first().map_or(Ok(100), |s| s.parse())?;
     let lr: f64 = rest.get(1).map_or(Ok(3e-5), |s| s.parse())?;
+    let anchor_weight: f64 = rest.get(3).map_or(Ok(0.0), |s| s.parse())?;
     let policy = xnavdp_policy::load::load_policy(checkpoint.as_ref())?;
+    let start = policy.deep_copy()?;
+    let anchor = (anchor_weight > 0.0).then_some(Anchor {
+        start: &start,
+        weight: anchor_weight,
+    });
     let transitions = read_transitions(dump.as_ref())?;
     let envs = transitions
         .iter()
@@ -127,9 +135,11 @@ fn main() -> Result<()> {
             let z = normalised_scores(&q, &config);
             let w = candidate_weights(&q, &z, config.temperature, &config, &mut rng);
             let slots = states.len() * config.top_k;
-            if let Some(l) = weighted_denoising_loss(&policy, &groups, &w, slots, rng.random())? {
-                loss = f64::from(l.to_scalar::<f32>()?);
-                let mut grads = l.backward()?;
+            if let Some(l) =
+                weighted_denoising_loss(&policy, &groups, &w, slots, rng.random(), anchor)?
+            {
+                loss = f64::from(l.total.to_scalar::<f32>()?);
+                let mut grads = l.total.backward()?;
                 clip_grad_norm(&mut grads, &vars, config.grad_clip)?;
                 opt.step(&grads, lr)?;
             }

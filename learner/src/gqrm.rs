@@ -133,6 +133,9 @@ pub struct GqrmConfig {
     pub critic_only_updates: u64,
     pub actor_every: u64,
     pub targets: Targets,
+    /// β_anchor: weight of the trust region toward the frozen starting policy, β ‖ε_ft(x_k)
+    /// − ε_start(x_k)‖² on the same noised candidates as the loss (0 = off, the paper).
+    pub anchor: f64,
 }
 
 impl Default for GqrmConfig {
@@ -158,6 +161,7 @@ impl Default for GqrmConfig {
             grad_clip: 5.0,
             critic_only_updates: 100,
             actor_every: 2,
+            anchor: 0.0,
             targets: Targets::Explore,
         }
     }
@@ -199,6 +203,12 @@ impl GqrmConfig {
         if !(self.score_scale > 0.0 && self.score_clip > 0.0 && self.score_eps > 0.0) {
             return Err("gqrm: score_scale, score_clip and score_eps must be positive".into());
         }
+        if !(self.anchor >= 0.0 && self.anchor.is_finite()) {
+            return Err(format!(
+                "gqrm: anchor {} must be a finite weight >= 0",
+                self.anchor
+            ));
+        }
         Ok(())
     }
 }
@@ -230,6 +240,8 @@ pub struct ActorStats {
     /// critic that prefers short chunks shows here before the robot stops moving.
     pub length_all: f64,
     pub length_kept: f64,
+    /// The anchor's term of the loss (included in `loss`; 0 when off).
+    pub anchor: f64,
 }
 
 impl ActorStats {
@@ -249,6 +261,7 @@ impl ActorStats {
         self.backward_kept += o.backward_kept;
         self.length_all += o.length_all;
         self.length_kept += o.length_kept;
+        self.anchor += o.anchor;
     }
 
     /// The mean over the `updates` summed by [`ActorStats::add`].
@@ -269,6 +282,7 @@ impl ActorStats {
             backward_kept: self.backward_kept / n,
             length_all: self.length_all / n,
             length_kept: self.length_kept / n,
+            anchor: self.anchor / n,
         }
     }
 }
@@ -469,15 +483,32 @@ impl Groups {
     }
 }
 
+/// The trust region of [`weighted_denoising_loss`]: the frozen starting policy and β.
+#[derive(Clone, Copy)]
+pub struct Anchor<'a> {
+    pub start: &'a Policy,
+    pub weight: f64,
+}
+
+/// The actor loss and, within it, the anchor's term.
+pub struct ActorLoss {
+    pub total: Tensor,
+    pub anchor: f64,
+}
+
 /// eq. weighted_rsm on the ft path: Σ_{k < finetuned_steps} Σ w ‖ε_ft(x_k) − ε‖² / slots
-/// over the candidates with positive weight; `None` when no candidate has one.
+/// over the candidates with positive weight, plus with an anchor β Σ ‖ε_ft(x_k) −
+/// ε_start(x_k)‖² / slots over the same rows, x_k and k (docs/METHOD.md §3, "Anchor"): zero
+/// while the policy is its start, then the pull back toward it. `None` when no candidate
+/// has a weight.
 pub fn weighted_denoising_loss(
     policy: &Policy,
     groups: &Groups,
     weights: &[Vec<f64>],
     slots: usize,
     seed: u64,
-) -> Result<Option<Tensor>, PolicyError> {
+    anchor: Option<Anchor<'_>>,
+) -> Result<Option<ActorLoss>, PolicyError> {
     let device = policy.device();
     let n = groups.candidates;
     let kept: Vec<(usize, usize, f64)> = weights
@@ -516,17 +547,38 @@ pub fn weighted_denoising_loss(
     let eps = Tensor::from_vec(eps, x0.dims(), device)?;
     let ddpm = policy.ddpm();
     let mut loss: Option<Tensor> = None;
+    let mut anchor_sum: Option<Tensor> = None;
+    let add = |acc: Option<Tensor>, term: Tensor| -> Result<Tensor, PolicyError> {
+        Ok(match acc {
+            Some(acc) => (acc + term)?,
+            None => term,
+        })
+    };
     for k in 0..policy.config().finetuned_steps {
         let x_k = ddpm.add_noise(&x0, &eps, k)?;
         let pred = policy.epsilon(&x_k, k, &memory, &ids, true)?;
+        if let Some(a) = anchor {
+            // The encoders are frozen in RL, so the start reads the same memory.
+            let start = a.start.epsilon(&x_k, k, &memory, &ids, true)?.detach();
+            let gap = (&pred - start)?.sqr()?.mean((1, 2))?.sum_all()?;
+            anchor_sum = Some(add(anchor_sum, (gap * a.weight)?)?);
+        }
         let per = (pred - &eps)?.sqr()?.mean((1, 2))?;
-        let term = (per * &w)?.sum_all()?;
-        loss = Some(match loss {
-            Some(acc) => (acc + term)?,
-            None => term,
-        });
+        loss = Some(add(loss, (per * &w)?.sum_all()?)?);
     }
-    Ok(loss.map(|l| l / slots.max(1) as f64).transpose()?)
+    let slots = slots.max(1) as f64;
+    let Some(loss) = loss else {
+        return Ok(None);
+    };
+    let (total, anchor) = match anchor_sum {
+        Some(a) => {
+            let a = (a / slots)?;
+            let value = f64::from(a.to_scalar::<f32>()?);
+            (((loss / slots)? + a)?, value)
+        }
+        None => ((loss / slots)?, 0.0),
+    };
+    Ok(Some(ActorLoss { total, anchor }))
 }
 
 /// The actor side of [`crate::update::Gqrm`]: its Adam and λ.
@@ -536,6 +588,8 @@ pub struct ActorUpdate {
     pub log_temperature: f64,
     pub config: GqrmConfig,
     pub perturb: PerturbConfig,
+    /// A frozen copy of the policy the update started from, when `config.anchor` > 0.
+    start: Option<Policy>,
 }
 
 /// One shard's groups with their scores, then their weights and loss noise seed.
@@ -550,12 +604,15 @@ struct Scored {
 struct ShardPart {
     grads: Option<GradStore>,
     loss: f64,
+    anchor: f64,
     q: Vec<Vec<f32>>,
     weights: Vec<Vec<f64>>,
     shapes: Vec<Vec<Shape>>,
 }
 
 impl ActorUpdate {
+    /// The update of `policy` as it is now; with an anchor, this is the start it is pulled
+    /// back toward (the learner builds it from the base checkpoint, before any resume).
     pub fn new(
         policy: &Policy,
         config: GqrmConfig,
@@ -571,11 +628,17 @@ impl ActorUpdate {
                 ..perturb
             },
         };
+        let start = if config.anchor > 0.0 {
+            Some(policy.deep_copy()?)
+        } else {
+            None
+        };
         Ok(ActorUpdate {
             opt: Adam::new(policy.trainable_vars(Mode::Rl)?, Default::default())?,
             log_temperature: config.temperature.ln(),
             config,
             perturb,
+            start,
         })
     }
 
@@ -634,18 +697,28 @@ impl ActorUpdate {
             s.weights = candidate_weights(&s.q, &s.z, temperature, c, rng);
             s.seed = rng.random();
         }
+        let anchor = self.start.as_ref().map(|start| Anchor {
+            start,
+            weight: c.anchor,
+        });
         let parts: Vec<ShardPart> = scored
             .into_par_iter()
             .map(|s| {
                 let slots = s.q.len() * c.top_k;
-                let loss = weighted_denoising_loss(policy, &s.groups, &s.weights, slots, s.seed)?;
-                let (grads, loss) = match loss {
-                    Some(l) => (Some(l.backward()?), f64::from(l.to_scalar::<f32>()?)),
-                    None => (None, 0.0),
+                let loss =
+                    weighted_denoising_loss(policy, &s.groups, &s.weights, slots, s.seed, anchor)?;
+                let (grads, loss, anchor) = match loss {
+                    Some(l) => (
+                        Some(l.total.backward()?),
+                        f64::from(l.total.to_scalar::<f32>()?),
+                        l.anchor,
+                    ),
+                    None => (None, 0.0, 0.0),
                 };
                 Ok(ShardPart {
                     grads,
                     loss,
+                    anchor,
                     shapes: s.groups.shapes(policy.config().action_scale)?,
                     q: s.q,
                     weights: s.weights,
@@ -666,6 +739,7 @@ impl ActorUpdate {
         let mut grads = Vec::new();
         for p in parts {
             stats.loss += p.loss / shards_n;
+            stats.anchor += p.anchor / shards_n;
             for (w, shape) in p.weights.iter().flatten().zip(p.shapes.iter().flatten()) {
                 all_n += 1;
                 behind_all += usize::from(shape.behind);
@@ -894,6 +968,17 @@ mod tests {
         }
     }
 
+    /// One env's shard of ten states: the three robots in turn, depths 1.0 to 2.8 m.
+    fn ten_state_shard() -> Shard {
+        let mut shard = Shard::new(1, 20);
+        for seq in 0..10 {
+            let mut t = state((seq % 3) as u32, 1.0 + seq as f32 * 0.2, [2.0, 1.0]);
+            t.header.sequence = seq;
+            shard.push(&t);
+        }
+        shard
+    }
+
     #[test]
     fn unperturbed_targets_are_the_goal_samples_as_drawn() {
         let policy = Policy::new(PolicyConfig::tiny(), &Device::Cpu).unwrap();
@@ -929,12 +1014,7 @@ mod tests {
         // As load_policy leaves it for a checkpoint that does not turn the token on.
         policy.set_embodiment_token(false);
         let critic = TwinCritic::new(&config, 3, &Device::Cpu).unwrap();
-        let mut shard = Shard::new(1, 20);
-        for seq in 0..10 {
-            let mut t = state((seq % 3) as u32, 1.0 + seq as f32 * 0.2, [2.0, 1.0]);
-            t.header.sequence = seq;
-            shard.push(&t);
-        }
+        let shard = ten_state_shard();
         let before: Vec<(String, Vec<f32>)> = {
             let data = policy.varmap().data().lock().unwrap();
             data.iter()
@@ -985,6 +1065,76 @@ mod tests {
             changed_ft += usize::from(moved && name.starts_with("ft."));
         }
         assert!(changed_ft > 0, "no ft parameter moved");
+    }
+
+    /// The anchor's term is zero while the policy is its start (so the first update is the
+    /// unanchored one), then holds the fine-tuned decoder near the start where SFT on the
+    /// policy's own samples walks away from it.
+    #[test]
+    fn the_anchor_is_zero_at_the_start_and_holds_the_update_near_it() {
+        let config = PolicyConfig::tiny();
+        let critic = TwinCritic::new(&config, 3, &Device::Cpu).unwrap();
+        let shard = ten_state_shard();
+        let ft = |p: &Policy| -> Vec<f32> {
+            let data = p.varmap().data().lock().unwrap();
+            let mut named: Vec<_> = data.iter().filter(|(n, _)| n.starts_with("ft.")).collect();
+            named.sort_by(|a, b| a.0.cmp(b.0));
+            named
+                .iter()
+                .flat_map(|(_, v)| {
+                    v.as_tensor()
+                        .flatten_all()
+                        .unwrap()
+                        .to_vec1::<f32>()
+                        .unwrap()
+                })
+                .collect()
+        };
+        let run = |anchor: f64| -> (f64, Vec<ActorStats>) {
+            let policy = Policy::new(config.clone(), &Device::Cpu).unwrap();
+            let start = ft(&policy);
+            let gqrm = GqrmConfig {
+                method: Method::Sft,
+                candidates: 8,
+                samples: 4,
+                states: 4,
+                top_k: 3,
+                lr: 1e-3,
+                lr_final: 1e-3,
+                anchor,
+                ..GqrmConfig::default()
+            };
+            let none = PerturbConfig::named("none").unwrap();
+            let mut update = ActorUpdate::new(&policy, gqrm, none).unwrap();
+            let mut rng = ChaCha8Rng::seed_from_u64(4);
+            let stats: Vec<ActorStats> = (0..20)
+                .map(|_| update.step(&policy, &critic, &[&shard], &mut rng).unwrap())
+                .collect();
+            let moved = ft(&policy)
+                .iter()
+                .zip(&start)
+                .map(|(a, b)| f64::from(a - b).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            (moved, stats)
+        };
+        let (free, free_stats) = run(0.0);
+        let (held, held_stats) = run(100.0);
+        assert!(free_stats.iter().all(|s| s.anchor == 0.0));
+        assert!(
+            held_stats[0].anchor.abs() < 1e-9,
+            "{}",
+            held_stats[0].anchor
+        );
+        assert!(
+            (held_stats[0].loss - free_stats[0].loss).abs() < 1e-6,
+            "first updates differ: {} vs {}",
+            held_stats[0].loss,
+            free_stats[0].loss
+        );
+        assert!(held_stats[19].anchor > 0.0);
+        println!("ft moved {free:.4} free, {held:.4} anchored");
+        assert!(held < 0.5 * free, "anchored {held} vs free {free}");
     }
 
     /// A toy bimodal problem: one state whose expert chunks go left or right with equal
@@ -1067,8 +1217,9 @@ mod tests {
             let z = normalised_scores(&q, &no_perturbation);
             let w = candidate_weights(&q, &z, 1.0, &no_perturbation, &mut rng);
             let slots = states.len() * no_perturbation.top_k;
-            if let Some(loss) = weighted_denoising_loss(&policy, &g, &w, slots, step).unwrap() {
-                let mut grads = loss.backward().unwrap();
+            if let Some(loss) = weighted_denoising_loss(&policy, &g, &w, slots, step, None).unwrap()
+            {
+                let mut grads = loss.total.backward().unwrap();
                 clip_grad_norm(&mut grads, &vars, 5.0).unwrap();
                 // 2e-3 (Adam's first steps move every weight by about the rate) wrecks the
                 // ft decoder of a well-fit base within 5 updates: all samples then end left.

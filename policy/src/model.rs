@@ -541,22 +541,32 @@ impl Policy {
     /// position embedding zero, so every output is exactly what it was until the score
     /// trains.
     pub fn with_score_positions(&self) -> Result<Policy, PolicyError> {
-        let config = PolicyConfig {
+        self.copied_into(PolicyConfig {
             score_positions: true,
             ..self.config.clone()
-        };
-        let mut wider = Policy::new(config, &self.device)?;
-        wider.set_embodiment_token(self.embodiment_token());
+        })
+    }
+
+    /// An independent copy: every variable copied, none shared, so training one leaves the
+    /// other as it was (the actor update's frozen anchor, docs/METHOD.md §3).
+    pub fn deep_copy(&self) -> Result<Policy, PolicyError> {
+        self.copied_into(self.config.clone())
+    }
+
+    /// A new policy of `config` whose variables take this one's values where both have them.
+    fn copied_into(&self, config: PolicyConfig) -> Result<Policy, PolicyError> {
+        let mut copy = Policy::new(config, &self.device)?;
+        copy.set_embodiment_token(self.embodiment_token());
         let poisoned = || PolicyError::InvalidRequest("policy variable map lock poisoned".into());
         let from = self.varmap.data().lock().map_err(|_| poisoned())?;
-        let to = wider.varmap.data().lock().map_err(|_| poisoned())?;
+        let to = copy.varmap.data().lock().map_err(|_| poisoned())?;
         for (name, var) in to.iter() {
             if let Some(source) = from.get(name) {
                 var.set(&source.as_tensor().detach())?;
             }
         }
         drop(to);
-        Ok(wider)
+        Ok(copy)
     }
 
     /// The configuration the policy was built with.
