@@ -498,7 +498,7 @@ pub struct ActorLoss {
 
 /// eq. weighted_rsm on the ft path: Σ_{k < finetuned_steps} Σ w ‖ε_ft(x_k) − ε‖² / slots
 /// over the candidates with positive weight, plus with an anchor β Σ ‖ε_ft(x_k) −
-/// ε_start(x_k)‖² / slots over the same rows, x_k and k (docs/METHOD.md §3, "Anchor"): zero
+/// ε_start(x_k)‖² / slots over the same rows, x_k and k (docs/METHOD.md §4, "Anchor"): zero
 /// while the policy is its start, then the pull back toward it. `None` when no candidate
 /// has a weight.
 pub fn weighted_denoising_loss(

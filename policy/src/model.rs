@@ -548,7 +548,7 @@ impl Policy {
     }
 
     /// An independent copy: every variable copied, none shared, so training one leaves the
-    /// other as it was (the actor update's frozen anchor, docs/METHOD.md §3).
+    /// other as it was (the actor update's frozen anchor, docs/METHOD.md §4).
     pub fn deep_copy(&self) -> Result<Policy, PolicyError> {
         self.copied_into(self.config.clone())
     }
