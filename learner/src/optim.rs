@@ -123,6 +123,15 @@ pub fn linear_decay(lr: f64, lr_final: f64, t: f64, span: f64) -> f64 {
     lr + (lr_final - lr) * frac
 }
 
+/// Linear warm-up to `lr` over `warmup` steps, then [`linear_decay`] to `lr_final` at `steps`.
+pub fn warmup_then_decay(lr: f64, lr_final: f64, warmup: usize, steps: usize, step: usize) -> f64 {
+    if step < warmup {
+        return lr * (step + 1) as f64 / warmup as f64;
+    }
+    let span = steps.saturating_sub(warmup) as f64;
+    linear_decay(lr, lr_final, (step - warmup) as f64, span)
+}
+
 /// The all-reduce mean of DDP: the elementwise mean over `parts` of each variable's
 /// gradient (a variable missing from a part counts as a zero there).
 pub fn mean_gradients(parts: Vec<GradStore>, vars: &[Var]) -> candle_core::Result<GradStore> {

@@ -16,7 +16,7 @@ use xnavdp_policy::diffusion::{standard_normal, waypoints_to_network};
 use xnavdp_policy::model::{Mode, Policy};
 use xnavdp_policy::rank::mean_within_state;
 
-use crate::optim::{Adam, AdamConfig, clip_grad_norm, linear_decay};
+use crate::optim::{Adam, AdamConfig, clip_grad_norm, warmup_then_decay};
 
 /// Hyperparameters of pretraining.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -78,11 +78,7 @@ pub enum ScoreLoss {
 impl PretrainConfig {
     /// The learning rate at `step` (warm-up, then linear decay).
     pub fn lr_at(&self, step: usize) -> f64 {
-        if step < self.warmup {
-            return self.lr * (step + 1) as f64 / self.warmup as f64;
-        }
-        let span = self.steps.saturating_sub(self.warmup) as f64;
-        linear_decay(self.lr, self.lr_final, (step - self.warmup) as f64, span)
+        warmup_then_decay(self.lr, self.lr_final, self.warmup, self.steps, step)
     }
 }
 
@@ -440,13 +436,6 @@ pub fn fit_score(
             data.width, data.height, c.depth_width, c.depth_height
         )));
     }
-    let schedule = PretrainConfig {
-        steps: config.steps,
-        lr: config.lr,
-        lr_final: config.lr_final,
-        warmup: config.warmup,
-        ..PretrainConfig::default()
-    };
     let vars = policy.trainable_vars(Mode::Score)?;
     let mut opt = Adam::new(vars.clone(), AdamConfig::default())?;
     let device = policy.device().clone();
@@ -499,7 +488,14 @@ pub fn fit_score(
         let loss = score_loss(config.loss, &predicted, &labels, m, config.temperature)?;
         let mut grads = loss.backward()?;
         clip_grad_norm(&mut grads, &vars, config.grad_clip)?;
-        opt.step(&grads, schedule.lr_at(step))?;
+        let lr = warmup_then_decay(
+            config.lr,
+            config.lr_final,
+            config.warmup,
+            config.steps,
+            step,
+        );
+        opt.step(&grads, lr)?;
         let value = loss.to_scalar::<f32>()?;
         fit.losses.push(value);
         let rho = if (step + 1) % config.validate_every == 0 || step + 1 == config.steps {
