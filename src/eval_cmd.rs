@@ -226,12 +226,10 @@ pub struct ProbeArgs {
 
 pub fn probe(args: ProbeArgs) -> Result<()> {
     let policy = load_policy(&args.checkpoint)?;
-    let has_critic = checkpoint::read_meta(&args.checkpoint)?
-        .parts
-        .iter()
-        .any(|p| p == "critic");
-    let critic = if has_critic {
-        let critic = TwinCritic::new(policy.config(), 0, policy.device())?;
+    let meta = checkpoint::read_meta(&args.checkpoint)?;
+    let critic = if meta.parts.iter().any(|p| p == "critic") {
+        let privileged = TwinCritic::names_read_cost_to_go(meta.shapes.keys().map(String::as_str));
+        let critic = TwinCritic::build(policy.config(), privileged, 0, policy.device())?;
         checkpoint::load_parts_into(&args.checkpoint, critic.varmap(), &["critic"])
             .with_context(|| format!("cannot load the critic of {}", args.checkpoint.display()))?;
         Some(critic)
@@ -249,7 +247,7 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
     };
     eprintln!(
         "probing {} of {} on oracle rollouts: {} scenes of each kind x {} robots x {} envs x {} decisions…",
-        if has_critic {
+        if critic.is_some() {
             "the critic and the filtering score"
         } else {
             "the filtering score (no critic in this checkpoint)"

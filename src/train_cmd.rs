@@ -303,7 +303,7 @@ pub fn actor(args: ActorArgs) -> Result<()> {
         scene: entry.generate(),
         checkpoint: &start_checkpoint(&args.run_dir, &config),
         critic_seed: critic_seed(&config),
-        critic_init: config.learner.critic.init,
+        critic: config.learner.critic.spec(),
         seed: config
             .seed
             .wrapping_mul(1_000_003)
@@ -338,7 +338,7 @@ pub fn learner(args: LearnerArgs) -> Result<()> {
         round_steps: config.actor.round_steps,
         pretrained: &start_checkpoint(&args.run_dir, &config),
         critic_seed: critic_seed(&config),
-        critic_init: config.learner.critic.init,
+        critic: config.learner.critic.spec(),
         seed: config.seed,
         run_dir: &args.run_dir,
         max_updates: config.max_updates,

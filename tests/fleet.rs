@@ -512,6 +512,7 @@ fn malformed_records_are_rejected_and_counted_and_the_learner_carries_on() {
             reward: -0.5,
             terms: RewardTerms::default(),
             steps: 30,
+            cost_to_go: [0.0; xnavdp_shm_protocol::COST_PATCH_CELLS],
         }
     };
     // Wait for the learner's subscriber before sending.

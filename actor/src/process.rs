@@ -24,7 +24,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use xnavdp_policy::config::PolicyError;
-use xnavdp_policy::critic::{CriticInit, TwinCritic};
+use xnavdp_policy::critic::{CriticSpec, TwinCritic};
 use xnavdp_policy::load::{LoadError, load_policy};
 use xnavdp_policy::model::Policy;
 use xnavdp_policy::perturb::{
@@ -35,8 +35,8 @@ use xnavdp_policy::weights;
 use xnavdp_scenes::{RobotId, SceneSpec};
 use xnavdp_shm_protocol::services::{self, IpcError, ipc};
 use xnavdp_shm_protocol::{
-    CHUNK_LEN, CONTROL_SHUTDOWN, DEPTH_PIXELS, Heartbeat, RecordHeader, RewardTerms, ServiceLimits,
-    ServiceNames, Transition, flags, validate_weights,
+    CHUNK_LEN, CONTROL_SHUTDOWN, COST_PATCH_CELLS, DEPTH_PIXELS, Heartbeat, RecordHeader,
+    RewardTerms, ServiceLimits, ServiceNames, Transition, flags, validate_weights,
 };
 
 use xnavdp_env::embodiment::Embodiment;
@@ -159,8 +159,8 @@ pub struct ActorRun<'a> {
     pub checkpoint: &'a Path,
     /// Seeds the critics' initialisation: the learner uses the same.
     pub critic_seed: u64,
-    /// How the critics start (the learner uses the same).
-    pub critic_init: CriticInit,
+    /// How the critics start and what they read (the learner uses the same).
+    pub critic: CriticSpec,
     pub seed: u64,
     /// The first sequence number: a restarted actor continues above its predecessor's.
     pub sequence_start: u64,
@@ -304,18 +304,21 @@ impl Brain {
     }
 }
 
-/// min(Q1, Q2) of `chunks` (network units, grouped per state) for the states' memory.
+/// min(Q1, Q2) of `chunks` (network units, grouped per state) for the states' memory
+/// (with their privileged patches when the critic reads them).
 fn q_values(
     brain: &Brain,
     depth: &Tensor,
     goals: &Tensor,
+    patches: Option<&Tensor>,
     chunks: &[Vec<[[f32; 2]; CHUNK_LEN]>],
 ) -> Result<Vec<Vec<f32>>, ActorError> {
     let n = chunks.first().map_or(0, Vec::len);
-    let memory = brain
-        .policy
-        .encode_observation(depth, Some(goals))?
-        .repeat_interleave(n)?;
+    let mut memory = brain.policy.encode_observation(depth, Some(goals))?;
+    if let Some(p) = patches {
+        memory = memory.with_cost_to_go(p.clone())?;
+    }
+    let memory = memory.repeat_interleave(n)?;
     let flat: Vec<f32> = chunks
         .iter()
         .flatten()
@@ -351,7 +354,7 @@ pub fn run_actor(run: ActorRun<'_>) -> Result<ActorSummary, ActorError> {
             pc.depth_width, pc.depth_height
         )));
     }
-    let critic = TwinCritic::for_policy(&policy, run.critic_seed, run.critic_init)?;
+    let critic = TwinCritic::for_policy(&policy, run.critic_seed, run.critic)?;
     let vars = weights::broadcast_vars(&policy, &critic)?;
     let blob_len = weights::byte_len(&vars) as u64;
     let mut brain = Brain {
@@ -371,6 +374,7 @@ pub fn run_actor(run: ActorRun<'_>) -> Result<ActorSummary, ActorError> {
     let robot = c.robot_at(run.actor_id, 0);
     let mut env_config = c.env.clone();
     env_config.render_depth = true;
+    env_config.cost_to_go_patch = run.critic.cost_to_go;
     env_config.seed = run.seed;
     let mut env = VecEnv::new(run.scene.clone(), env_config, &[Embodiment::builtin(robot)])?;
     let m = env.len();
@@ -585,7 +589,12 @@ fn write_observation(t: &mut Transition, o: &Observation, (p, yaw): ([f64; 2], f
     t.pose = [p[0] as f32, p[1] as f32, yaw as f32];
     let n = o.depth.len().min(DEPTH_PIXELS);
     t.depth[..n].copy_from_slice(&o.depth[..n]);
+    let n = o.cost_to_go.len().min(COST_PATCH_CELLS);
+    t.cost_to_go[..n].copy_from_slice(&o.cost_to_go[..n]);
 }
+
+// The record's patch is the policy crate's patch.
+const _: () = assert!(xnavdp_policy::cost_to_go::CELLS == COST_PATCH_CELLS);
 
 fn write_transition(
     t: &mut Transition,
@@ -659,8 +668,19 @@ fn decide(
             .map(|cs| cs.iter().map(|ch| network_units(ch, scale)).collect())
             .collect()
     };
-    let q_goal = q_values(brain, &depth, &goals, &units(&goal))?;
-    let q_pert = q_values(brain, &depth, &goals, &units(&perturbed))?;
+    let patches = if brain.critic.reads_cost_to_go() {
+        let flat: Vec<f32> = obs.iter().flat_map(|o| o.cost_to_go.clone()).collect();
+        if flat.len() != b * COST_PATCH_CELLS {
+            return Err(ActorError::Config(
+                "the critic reads the cost-to-go patch and the env renders none".into(),
+            ));
+        }
+        Some(Tensor::from_vec(flat, (b, COST_PATCH_CELLS), device)?)
+    } else {
+        None
+    };
+    let q_goal = q_values(brain, &depth, &goals, patches.as_ref(), &units(&goal))?;
+    let q_pert = q_values(brain, &depth, &goals, patches.as_ref(), &units(&perturbed))?;
     Ok((0..b)
         .map(|i| {
             let eval = c.eval_every > 0 && episode_index[i] % c.eval_every == c.eval_every - 1;

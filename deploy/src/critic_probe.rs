@@ -15,6 +15,7 @@ use xnavdp_env::embodiment::Embodiment;
 use xnavdp_env::oracle::Oracle;
 use xnavdp_env::progress::{JobCounter, Progress};
 use xnavdp_env::vec_env::{EnvConfig, EnvError, VecEnv};
+use xnavdp_policy::cost_to_go;
 use xnavdp_policy::critic::TwinCritic;
 use xnavdp_policy::model::Policy;
 use xnavdp_policy::perturb::{chunks_of, network_units};
@@ -201,6 +202,7 @@ pub fn probe(
             let env_config = EnvConfig {
                 envs: config.envs,
                 render_depth: true,
+                cost_to_go_patch: critic.is_some_and(TwinCritic::reads_cost_to_go),
                 seed: config.seed.wrapping_mul(7919).wrapping_add(k as u64),
                 ..EnvConfig::default()
             };
@@ -255,10 +257,17 @@ fn probe_env(
             .flatten()
             .collect();
         let x = Tensor::from_vec(flat, (b * per_state, H, 2), &device).map_err(env_err)?;
-        let memory = samples
-            .memory
-            .repeat_interleave(per_state)
-            .map_err(env_err)?;
+        let mut memory = samples.memory.clone();
+        if critic.is_some_and(TwinCritic::reads_cost_to_go) {
+            let flat: Vec<f32> = env
+                .observations()
+                .iter()
+                .flat_map(|o| o.cost_to_go.clone())
+                .collect();
+            let patch = Tensor::from_vec(flat, (b, cost_to_go::CELLS), &device).map_err(env_err)?;
+            memory = memory.with_cost_to_go(patch).map_err(env_err)?;
+        }
+        let memory = memory.repeat_interleave(per_state).map_err(env_err)?;
         let q = critic
             .map(|critic| {
                 critic

@@ -16,6 +16,7 @@ use rapier3d::prelude::{
     Pose, RigidBodyBuilder, RigidBodyHandle, Rotation, Vector,
 };
 use serde::{Deserialize, Serialize};
+use xnavdp_policy::cost_to_go;
 use xnavdp_scenes::astar::{CostGrid, CostToGo, MOVES};
 use xnavdp_scenes::camera::{CameraPose, DepthCamera};
 use xnavdp_scenes::episode::{Episode, EpisodeConfig, sample_episodes};
@@ -49,6 +50,9 @@ pub struct EnvConfig {
     pub chunk: ChunkConfig,
     /// Render depth observations; off for runs that plan from the map (oracle, benchmarks).
     pub render_depth: bool,
+    /// Fill each observation's privileged cost-to-go patch (training critics only,
+    /// docs/METHOD.md §3, "Privileged input").
+    pub cost_to_go_patch: bool,
     /// Seeds episode draws, tracking noise and biases.
     pub seed: u64,
 }
@@ -64,6 +68,7 @@ impl Default for EnvConfig {
             reward: RewardConfig::default(),
             chunk: ChunkConfig::default(),
             render_depth: true,
+            cost_to_go_patch: false,
             seed: 0,
         }
     }
@@ -101,6 +106,9 @@ pub struct Observation {
     /// The goal in the robot frame (x forward, y left), metres.
     pub goal: [f32; 2],
     pub embodiment: RobotId,
+    /// The oracle's cost-to-go around the robot (`xnavdp_policy::cost_to_go`), with
+    /// [`EnvConfig::cost_to_go_patch`]; empty otherwise. Never a policy input.
+    pub cost_to_go: Vec<f32>,
 }
 
 /// The state a time-out left the robot in.
@@ -611,7 +619,9 @@ impl VecEnv {
     fn render_missing(&mut self) {
         let poses: Vec<([f64; 2], f64)> = self.poses();
         let caster = &self.caster;
+        let assets = &self.assets;
         let render = self.config.render_depth;
+        let patch = self.config.cost_to_go_patch;
         use rayon::prelude::*;
         self.slots
             .par_iter_mut()
@@ -630,12 +640,22 @@ impl VecEnv {
                         .expect("depth buffer sized for the camera");
                 }
                 let goal = Frame::new(p, yaw).to_robot(slot.episode.goal);
+                let cost_to_go = if patch {
+                    let map = &assets[&e.id].map;
+                    let field = &slot.progress_field;
+                    cost_to_go::patch(p, yaw, map.geometry().resolution, |q| {
+                        field_value(map, field, q)
+                    })
+                } else {
+                    Vec::new()
+                };
                 slot.observation = Some(Observation {
                     depth,
                     width: camera.intrinsics.width,
                     height: camera.intrinsics.height,
                     goal: [goal[0] as f32, goal[1] as f32],
                     embodiment: e.id,
+                    cost_to_go,
                 });
             });
     }

@@ -349,3 +349,44 @@ fn an_episode_trace_holds_the_driven_path_and_world_frame_chunks() {
         );
     }
 }
+
+#[test]
+fn the_privileged_patch_reads_the_cost_to_go_around_the_robot_only_when_asked() {
+    use xnavdp_policy::cost_to_go::{CELLS, lookup, point};
+    let (start, goal) = ([2.0, 3.0], [5.0, 3.0]);
+    let plain = env_with(RobotId::Dingo, 1, &[episode(start, 0.0, goal)]);
+    assert!(plain.observations()[0].cost_to_go.is_empty());
+
+    let config = EnvConfig {
+        cost_to_go_patch: true,
+        ..room_config(2)
+    };
+    let episodes = [
+        episode(start, 0.0, goal),
+        episode(start, std::f64::consts::PI, goal),
+    ];
+    let mut env = env_from(config, RobotId::Dingo, &episodes);
+    let resolution = env.robot_map(RobotId::Dingo).unwrap().geometry().resolution;
+    let obs = env.observations();
+    let (facing, away) = (obs[0].cost_to_go.clone(), obs[1].cost_to_go.clone());
+    assert_eq!(facing.len(), CELLS);
+    // Exactly the env's own progress field at each cell, relative to the robot, in metres.
+    let own = env.cost_to_goal(0);
+    for (i, j) in [(8, 8), (12, 8), (3, 11), (16, 0)] {
+        let q = point(i, j);
+        let world = [start[0] + q[0], start[1] + q[1]];
+        let expected = ((env.cost_to_goal_at(0, world) - own) * resolution).clamp(-3.0, 3.0);
+        let got = f64::from(facing[i * 17 + j]);
+        assert!(
+            (got - expected).abs() < 1e-4,
+            "cell ({i}, {j}): {got} vs {expected}"
+        );
+    }
+    // 1.5 m toward the goal is about 1.5 m of path saved; turned around, it is behind
+    // (the same point, to the field's 0.05 m cells: points on a cell border may fall
+    // either side for the robot and for the point).
+    let ahead = lookup(&facing, [1.5, 0.0]);
+    assert!((-1.8..-1.4).contains(&ahead), "{ahead}");
+    assert!((lookup(&away, [-1.5, 0.0]) - ahead).abs() < 0.15);
+    assert!(lookup(&away, [1.5, 0.0]) > 1.4);
+}

@@ -93,6 +93,7 @@ pub fn ipc_rates(n: usize, weight_bytes: usize) -> Result<IpcRates, String> {
         reward: 0.0,
         terms: RewardTerms::default(),
         steps: 30,
+        cost_to_go: [0.0; xnavdp_shm_protocol::COST_PATCH_CELLS],
     };
     let bytes = std::mem::size_of::<Transition>();
     let run_id = u64::from(std::process::id()) << 32 | 0xbe_c4;

@@ -13,11 +13,13 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use xnavdp_policy::config::PolicyError;
-use xnavdp_policy::critic::{CriticInit, TwinCritic};
+use xnavdp_policy::critic::{CriticInit, CriticSpec, TwinCritic};
 use xnavdp_policy::diffusion::waypoints_to_network;
 use xnavdp_policy::model::Policy;
 use xnavdp_policy::sample::sample;
-use xnavdp_shm_protocol::{CHUNK_LEN, DEPTH_HEIGHT, DEPTH_PIXELS, DEPTH_WIDTH, Transition};
+use xnavdp_shm_protocol::{
+    CHUNK_LEN, COST_PATCH_CELLS, DEPTH_HEIGHT, DEPTH_PIXELS, DEPTH_WIDTH, Transition,
+};
 
 use crate::optim::{Adam, clip_grad_norm, linear_decay, mean_gradients};
 use crate::replay::{Sampled, Shard};
@@ -40,6 +42,9 @@ pub struct CriticConfig {
     pub minibatch: usize,
     /// How the critics start: fresh (default) or copies of the base's filtering score.
     pub init: CriticInit,
+    /// Give the critics the oracle's cost-to-go around the robot, a privileged input for
+    /// training only (docs/METHOD.md §3, "Privileged input"); off by default.
+    pub cost_to_go: bool,
 }
 
 impl Default for CriticConfig {
@@ -54,11 +59,20 @@ impl Default for CriticConfig {
             grad_clip: 5.0,
             minibatch: 24,
             init: CriticInit::Fresh,
+            cost_to_go: false,
         }
     }
 }
 
 impl CriticConfig {
+    /// The critics this config builds.
+    pub fn spec(&self) -> CriticSpec {
+        CriticSpec {
+            init: self.init,
+            cost_to_go: self.cost_to_go,
+        }
+    }
+
     pub fn lr_at(&self, update: u64) -> f64 {
         linear_decay(
             self.lr,
@@ -109,6 +123,15 @@ struct TdBatch {
     next_depth: Option<Tensor>,
     next_goal: Option<Tensor>,
     next_embodiment: Vec<u32>,
+    /// The privileged cost-to-go patches [N, cells] of the states and of their successors.
+    patch: Tensor,
+    next_patch: Option<Tensor>,
+}
+
+/// The states' privileged cost-to-go patches, [N, cells] (docs/METHOD.md §3).
+pub(crate) fn patches(ts: &[&Transition], device: &Device) -> candle_core::Result<Tensor> {
+    let flat: Vec<f32> = ts.iter().flat_map(|t| t.cost_to_go).collect();
+    Tensor::from_vec(flat, (ts.len(), COST_PATCH_CELLS), device)
 }
 
 pub(crate) fn observation(
@@ -140,11 +163,11 @@ fn td_batch(samples: &[Sampled<'_>], device: &Device) -> candle_core::Result<TdB
         .filter(|&i| samples[i].next.is_some())
         .collect();
     let next: Vec<&Transition> = samples.iter().filter_map(|s| s.next).collect();
-    let (next_depth, next_goal) = if next.is_empty() {
-        (None, None)
+    let (next_depth, next_goal, next_patch) = if next.is_empty() {
+        (None, None, None)
     } else {
         let (d, g) = observation(&next, device)?;
-        (Some(d), Some(g))
+        (Some(d), Some(g), Some(patches(&next, device)?))
     };
     Ok(TdBatch {
         depth,
@@ -155,6 +178,8 @@ fn td_batch(samples: &[Sampled<'_>], device: &Device) -> candle_core::Result<TdB
         next_depth,
         next_goal,
         next_embodiment: next.iter().map(|t| t.header.embodiment).collect(),
+        patch: patches(&ts, device)?,
+        next_patch,
     })
 }
 
@@ -166,7 +191,8 @@ fn td_target(
     gamma: f64,
     seed: u64,
 ) -> Result<Tensor, PolicyError> {
-    let (Some(depth), Some(goal)) = (&b.next_depth, &b.next_goal) else {
+    let (Some(depth), Some(goal), Some(patch)) = (&b.next_depth, &b.next_goal, &b.next_patch)
+    else {
         return Ok(b.reward.clone());
     };
     let c = policy.config();
@@ -174,7 +200,10 @@ fn td_target(
         .goal
         .squeeze(1)?;
     let a_next = waypoints_to_network(&a_next, c.action_scale)?.clamp(-1f32, 1f32)?;
-    let memory = policy.encode_observation(depth, Some(goal))?.detach();
+    let memory = policy
+        .encode_observation(depth, Some(goal))?
+        .detach()
+        .with_cost_to_go(patch.clone())?;
     let q_next = critic.target_min(&memory, &a_next)?.to_vec1::<f32>()?;
     let mut bootstrap = vec![0f32; b.reward.dims()[0]];
     for (&row, q) in b.bootstrap.iter().zip(q_next) {
@@ -195,7 +224,10 @@ fn shard_gradients(
     let device = policy.device();
     let b = td_batch(samples, device)?;
     let y = td_target(policy, critic, &b, config.gamma, seed)?.detach();
-    let memory = policy.encode_observation(&b.depth, Some(&b.goal))?.detach();
+    let memory = policy
+        .encode_observation(&b.depth, Some(&b.goal))?
+        .detach()
+        .with_cost_to_go(b.patch.clone())?;
     let (q1, q2) = critic.q(&memory, &b.chunk)?;
     let loss = ((&q1 - &y)?.sqr()?.mean_all()? + (&q2 - &y)?.sqr()?.mean_all()?)?;
     let stats = TdStats {
@@ -277,6 +309,7 @@ mod tests {
             reward,
             terms: RewardTerms::default(),
             steps: 30,
+            cost_to_go: [0.0; xnavdp_shm_protocol::COST_PATCH_CELLS],
         }
     }
 

@@ -16,24 +16,34 @@
 //! records (counted from the file's index), and a file cut short (no index) keeps every
 //! record before the cut.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 use base64::Engine;
 use base64::engine::general_purpose::STANDARD as BASE64;
+use mcap::records::Record;
+use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 use serde::Serialize;
 use serde_json::json;
 use xnavdp_scenes::{RobotId, RobotMap, SceneSpec};
 use xnavdp_shm_protocol::file_format::{self, TRANSITION_BYTES};
-use xnavdp_shm_protocol::{DEPTH_HEIGHT, DEPTH_WIDTH, Transition, checksum, flags};
+use xnavdp_shm_protocol::{
+    COST_PATCH_CELLS, DEPTH_HEIGHT, DEPTH_WIDTH, Transition, checksum, flags,
+};
 
 use crate::replay::Shard;
 
 pub const TRANSITION_TOPIC: &str = "/xnavdp/transition";
-pub const TRANSITION_ENCODING: &str = "xnavdp-transition-v2";
+pub const TRANSITION_ENCODING: &str = "xnavdp-transition-v3";
 /// The encoding of dumps written before records carried a checksum (still read).
 const TRANSITION_ENCODING_V1: &str = "xnavdp-transition-v1";
+const TRANSITION_ENCODING_V2: &str = "xnavdp-transition-v2";
+/// v1 and v2 records predate the cost-to-go patch (protocol 3): they end without it and
+/// decode with a zero patch.
+const PATCH_BYTES: usize = 4 * COST_PATCH_CELLS;
+/// Longest record the reader accepts in a file of fewer bytes ([`Records`]).
+const MIN_RECORD_LIMIT: usize = 16 << 20;
 const MACRO_STEP_NS: u64 = 3_000_000_000;
 
 #[derive(Debug, thiserror::Error)]
@@ -227,7 +237,7 @@ pub fn write_shard(
 }
 
 /// Message `index` of `path` as a transition record: its bytes, checked against their
-/// checksum in a v2 dump.
+/// checksum from v2 on.
 fn decode_record(
     path: &Path,
     index: usize,
@@ -239,19 +249,19 @@ fn decode_record(
         index,
         detail,
     };
+    let old = encoding == TRANSITION_ENCODING_V1 || encoding == TRANSITION_ENCODING_V2;
+    let len = if old {
+        TRANSITION_BYTES - PATCH_BYTES
+    } else {
+        TRANSITION_BYTES
+    };
     let record = if encoding == TRANSITION_ENCODING_V1 {
         data
     } else {
         let (record, sum) = data
-            .split_at_checked(TRANSITION_BYTES)
+            .split_at_checked(len)
             .filter(|(_, sum)| sum.len() == 8)
-            .ok_or_else(|| {
-                bad(format!(
-                    "{} bytes, expected {}",
-                    data.len(),
-                    TRANSITION_BYTES + 8
-                ))
-            })?;
+            .ok_or_else(|| bad(format!("{} bytes, expected {}", data.len(), len + 8)))?;
         let stored = u64::from_le_bytes(sum.try_into().expect("8 bytes"));
         if checksum(record) != stored {
             return Err(bad(
@@ -260,6 +270,11 @@ fn decode_record(
         }
         record
     };
+    if old && record.len() == len {
+        let mut padded = record.to_vec();
+        padded.resize(TRANSITION_BYTES, 0);
+        return file_format::decode(&padded).map_err(|e| bad(e.to_string()));
+    }
     file_format::decode(record).map_err(|e| bad(e.to_string()))
 }
 
@@ -301,14 +316,74 @@ pub fn recover_transitions(path: &Path) -> Result<Recovered, DumpError> {
 /// One record of a chunk, and whether its own checksum vouches for it (v2).
 type Decoded = Result<(Transition, bool), String>;
 
+/// The records of an MCAP byte range with chunks unpacked, every record's length checked
+/// against a limit before anything is reserved for it: `mcap::MessageStream` and
+/// `Summary::stream_chunk` reserve whatever a damaged length field claims, and a failed
+/// allocation aborts the process instead of returning an error.
+struct Records<'a> {
+    buf: &'a [u8],
+    reader: LinearReader,
+}
+
+impl<'a> Records<'a> {
+    /// `file`: `buf` starts with the MCAP magic (else it is one record, e.g. a chunk).
+    fn new(buf: &'a [u8], file: bool) -> Records<'a> {
+        let options = LinearReaderOptions::default()
+            .with_skip_start_magic(!file)
+            .with_skip_end_magic(true)
+            .with_validate_chunk_crcs(true)
+            .with_record_length_limit(buf.len().max(MIN_RECORD_LIMIT));
+        Records {
+            buf,
+            reader: LinearReader::new_with_options(options),
+        }
+    }
+}
+
+impl Iterator for Records<'_> {
+    type Item = Result<Record<'static>, mcap::McapError>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        while let Some(event) = self.reader.next_event() {
+            match event {
+                Ok(LinearReadEvent::ReadRequest(need)) => {
+                    let len = need.min(self.buf.len());
+                    self.reader.insert(len).copy_from_slice(&self.buf[..len]);
+                    self.reader.notify_read(len);
+                    self.buf = &self.buf[len..];
+                }
+                Ok(LinearReadEvent::Record { data, opcode }) => {
+                    return Some(mcap::parse_record(opcode, data).map(Record::into_owned));
+                }
+                Err(e) => return Some(Err(e)),
+            }
+        }
+        None
+    }
+}
+
+/// What the channels of a dump carry, by id: (topic, message encoding).
+type Channels = HashMap<u16, (String, String)>;
+
 fn recover_from(path: &Path, bytes: &[u8]) -> Recovered {
-    let decode = |index: usize, m: &mcap::Message| -> Option<Decoded> {
-        (m.channel.topic == TRANSITION_TOPIC).then(|| {
-            let checked = m.channel.message_encoding != TRANSITION_ENCODING_V1;
-            decode_record(path, index, &m.channel.message_encoding, &m.data)
-                .map(|t| (t, checked))
-                .map_err(|e| e.to_string())
-        })
+    // A message as a transition record, if its channel carries them.
+    let decode = |channels: &mut Channels, index: usize, r: Record<'_>| -> Option<Decoded> {
+        match r {
+            Record::Channel(c) => {
+                channels.insert(c.id, (c.topic, c.message_encoding));
+                None
+            }
+            Record::Message { header, data } => {
+                let (topic, encoding) = channels.get(&header.channel_id)?;
+                (topic == TRANSITION_TOPIC).then(|| {
+                    let checked = encoding != TRANSITION_ENCODING_V1;
+                    decode_record(path, index, encoding, &data)
+                        .map(|t| (t, checked))
+                        .map_err(|e| e.to_string())
+                })
+            }
+            _ => None,
+        }
     };
     let mut out = Recovered::default();
     let keep = |out: &mut Recovered, d: Decoded| match d {
@@ -319,25 +394,28 @@ fn recover_from(path: &Path, bytes: &[u8]) -> Recovered {
         }
     };
     // From start to end, checking every chunk's CRC: a whole file ends here.
+    let mut channels = Channels::new();
+    let mut index = 0;
     let mut stopped = None;
-    let options = mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs;
-    match mcap::MessageStream::new_with_options(bytes, options) {
-        Ok(stream) => {
-            for (index, m) in stream.enumerate() {
-                match m {
-                    Ok(m) => {
-                        if let Some(d) = decode(index, &m) {
-                            keep(&mut out, d);
-                        }
+    if bytes.get(..8) != Some(mcap::MAGIC) {
+        stopped = Some("it is not an MCAP file (no MCAP magic)".to_string());
+    } else {
+        for r in Records::new(bytes, true) {
+            match r {
+                Ok(Record::Footer(_)) => break,
+                Ok(r) => {
+                    let message = matches!(r, Record::Message { .. });
+                    if let Some(d) = decode(&mut channels, index, r) {
+                        keep(&mut out, d);
                     }
-                    Err(e) => {
-                        stopped = Some(format!("it has a damaged or cut-off part: {e}"));
-                        break;
-                    }
+                    index += usize::from(message);
+                }
+                Err(e) => {
+                    stopped = Some(format!("it has a damaged or cut-off part: {e}"));
+                    break;
                 }
             }
         }
-        Err(e) => stopped = Some(format!("it is not an MCAP file: {e}")),
     }
     let Some(damage) = stopped else {
         // The reader ends cleanly at a record boundary: a file cut there lacks its end.
@@ -361,31 +439,34 @@ fn recover_from(path: &Path, bytes: &[u8]) -> Recovered {
         damage: Some(damage),
         ..Recovered::default()
     };
+    let mut channels: Channels = summary
+        .channels
+        .iter()
+        .map(|(&id, c)| (id, (c.topic.clone(), c.message_encoding.clone())))
+        .collect();
     let mut index = 0;
     for chunk in &summary.chunk_indexes {
-        let in_file = chunk.chunk_length >= 9
-            && chunk
-                .chunk_start_offset
-                .checked_add(chunk.chunk_length)
-                .is_some_and(|end| end <= bytes.len() as u64);
+        let range = usize::try_from(chunk.chunk_start_offset)
+            .ok()
+            .zip(usize::try_from(chunk.chunk_length).ok())
+            .and_then(|(start, len)| bytes.get(start..start.checked_add(len)?))
+            .filter(|r| r.len() >= 9);
         let mut records: Vec<Decoded> = Vec::new();
-        let failed = !in_file
-            || match summary.stream_chunk(bytes, chunk) {
-                Ok(stream) => stream
-                    .filter_map(|m| {
-                        index += 1;
-                        match m {
-                            Ok(m) => {
-                                records.extend(decode(index - 1, &m));
-                                None
-                            }
-                            Err(e) => Some(e),
-                        }
-                    })
-                    .next()
-                    .is_some(),
-                Err(_) => true,
-            };
+        let failed = match range {
+            None => true,
+            Some(range) => Records::new(range, false)
+                .filter_map(|r| match r {
+                    Ok(r) => {
+                        let message = matches!(r, Record::Message { .. });
+                        records.extend(decode(&mut channels, index, r));
+                        index += usize::from(message);
+                        None
+                    }
+                    Err(e) => Some(e),
+                })
+                .next()
+                .is_some(),
+        };
         let mut read = 0u64;
         for d in records {
             if failed && !matches!(d, Ok((_, true))) {
@@ -529,6 +610,7 @@ mod tests {
             reward: seq as f32 - 2.0,
             terms: RewardTerms::default(),
             steps: 30,
+            cost_to_go: [0.0; xnavdp_shm_protocol::COST_PATCH_CELLS],
         }
     }
 
@@ -619,8 +701,10 @@ mod tests {
         }
 
         // A flipped byte inside the data: never a wrong record; the damage is reported and
-        // the other chunks are kept.
-        for at in [whole.len() / 3, whole.len() / 2] {
+        // the other chunks are kept. (A flip in a message's framing fails the chunk's CRC
+        // but costs no record, so only the flips together must cost one.)
+        let mut cost = 0;
+        for at in [whole.len() / 3, whole.len() * 2 / 5, whole.len() / 2] {
             let mut flipped = whole.clone();
             flipped[at] ^= 0x40;
             std::fs::write(&path, &flipped).unwrap();
@@ -632,7 +716,7 @@ mod tests {
             );
             assert!(is_prefix_of_held(&r.transitions), "a wrong record was kept");
             let accounted = r.transitions.len() as u64 + r.corrupt + r.lost;
-            assert!(r.corrupt + r.lost >= 1, "{r:?}");
+            cost += r.corrupt + r.lost;
             // The file keeps its index: every record is kept, skipped or counted lost.
             assert!(
                 r.transitions.len() >= 60 && accounted == 120,
@@ -640,6 +724,23 @@ mod tests {
             );
             let e = read_transitions(&path).unwrap_err().to_string();
             assert!(e.contains("shard-0.mcap"), "{e}");
+        }
+        assert!(cost >= 1, "no flip cost a record");
+
+        // Lengths that claim more than there is are damage, never an allocation (which
+        // would abort the process): the first chunk's record length and its decompressed
+        // size set absurdly large.
+        let mut at = 8;
+        while whole[at] != 0x06 {
+            at += 9 + u64::from_le_bytes(whole[at + 1..at + 9].try_into().unwrap()) as usize;
+        }
+        for field in [at + 1, at + 25] {
+            let mut bad = whole.clone();
+            bad[field..field + 8].copy_from_slice(&(u64::MAX / 3).to_le_bytes());
+            std::fs::write(&path, &bad).unwrap();
+            let r = recover_transitions(&path).unwrap();
+            assert!(!r.is_whole(), "field at {field}");
+            assert!(is_prefix_of_held(&r.transitions));
         }
     }
 }

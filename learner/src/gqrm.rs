@@ -35,7 +35,7 @@ use xnavdp_policy::perturb::{PerturbConfig, chunks_of, network_units, perturbed_
 use xnavdp_policy::sample::sample;
 use xnavdp_shm_protocol::{CHUNK_LEN, Transition};
 
-use crate::critic_update::observation;
+use crate::critic_update::{observation, patches};
 use crate::optim::{Adam, clip_grad_norm, linear_decay, mean_gradients};
 use crate::replay::Shard;
 
@@ -454,7 +454,10 @@ pub fn draw_groups(
         .flatten()
         .collect();
     let x0 = Tensor::from_vec(flat, (states.len() * c.candidates, CHUNK_LEN, 2), device)?;
-    let memory = policy.encode_observation(&depth, Some(&goal))?.detach();
+    let memory = policy
+        .encode_observation(&depth, Some(&goal))?
+        .detach()
+        .with_cost_to_go(patches(states, device)?)?;
     Ok(Groups {
         memory,
         embodiments,
@@ -965,6 +968,7 @@ mod tests {
             reward: 0.0,
             terms: RewardTerms::default(),
             steps: 30,
+            cost_to_go: [0.0; xnavdp_shm_protocol::COST_PATCH_CELLS],
         }
     }
 

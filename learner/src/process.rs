@@ -18,7 +18,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use xnavdp_policy::checkpoint::{self, CheckpointError};
 use xnavdp_policy::config::PolicyError;
-use xnavdp_policy::critic::{CriticInit, TwinCritic};
+use xnavdp_policy::critic::{CriticSpec, TwinCritic};
 use xnavdp_policy::load::{EMBODIMENT_TOKEN_KEY, LoadError, load_policy};
 use xnavdp_policy::model::{Part, Policy};
 use xnavdp_policy::perturb::PerturbConfig;
@@ -118,8 +118,8 @@ pub struct LearnerRun<'a> {
     pub round_steps: u64,
     pub pretrained: &'a Path,
     pub critic_seed: u64,
-    /// How the critics start (the learner uses the same).
-    pub critic_init: CriticInit,
+    /// How the critics start and what they read (the actors use the same).
+    pub critic: CriticSpec,
     pub seed: u64,
     /// metrics.jsonl, checkpoints/ and learner.json go here.
     pub run_dir: &'a Path,
@@ -508,7 +508,7 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
             pc.depth_width, pc.depth_height
         )));
     }
-    let critic = TwinCritic::for_policy(&policy, run.critic_seed, run.critic_init)?;
+    let critic = TwinCritic::for_policy(&policy, run.critic_seed, run.critic)?;
     let rule: Box<dyn UpdateRule> = Box::new(Gqrm::new(
         &policy,
         &critic,
@@ -580,7 +580,8 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
             if !recovered.is_whole() || foreign > 0 {
                 eprintln!(
                     "learner: warning: {} is damaged ({}): kept its {} whole records, skipped {} \
-                     that failed their checksum and {} of another run or actor, lost {} in \
+                     that failed their checksum and {} of another run or actor (or an older \
+                     protocol), lost {} in \
                      unreadable chunks. The run goes on; the next dump rewrites the file whole.",
                     path.display(),
                     recovered

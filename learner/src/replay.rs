@@ -162,6 +162,7 @@ mod tests {
             reward: 0.0,
             terms: RewardTerms::default(),
             steps: 1,
+            cost_to_go: [0.0; xnavdp_shm_protocol::COST_PATCH_CELLS],
         }
     }
 

@@ -17,6 +17,7 @@ use candle_core::{D, Device, Module, Tensor, Var};
 use candle_nn::{Init, VarBuilder, VarMap};
 
 use crate::config::{PolicyConfig, PolicyError};
+use crate::cost_to_go;
 use crate::layers::{DecoderLayer, Kernels, Linear, Norm, add_trailing, linear};
 use crate::model::{Memory, Policy, copy_prefix, seeded_builder};
 
@@ -40,10 +41,18 @@ pub struct ChunkCritic {
     fc2: Linear,
     /// [H, H] zeros: every chunk token sees every other (non-causal).
     open: Tensor,
+    /// [d_model, 1], Q critics with the privileged input only: the embedding of the
+    /// cost-to-go patch read at each waypoint (docs/METHOD.md §3, "Privileged input").
+    cost_to_go: Option<Tensor>,
 }
 
 impl ChunkCritic {
-    pub(crate) fn new(c: &PolicyConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+    /// `cost_to_go`: whether the critic reads the privileged patch (never the score).
+    pub(crate) fn new(
+        c: &PolicyConfig,
+        vb: VarBuilder,
+        cost_to_go: bool,
+    ) -> candle_core::Result<Self> {
         let d = c.d_model;
         let pos = vb.get_with_hints(
             (c.horizon, d),
@@ -60,6 +69,18 @@ impl ChunkCritic {
             .score_positions
             .then(|| vb.get_with_hints((d, c.action_dim), "positions", Init::Const(0.0)))
             .transpose()?;
+        let cost_to_go = cost_to_go
+            .then(|| {
+                vb.get_with_hints(
+                    (d, 1),
+                    "cost_to_go",
+                    Init::Randn {
+                        mean: 0.0,
+                        stdev: 0.5,
+                    },
+                )
+            })
+            .transpose()?;
         Ok(Self {
             input: linear(c.action_dim, d, vb.pp("input"))?,
             positions,
@@ -70,7 +91,13 @@ impl ChunkCritic {
             fc1: linear(d, d, vb.pp("fc1"))?,
             fc2: linear(d, 1, vb.pp("fc2"))?,
             open: Tensor::zeros((c.horizon, c.horizon), candle_core::DType::F32, vb.device())?,
+            cost_to_go,
         })
+    }
+
+    /// Whether this critic reads the privileged cost-to-go patch.
+    pub fn reads_cost_to_go(&self) -> bool {
+        self.cost_to_go.is_some()
     }
 
     /// chunk [N, H, 2] (network units) with memory rows [N] → values [N]. Differentiable.
@@ -93,12 +120,43 @@ impl ChunkCritic {
             let metres = (chunk.cumsum(1)? / self.action_scale)?;
             x = (x + metres.broadcast_matmul(&w.t()?)?)?;
         }
+        if let Some(w) = &self.cost_to_go {
+            let v = self.waypoint_cost_to_go(memory, chunk)?;
+            x = (x + v.broadcast_matmul(&w.t()?)?)?;
+        }
         for layer in &self.layers {
             x = layer.forward(&x, &mem, &self.open, Kernels::Differentiable)?;
         }
         let pooled = self.norm.forward(&x, Kernels::Differentiable)?.mean(1)?;
         let q = self.fc2.forward(&self.fc1.forward(&pooled)?.silu()?)?;
         Ok(q.squeeze(D::Minus1)?)
+    }
+}
+
+impl ChunkCritic {
+    /// The memory's patch read at every waypoint of `chunk` ([N, H, 2] network units),
+    /// divided by its limit: [N, H, 1] in [-1, 1], no gradient (the critic's Q is a weight
+    /// over candidates, never differentiated in the chunk).
+    fn waypoint_cost_to_go(&self, memory: &Memory, chunk: &Tensor) -> Result<Tensor, PolicyError> {
+        let patch = memory.cost_to_go().ok_or_else(|| {
+            PolicyError::InvalidRequest(
+                "this critic reads the privileged cost-to-go patch and the states carry none"
+                    .into(),
+            )
+        })?;
+        let patches = patch.to_vec2::<f32>()?;
+        let deltas = chunk.to_vec3::<f32>()?;
+        let (n, h) = (deltas.len(), deltas.first().map_or(0, Vec::len));
+        let mut v = Vec::with_capacity(n * h);
+        for (patch, chunk) in patches.iter().zip(&deltas) {
+            let mut p = [0f64; 2];
+            for d in chunk {
+                p[0] += f64::from(d[0]) / self.action_scale;
+                p[1] += f64::from(d[1]) / self.action_scale;
+                v.push(cost_to_go::lookup(patch, p) / cost_to_go::LIMIT_M);
+            }
+        }
+        Ok(Tensor::from_vec(v, (n, h, 1), chunk.device())?)
     }
 }
 
@@ -128,6 +186,17 @@ pub enum CriticInit {
     Score,
 }
 
+/// What the twin critics are: how they start and what they read.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct CriticSpec {
+    pub init: CriticInit,
+    /// Read the privileged cost-to-go patch (training only, docs/METHOD.md §3).
+    pub cost_to_go: bool,
+}
+
+/// The variable of a critic that reads the privileged patch.
+const COST_TO_GO_VAR: &str = "cost_to_go";
+
 const ONLINE: [&str; 2] = ["critic.q1.", "critic.q2."];
 const TARGET: [&str; 2] = ["critic.target1.", "critic.target2."];
 
@@ -135,35 +204,50 @@ impl TwinCritic {
     /// Two independently initialised critics sized like `config` (seeded by `seed`), each
     /// target an exact copy of its critic.
     pub fn new(config: &PolicyConfig, seed: u64, device: &Device) -> Result<Self, PolicyError> {
+        TwinCritic::build(config, false, seed, device)
+    }
+
+    /// [`TwinCritic::new`], reading the privileged cost-to-go patch when `cost_to_go`.
+    pub fn build(
+        config: &PolicyConfig,
+        cost_to_go: bool,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Self, PolicyError> {
         config.validate()?;
         let varmap = VarMap::new();
         let vb = seeded_builder(&varmap, seed, device);
-        let q = [
-            ChunkCritic::new(config, vb.pp("critic").pp("q1"))?,
-            ChunkCritic::new(config, vb.pp("critic").pp("q2"))?,
-        ];
+        let critic = |name: &str| ChunkCritic::new(config, vb.pp("critic").pp(name), cost_to_go);
+        let q = [critic("q1")?, critic("q2")?];
         for (from, to) in ONLINE.iter().zip(TARGET) {
             copy_prefix(&varmap, from, to)?;
         }
-        let target = [
-            ChunkCritic::new(config, vb.pp("critic").pp("target1"))?,
-            ChunkCritic::new(config, vb.pp("critic").pp("target2"))?,
-        ];
+        let target = [critic("target1")?, critic("target2")?];
         Ok(Self { varmap, q, target })
     }
 
-    /// The critics for `policy` as `init` says (seeded by `seed` either way, so the
+    /// The critics for `policy` as `spec` says (seeded by `seed` either way, so the
     /// variables exist with the same names and shapes).
-    pub fn for_policy(policy: &Policy, seed: u64, init: CriticInit) -> Result<Self, PolicyError> {
-        let critic = TwinCritic::new(policy.config(), seed, policy.device())?;
-        if init == CriticInit::Score {
+    pub fn for_policy(policy: &Policy, seed: u64, spec: CriticSpec) -> Result<Self, PolicyError> {
+        let critic = TwinCritic::build(policy.config(), spec.cost_to_go, seed, policy.device())?;
+        if spec.init == CriticInit::Score {
             critic.copy_score(policy)?;
         }
         Ok(critic)
     }
 
+    /// Whether the critics read the privileged cost-to-go patch (the memory must carry it).
+    pub fn reads_cost_to_go(&self) -> bool {
+        self.q[0].reads_cost_to_go()
+    }
+
+    /// Whether a checkpoint's critic, by its tensor names, reads the privileged patch.
+    pub fn names_read_cost_to_go<'a>(mut names: impl Iterator<Item = &'a str>) -> bool {
+        names.any(|n| n.starts_with(ONLINE[0]) && n.ends_with(COST_TO_GO_VAR))
+    }
+
     /// Sets every critic and target variable to the policy's `score.` variable of the same
-    /// name.
+    /// name; the privileged input, which the score does not have, keeps its initialisation.
     fn copy_score(&self, policy: &Policy) -> Result<(), PolicyError> {
         let score =
             policy.varmap().data().lock().map_err(|_| {
@@ -174,7 +258,10 @@ impl TwinCritic {
                 PolicyError::InvalidRequest("critic variable map lock poisoned".into())
             })?;
         for prefix in ONLINE.iter().chain(&TARGET) {
-            for (name, var) in data.iter().filter(|(n, _)| n.starts_with(prefix)) {
+            for (name, var) in data
+                .iter()
+                .filter(|(n, _)| n.starts_with(prefix) && !n.ends_with(COST_TO_GO_VAR))
+            {
                 let from = format!("score.{}", &name[prefix.len()..]);
                 let source = score.get(&from).ok_or_else(|| {
                     PolicyError::InvalidRequest(format!("the policy has no {from} for {name}"))
@@ -253,6 +340,13 @@ impl TwinCritic {
 mod tests {
     use super::*;
     use crate::model::tests::max_abs_diff;
+
+    fn spec(init: CriticInit) -> CriticSpec {
+        CriticSpec {
+            init,
+            cost_to_go: false,
+        }
+    }
 
     fn memory(policy: &Policy, n: usize) -> Memory {
         let c = policy.config();
@@ -345,6 +439,92 @@ mod tests {
     }
 
     #[test]
+    fn the_privileged_patch_is_read_only_by_a_critic_built_for_it() {
+        let config = PolicyConfig::tiny();
+        let policy = Policy::new(config.clone(), &Device::Cpu).unwrap();
+        let plain = TwinCritic::new(&config, 4, &Device::Cpu).unwrap();
+        let privileged = TwinCritic::build(&config, true, 4, &Device::Cpu).unwrap();
+        assert!(!plain.reads_cost_to_go() && privileged.reads_cost_to_go());
+        let names = |t: &TwinCritic| -> Vec<String> {
+            let mut v: Vec<String> = t.varmap().data().lock().unwrap().keys().cloned().collect();
+            v.sort();
+            v
+        };
+        let extra: Vec<String> = names(&privileged)
+            .into_iter()
+            .filter(|n| !names(&plain).contains(n))
+            .collect();
+        assert_eq!(extra.len(), 4, "{extra:?}");
+        assert!(extra.iter().all(|n| n.ends_with(".cost_to_go")));
+        assert!(TwinCritic::names_read_cost_to_go(
+            extra.iter().map(String::as_str)
+        ));
+        assert!(!TwinCritic::names_read_cost_to_go(
+            names(&plain).iter().map(String::as_str)
+        ));
+
+        let m = memory(&policy, 3);
+        let chunk = Tensor::rand(-1f32, 1.0, (3, config.horizon, 2), &Device::Cpu).unwrap();
+        let e = privileged.q_min(&m, &chunk).unwrap_err();
+        assert!(e.to_string().contains("cost-to-go"), "{e}");
+        let flat = Tensor::zeros(
+            (3, cost_to_go::CELLS),
+            candle_core::DType::F32,
+            &Device::Cpu,
+        )
+        .unwrap();
+        let ramp: Vec<f32> = (0..3 * cost_to_go::CELLS)
+            .map(|k| (k % cost_to_go::SIDE) as f32 / 8.0 - 1.0)
+            .collect();
+        let ramp = Tensor::from_vec(ramp, (3, cost_to_go::CELLS), &Device::Cpu).unwrap();
+        let on = |t: &TwinCritic, p: &Tensor| {
+            t.q_min(&m.clone().with_cost_to_go(p.clone()).unwrap(), &chunk)
+                .unwrap()
+        };
+        assert!(max_abs_diff(&on(&privileged, &flat), &on(&privileged, &ramp)) > 1e-4);
+        assert_eq!(max_abs_diff(&on(&plain, &flat), &on(&plain, &ramp)), 0.0);
+        assert_eq!(
+            max_abs_diff(&on(&plain, &flat), &plain.q_min(&m, &chunk).unwrap()),
+            0.0
+        );
+        // The memory's row operations carry the patch along.
+        let rows = m.clone().with_cost_to_go(ramp.clone()).unwrap();
+        let picked = rows.repeat_interleave(2).unwrap().narrow(2, 2).unwrap();
+        assert_eq!(
+            max_abs_diff(
+                picked.cost_to_go().unwrap(),
+                &ramp.narrow(0, 1, 1).unwrap().repeat((2, 1)).unwrap()
+            ),
+            0.0
+        );
+        let bad = Tensor::zeros(
+            (2, cost_to_go::CELLS),
+            candle_core::DType::F32,
+            &Device::Cpu,
+        )
+        .unwrap();
+        assert!(m.clone().with_cost_to_go(bad).is_err());
+
+        // A score warm start copies everything but the privileged input.
+        let warm = TwinCritic::for_policy(
+            &policy,
+            4,
+            CriticSpec {
+                init: CriticInit::Score,
+                cost_to_go: true,
+            },
+        )
+        .unwrap();
+        let data = warm.varmap().data().lock().unwrap();
+        let score = policy.varmap().data().lock().unwrap();
+        let w = &data["critic.q1.fc2.weight"];
+        assert_eq!(
+            max_abs_diff(w.as_tensor(), score["score.fc2.weight"].as_tensor()),
+            0.0
+        );
+    }
+
+    #[test]
     fn a_wrong_chunk_shape_is_an_error() {
         let config = PolicyConfig::tiny();
         let policy = Policy::new(config.clone(), &Device::Cpu).unwrap();
@@ -362,12 +542,12 @@ mod tests {
         let mem = memory(&policy, 5);
         let x = Tensor::rand(-1f32, 1.0, (5, c.horizon, c.action_dim), &Device::Cpu).unwrap();
         let score = policy.score(&mem, &x).unwrap();
-        let warm = TwinCritic::for_policy(&policy, 7, CriticInit::Score).unwrap();
+        let warm = TwinCritic::for_policy(&policy, 7, spec(CriticInit::Score)).unwrap();
         let (q1, q2) = warm.q(&mem, &x).unwrap();
         for v in [&q1, &q2, &warm.target_min(&mem, &x).unwrap()] {
             assert_eq!(max_abs_diff(v, &score), 0.0);
         }
-        let fresh = TwinCritic::for_policy(&policy, 7, CriticInit::Fresh).unwrap();
+        let fresh = TwinCritic::for_policy(&policy, 7, spec(CriticInit::Fresh)).unwrap();
         let (f1, _) = fresh.q(&mem, &x).unwrap();
         assert!(max_abs_diff(&f1, &score) > 1e-3);
         let names = |t: &TwinCritic| -> Vec<String> {
@@ -426,7 +606,7 @@ mod tests {
             .unwrap();
         assert!(max_abs_diff(&wider.score(&mem, &x).unwrap(), &narrow) > 1e-4);
         // The critics take the same shape and a warm start copies the positions too.
-        let warm = TwinCritic::for_policy(&wider, 1, CriticInit::Score).unwrap();
+        let warm = TwinCritic::for_policy(&wider, 1, spec(CriticInit::Score)).unwrap();
         let (q1, _) = warm.q(&mem, &x).unwrap();
         assert_eq!(max_abs_diff(&q1, &wider.score(&mem, &x).unwrap()), 0.0);
     }

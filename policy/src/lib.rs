@@ -6,6 +6,7 @@
 pub mod bench;
 pub mod checkpoint;
 pub mod config;
+pub mod cost_to_go;
 pub mod critic;
 pub mod dataset;
 pub mod diffusion;

@@ -121,6 +121,9 @@ pub struct Memory {
     goal: Tensor,
     /// [N, obs_tokens, d_model].
     obs: Tensor,
+    /// [N, cost_to_go::CELLS]: the privileged patch a critic may read in training
+    /// (docs/METHOD.md §3, "Privileged input"); the policy's networks never read it.
+    cost_to_go: Option<Tensor>,
 }
 
 impl Memory {
@@ -140,6 +143,7 @@ impl Memory {
         Ok(Memory {
             goal: self.goal.zeros_like()?,
             obs: self.obs.clone(),
+            cost_to_go: self.cost_to_go.clone(),
         })
     }
 
@@ -148,6 +152,11 @@ impl Memory {
         Ok(Memory {
             goal: self.goal.index_select(index, 0)?,
             obs: self.obs.index_select(index, 0)?,
+            cost_to_go: self
+                .cost_to_go
+                .as_ref()
+                .map(|c| c.index_select(index, 0))
+                .transpose()?,
         })
     }
 
@@ -167,6 +176,11 @@ impl Memory {
         Ok(Memory {
             goal: self.goal.narrow(0, start, len)?,
             obs: self.obs.narrow(0, start, len)?,
+            cost_to_go: self
+                .cost_to_go
+                .as_ref()
+                .map(|c| c.narrow(0, start, len))
+                .transpose()?,
         })
     }
 
@@ -174,10 +188,31 @@ impl Memory {
     pub fn cat(parts: &[&Memory]) -> Result<Memory, PolicyError> {
         let goals: Vec<&Tensor> = parts.iter().map(|m| &m.goal).collect();
         let obs: Vec<&Tensor> = parts.iter().map(|m| &m.obs).collect();
+        let patches: Option<Vec<&Tensor>> = parts.iter().map(|m| m.cost_to_go.as_ref()).collect();
         Ok(Memory {
             goal: Tensor::cat(&goals, 0)?,
             obs: Tensor::cat(&obs, 0)?,
+            cost_to_go: patches.map(|p| Tensor::cat(&p, 0)).transpose()?,
         })
+    }
+
+    /// The same rows with the privileged cost-to-go patch of each ([N, CELLS]).
+    pub fn with_cost_to_go(mut self, patch: Tensor) -> Result<Memory, PolicyError> {
+        let expected = [self.len(), crate::cost_to_go::CELLS];
+        if patch.dims() != expected {
+            return Err(PolicyError::Shape {
+                what: "cost-to-go patch",
+                expected: format!("{expected:?}"),
+                got: patch.dims().to_vec(),
+            });
+        }
+        self.cost_to_go = Some(patch);
+        Ok(self)
+    }
+
+    /// The privileged patch, when the rows carry one.
+    pub fn cost_to_go(&self) -> Option<&Tensor> {
+        self.cost_to_go.as_ref()
     }
 
     /// [goal; observation] tokens, [N, 1 + obs_tokens, d_model]: what the critics attend to.
@@ -190,6 +225,7 @@ impl Memory {
         Memory {
             goal: self.goal.detach(),
             obs: self.obs.detach(),
+            cost_to_go: self.cost_to_go.clone(),
         }
     }
 }
@@ -507,7 +543,7 @@ impl Policy {
         copy_prefix(&varmap, Part::Base.prefix(), Part::Ft.prefix())?;
         let ft = Decoder::new(c, vb.pp("ft"))?;
         let embodiment = EmbodimentModules::new(c, vb.pp("embodiment"))?;
-        let score = ChunkCritic::new(c, vb.pp("score"))?;
+        let score = ChunkCritic::new(c, vb.pp("score"), false)?;
         let h = c.horizon;
         let mask: Vec<f32> = (0..h * h)
             .map(|i| {
@@ -668,7 +704,11 @@ impl Policy {
             }
             None => Tensor::zeros((b, 1, c.d_model), DType::F32, &self.device)?,
         };
-        Ok(Memory { goal, obs })
+        Ok(Memory {
+            goal,
+            obs,
+            cost_to_go: None,
+        })
     }
 
     /// The filtering score of chunks [N, H, 2] (network units) with memory rows [N] → [N]:

@@ -20,13 +20,18 @@ pub mod services;
 /// "XNAV", little endian: the first four bytes of every record.
 pub const MAGIC: u32 = u32::from_le_bytes(*b"XNAV");
 /// Bumped on every layout change.
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;
 /// Depth image of a transition (the policy's default camera).
 pub const DEPTH_WIDTH: usize = 64;
 pub const DEPTH_HEIGHT: usize = 48;
 pub const DEPTH_PIXELS: usize = DEPTH_WIDTH * DEPTH_HEIGHT;
 /// Waypoints of an executed chunk (docs/METHOD.md §1).
 pub const CHUNK_LEN: usize = 24;
+/// Cells of the privileged cost-to-go patch a transition carries (17 x 17, the layout of
+/// `xnavdp_policy::cost_to_go`; zeros when the run's critic does not read it).
+pub const COST_PATCH_CELLS: usize = 17 * 17;
+/// Largest magnitude of a patch cell (metres, the patch's clip).
+pub const COST_PATCH_LIMIT: f32 = 3.0;
 /// Largest finite reward a record may carry (the macro reward is clipped to ±100).
 pub const REWARD_LIMIT: f32 = 100.0;
 
@@ -149,6 +154,9 @@ pub struct Transition {
     pub terms: RewardTerms,
     /// Control steps executed (L).
     pub steps: u32,
+    /// The oracle's cost-to-go around the robot when it planned (training critics only,
+    /// docs/METHOD.md §3, "Privileged input"); zeros when the run does not use it.
+    pub cost_to_go: [f32; COST_PATCH_CELLS],
 }
 
 /// Little-endian field-by-field encoding of a [`Transition`] for files (replay dumps):
@@ -167,7 +175,7 @@ pub mod file_format {
         + 4
         + 4
         + 8
-        + 4 * (2 + 3 + DEPTH_PIXELS + 2 * CHUNK_LEN + 1 + 6 + 1);
+        + 4 * (2 + 3 + DEPTH_PIXELS + 2 * CHUNK_LEN + 1 + 6 + 1 + COST_PATCH_CELLS);
 
     pub fn encode(t: &Transition) -> Vec<u8> {
         let mut out = Vec::with_capacity(TRANSITION_BYTES);
@@ -199,6 +207,9 @@ pub mod file_format {
             out.extend(v.to_le_bytes());
         }
         out.extend(t.steps.to_le_bytes());
+        for v in &t.cost_to_go {
+            out.extend(v.to_le_bytes());
+        }
         out
     }
 
@@ -260,6 +271,10 @@ pub mod file_format {
             progress: f(),
         };
         let steps = r.u32();
+        let mut cost_to_go = [0f32; COST_PATCH_CELLS];
+        cost_to_go
+            .iter_mut()
+            .for_each(|v| *v = f32::from_bits(r.u32()));
         Ok(Transition {
             header,
             goal,
@@ -269,6 +284,7 @@ pub mod file_format {
             reward,
             terms,
             steps,
+            cost_to_go,
         })
     }
 }
@@ -442,6 +458,13 @@ pub fn validate_transition(t: &Transition, e: &Expect) -> Result<(), RecordError
     if !t.terms.values().iter().all(|v| v.is_finite()) {
         return Err(RecordError::Number("reward terms"));
     }
+    if !t
+        .cost_to_go
+        .iter()
+        .all(|v| v.is_finite() && v.abs() <= COST_PATCH_LIMIT)
+    {
+        return Err(RecordError::Number("cost-to-go patch"));
+    }
     Ok(())
 }
 
@@ -564,6 +587,7 @@ mod tests {
             reward: -1.0,
             terms: RewardTerms::default(),
             steps: 30,
+            cost_to_go: [0.0; COST_PATCH_CELLS],
         }
     }
 
@@ -596,6 +620,8 @@ mod tests {
             (|t| t.chunk[3][0] = 2.0, "chunk"),
             (|t| t.reward = 1e9, "reward"),
             (|t| t.terms.progress = f32::NAN, "terms"),
+            (|t| t.cost_to_go[17] = f32::NAN, "cost-to-go"),
+            (|t| t.cost_to_go[0] = 3.5, "cost-to-go"),
         ];
         for (spoil, word) in cases {
             let mut t = record();
@@ -611,6 +637,7 @@ mod tests {
         t.header.sequence = 77;
         t.depth[5] = 0.25;
         t.terms.progress = -0.5;
+        t.cost_to_go[288] = -2.75;
         let bytes = file_format::encode(&t);
         assert_eq!(bytes.len(), file_format::TRANSITION_BYTES);
         assert_eq!(file_format::decode(&bytes).unwrap(), t);

@@ -38,6 +38,7 @@ fn valid_record() -> Vec<u8> {
         reward: 0.25,
         terms: RewardTerms::default(),
         steps: 30,
+        cost_to_go: [0.0; xnavdp_shm_protocol::COST_PATCH_CELLS],
     })
 }
 
