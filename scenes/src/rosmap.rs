@@ -192,7 +192,7 @@ pub fn read_map(yaml_path: &Path) -> Result<OccupancyGrid, SceneError> {
     };
     let text = std::fs::read_to_string(yaml_path).map_err(io(yaml_path))?;
     let meta: MapYaml =
-        serde_yaml::from_str(&text).map_err(|e| err(format!("{}: {e}", yaml_path.display())))?;
+        serde_saphyr::from_str(&text).map_err(|e| err(format!("{}: {e}", yaml_path.display())))?;
     if !(meta.resolution.is_finite() && meta.resolution > 0.0) {
         return Err(err(format!(
             "resolution must be positive, got {}",
