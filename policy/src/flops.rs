@@ -2,8 +2,8 @@
 //! figures of `xnavdp bench`. Only matrix products and convolutions are counted: norms,
 //! activations and softmax are a few percent on top.
 
+use crate::chunk_critic::CRITIC_LAYERS;
 use crate::config::{PolicyConfig, conv_out};
-use crate::critic::CRITIC_LAYERS;
 
 /// A [m, k] × [k, n] product.
 fn mm(m: usize, k: usize, n: usize) -> f64 {

@@ -6,7 +6,8 @@
 use candle_core::{Tensor, Var};
 
 use crate::config::PolicyError;
-use crate::model::{Memory, Policy};
+use crate::memory::Memory;
+use crate::model::Policy;
 
 /// The prefix weights W over a chunk of `horizon` steps of which the first `valid` continue the
 /// previous chunk: 1 on the first m = ⌊L/3⌋, then RTC's exponential decay c (e^c − 1)/(e − 1)

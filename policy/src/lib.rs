@@ -5,6 +5,7 @@
 
 pub mod bench;
 pub mod checkpoint;
+pub mod chunk_critic;
 pub mod config;
 pub mod cost_to_go;
 pub mod critic;
@@ -14,8 +15,10 @@ pub mod flops;
 pub mod guidance;
 pub mod layers;
 pub mod load;
+pub mod memory;
 pub mod model;
 pub mod perturb;
 pub mod rank;
 pub mod sample;
+mod varmaps;
 pub mod weights;

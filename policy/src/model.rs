@@ -13,28 +13,24 @@
 //! | `base.`       | `input`, `pos`, `layers.{i}.{norm1,self_attn,norm2,cross_attn,norm3,ff}`, `norm`, `head` |
 //! | `ft.`         | the same names as `base.`, initialised as an exact copy               |
 //! | `embodiment.` | `table` (z_e), `token` (memory token), and unless soft-prompt-only `delta.fc1`, `delta.fc2`, `film` |
-//! | `score.`      | the filtering score ([`ChunkCritic`](crate::critic::ChunkCritic)): `input`, `pos`, `layers.0.…`, `norm`, `fc1`, `fc2` |
+//! | `score.`      | the filtering score ([`ChunkCritic`](crate::chunk_critic::ChunkCritic)): `input`, `pos`, `layers.0.…`, `norm`, `fc1`, `fc2` |
 //!
 //! Attention blocks hold `q`, `k`, `v`, `out`; feed-forward blocks `fc1`, `fc2`; every Linear,
 //! Conv2d and LayerNorm has `weight` and `bias`; `table` has `weight`; `pos` ([H, d_model]) is
 //! a bare tensor. Examples: `encoder.conv1.weight`, `base.layers.0.self_attn.q.weight`,
 //! `ft.layers.1.ff.fc2.bias`, `ft.pos`, `embodiment.film.weight`.
 
-use std::sync::Mutex;
-
-use candle_core::{D, DType, Device, Module, Shape, Tensor, Var};
-use candle_nn::init::NormalOrUniform;
-use candle_nn::var_builder::SimpleBackend;
+use candle_core::{D, DType, Device, Module, Tensor, Var};
 use candle_nn::{Embedding, Init, VarBuilder, VarMap};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 
+use crate::chunk_critic::ChunkCritic;
 use crate::config::{PolicyConfig, PolicyError};
-use crate::critic::ChunkCritic;
-use crate::diffusion::{Ddpm, standard_normal};
+use crate::diffusion::Ddpm;
 use crate::layers::{
     Conv3x3, DecoderLayer, Kernels, Linear, Norm, add_trailing, linear, zero_linear,
 };
+use crate::memory::Memory;
+use crate::varmaps::{copy_prefix, seeded_builder};
 
 /// Parameter groups, each under its own name prefix (see the module docs).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -112,223 +108,6 @@ impl Mode {
         }
     }
 }
-
-/// An encoded observation: the goal token and the observation tokens, one row per state or
-/// candidate. The time token is added per step by [`Policy::epsilon`].
-#[derive(Debug, Clone)]
-pub struct Memory {
-    /// [N, 1, d_model]; zeros for the no-goal branch (docs/METHOD.md §1).
-    goal: Tensor,
-    /// [N, obs_tokens, d_model].
-    obs: Tensor,
-    /// [N, cost_to_go::CELLS]: the privileged patch a critic may read in training
-    /// (docs/METHOD.md §3, "Privileged input"); the policy's networks never read it.
-    cost_to_go: Option<Tensor>,
-}
-
-impl Memory {
-    /// Rows (states or candidates).
-    pub fn len(&self) -> usize {
-        self.obs.dims()[0]
-    }
-
-    /// Whether there are no rows.
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-
-    /// The same observations with the goal token replaced by zeros in embedding space
-    /// (the goal-agnostic branch, docs/METHOD.md §1).
-    pub fn without_goal(&self) -> Result<Memory, PolicyError> {
-        Ok(Memory {
-            goal: self.goal.zeros_like()?,
-            obs: self.obs.clone(),
-            cost_to_go: self.cost_to_go.clone(),
-        })
-    }
-
-    /// Rows picked by `index` ([M] u32): repeats one encoding for many candidates.
-    pub fn select(&self, index: &Tensor) -> Result<Memory, PolicyError> {
-        Ok(Memory {
-            goal: self.goal.index_select(index, 0)?,
-            obs: self.obs.index_select(index, 0)?,
-            cost_to_go: self
-                .cost_to_go
-                .as_ref()
-                .map(|c| c.index_select(index, 0))
-                .transpose()?,
-        })
-    }
-
-    /// Each row repeated `n` times in place (row b becomes rows b*n .. b*n + n).
-    pub fn repeat_interleave(&self, n: usize) -> Result<Memory, PolicyError> {
-        let rows = u32::try_from(self.len() * n)
-            .map_err(|_| PolicyError::InvalidRequest("too many candidates".into()))?;
-        let n32 = u32::try_from(n.max(1))
-            .map_err(|_| PolicyError::InvalidRequest("too many candidates".into()))?;
-        let index: Vec<u32> = (0..rows).map(|i| i / n32).collect();
-        let index = Tensor::from_vec(index, rows as usize, self.obs.device())?;
-        self.select(&index)
-    }
-
-    /// Rows `start .. start + len`.
-    pub fn narrow(&self, start: usize, len: usize) -> Result<Memory, PolicyError> {
-        Ok(Memory {
-            goal: self.goal.narrow(0, start, len)?,
-            obs: self.obs.narrow(0, start, len)?,
-            cost_to_go: self
-                .cost_to_go
-                .as_ref()
-                .map(|c| c.narrow(0, start, len))
-                .transpose()?,
-        })
-    }
-
-    /// The rows of several memories stacked.
-    pub fn cat(parts: &[&Memory]) -> Result<Memory, PolicyError> {
-        let goals: Vec<&Tensor> = parts.iter().map(|m| &m.goal).collect();
-        let obs: Vec<&Tensor> = parts.iter().map(|m| &m.obs).collect();
-        let patches: Option<Vec<&Tensor>> = parts.iter().map(|m| m.cost_to_go.as_ref()).collect();
-        Ok(Memory {
-            goal: Tensor::cat(&goals, 0)?,
-            obs: Tensor::cat(&obs, 0)?,
-            cost_to_go: patches.map(|p| Tensor::cat(&p, 0)).transpose()?,
-        })
-    }
-
-    /// The same rows with the privileged cost-to-go patch of each ([N, CELLS]).
-    pub fn with_cost_to_go(mut self, patch: Tensor) -> Result<Memory, PolicyError> {
-        let expected = [self.len(), crate::cost_to_go::CELLS];
-        if patch.dims() != expected {
-            return Err(PolicyError::Shape {
-                what: "cost-to-go patch",
-                expected: format!("{expected:?}"),
-                got: patch.dims().to_vec(),
-            });
-        }
-        self.cost_to_go = Some(patch);
-        Ok(self)
-    }
-
-    /// The privileged patch, when the rows carry one.
-    pub fn cost_to_go(&self) -> Option<&Tensor> {
-        self.cost_to_go.as_ref()
-    }
-
-    /// [goal; observation] tokens, [N, 1 + obs_tokens, d_model]: what the critics attend to.
-    pub fn tokens(&self) -> Result<Tensor, PolicyError> {
-        Ok(Tensor::cat(&[&self.goal, &self.obs], 1)?)
-    }
-
-    /// The same memory cut off from the graph (frozen encoders in RL).
-    pub fn detach(&self) -> Memory {
-        Memory {
-            goal: self.goal.detach(),
-            obs: self.obs.detach(),
-            cost_to_go: self.cost_to_go.clone(),
-        }
-    }
-}
-
-/// A [`VarMap`] backend that creates missing variables from a seeded RNG, so that
-/// `PolicyConfig::seed` fixes the initialisation (candle cannot seed its CPU generator).
-struct SeededVarMap {
-    varmap: VarMap,
-    rng: Mutex<ChaCha8Rng>,
-}
-
-/// Draws `shape`'s values from `init` (the same distributions as candle's `Init::var`).
-fn init_values(init: Init, shape: &Shape, rng: &mut ChaCha8Rng) -> Vec<f32> {
-    let n = shape.elem_count();
-    let uniform = |rng: &mut ChaCha8Rng, lo: f64, up: f64| {
-        (0..n)
-            .map(|_| (lo + (up - lo) * rng.random::<f64>()) as f32)
-            .collect()
-    };
-    let normal = |rng: &mut ChaCha8Rng, mean: f64, stdev: f64| {
-        (0..n)
-            .map(|_| (mean + stdev * standard_normal(rng)) as f32)
-            .collect()
-    };
-    match init {
-        Init::Const(v) => vec![v as f32; n],
-        Init::Uniform { lo, up } => uniform(rng, lo, up),
-        Init::Randn { mean, stdev } => normal(rng, mean, stdev),
-        Init::Kaiming {
-            dist,
-            fan,
-            non_linearity,
-        } => {
-            let std = non_linearity.gain() / (fan.for_shape(shape) as f64).sqrt();
-            match dist {
-                NormalOrUniform::Uniform => {
-                    let bound = 3f64.sqrt() * std;
-                    uniform(rng, -bound, bound)
-                }
-                NormalOrUniform::Normal => normal(rng, 0.0, std),
-            }
-        }
-    }
-}
-
-/// A builder whose new variables land in `varmap`, initialised from a ChaCha RNG seeded
-/// with `seed` in creation order (candle's own initialisers draw from an unseeded RNG).
-pub(crate) fn seeded_builder(varmap: &VarMap, seed: u64, device: &Device) -> VarBuilder<'static> {
-    let backend = SeededVarMap {
-        varmap: varmap.clone(),
-        rng: Mutex::new(ChaCha8Rng::seed_from_u64(seed)),
-    };
-    VarBuilder::from_backend(Box::new(backend), DType::F32, device.clone())
-}
-
-impl SimpleBackend for SeededVarMap {
-    fn get(
-        &self,
-        s: Shape,
-        name: &str,
-        init: Init,
-        dtype: DType,
-        dev: &Device,
-    ) -> candle_core::Result<Tensor> {
-        let poisoned = |_| candle_core::Error::Msg("policy variable map lock poisoned".into());
-        let mut data = self.varmap.data().lock().map_err(poisoned)?;
-        if let Some(var) = data.get(name) {
-            if var.shape() != &s {
-                candle_core::bail!("shape mismatch on {name}: {s:?} <> {:?}", var.shape());
-            }
-            return Ok(var.as_tensor().clone());
-        }
-        let values = {
-            let mut rng = self
-                .rng
-                .lock()
-                .map_err(|_| candle_core::Error::Msg("policy init rng lock poisoned".into()))?;
-            init_values(init, &s, &mut rng)
-        };
-        let tensor = Tensor::from_vec(values, s, dev)?.to_dtype(dtype)?;
-        let var = Var::from_tensor(&tensor)?;
-        let out = var.as_tensor().clone();
-        data.insert(name.to_string(), var);
-        Ok(out)
-    }
-
-    fn get_unchecked(
-        &self,
-        name: &str,
-        _dtype: DType,
-        _dev: &Device,
-    ) -> candle_core::Result<Tensor> {
-        candle_core::bail!("the policy's variable map has no unchecked access ({name})")
-    }
-
-    fn contains_tensor(&self, name: &str) -> bool {
-        self.varmap
-            .data()
-            .lock()
-            .is_ok_and(|data| data.contains_key(name))
-    }
-}
-
 /// Small CNN on the normalised depth image → `obs_tokens` tokens (docs/METHOD.md §1).
 #[derive(Debug, Clone)]
 struct DepthEncoder {
@@ -500,31 +279,6 @@ impl std::fmt::Debug for Policy {
             .field("embodiment_token", &self.embodiment_token)
             .finish_non_exhaustive()
     }
-}
-
-/// Copies every `from` variable to the same name under `to`: sets existing variables, creates
-/// missing ones as fresh storage (never aliasing the source).
-pub(crate) fn copy_prefix(varmap: &VarMap, from: &str, to: &str) -> Result<(), PolicyError> {
-    let mut data = varmap
-        .data()
-        .lock()
-        .map_err(|_| PolicyError::InvalidRequest("variable map lock poisoned".into()))?;
-    let sources: Vec<(String, Tensor)> = data
-        .iter()
-        .filter_map(|(name, var)| {
-            name.strip_prefix(from)
-                .map(|rest| (format!("{to}{rest}"), var.as_tensor().detach()))
-        })
-        .collect();
-    for (name, value) in sources {
-        match data.get(&name) {
-            Some(var) => var.set(&value)?,
-            None => {
-                data.insert(name, Var::from_tensor(&value)?);
-            }
-        }
-    }
-    Ok(())
 }
 
 impl Policy {
@@ -704,11 +458,7 @@ impl Policy {
             }
             None => Tensor::zeros((b, 1, c.d_model), DType::F32, &self.device)?,
         };
-        Ok(Memory {
-            goal,
-            obs,
-            cost_to_go: None,
-        })
+        Ok(Memory::new(goal, obs))
     }
 
     /// The filtering score of chunks [N, H, 2] (network units) with memory rows [N] → [N]:
@@ -825,7 +575,7 @@ impl Policy {
         }
         let time = self.time_tokens(ks)?.broadcast_as((n, 1, c.d_model))?;
         if !use_ft {
-            let mem = Tensor::cat(&[&time, &memory.goal, &memory.obs], 1)?;
+            let mem = Tensor::cat(&[&time, memory.goal(), memory.obs()], 1)?;
             return Ok(self
                 .base
                 .forward(x_k, &mem, &self.causal, None, None, kernels)?);
@@ -834,7 +584,7 @@ impl Policy {
         let memory = memory.detach();
         let time = time.detach();
         let z = self.embodiment.table.forward(embodiment)?;
-        let mut tokens = vec![time, memory.goal, memory.obs];
+        let mut tokens = vec![time, memory.goal().clone(), memory.obs().clone()];
         if self.embodiment_token {
             tokens.push(self.embodiment.token.forward(&z)?.unsqueeze(1)?);
         }
@@ -865,7 +615,11 @@ impl Policy {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+    use crate::varmaps::init_values;
+    use candle_core::Shape;
     use candle_nn::Optimizer;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
 
     /// Seeded uniform test data (candle's own CPU generator cannot be seeded).
     fn uniform(shape: &[usize], lo: f64, up: f64, seed: u64) -> Tensor {
@@ -899,8 +653,8 @@ pub(crate) mod tests {
         let policy = Policy::new(PolicyConfig::default(), &Device::Cpu).expect("policy");
         let (depth, goal, ids) = inputs(&policy, 3);
         let mem = policy.encode_observation(&depth, Some(&goal)).expect("mem");
-        assert_eq!(mem.obs.dims(), [3, 8, 64]);
-        assert_eq!(mem.goal.dims(), [3, 1, 64]);
+        assert_eq!(mem.obs().dims(), [3, 8, 64]);
+        assert_eq!(mem.goal().dims(), [3, 1, 64]);
         let x = Tensor::randn(0f32, 1f32, (3, 24, 2), &Device::Cpu).expect("x");
         for use_ft in [false, true] {
             let eps = policy.epsilon(&x, 7, &mem, &ids, use_ft).expect("eps");
@@ -915,14 +669,14 @@ pub(crate) mod tests {
         let bad_ids = Tensor::new(&[0u32, 1, 7], &Device::Cpu).expect("ids");
         assert!(policy.epsilon(&x, 0, &mem, &bad_ids, true).is_err());
         let no_goal = policy.encode_observation(&depth, None).expect("no goal");
-        let zero = no_goal.goal.abs().and_then(|t| t.sum_all()).expect("sum");
+        let zero = no_goal.goal().abs().and_then(|t| t.sum_all()).expect("sum");
         assert_eq!(zero.to_scalar::<f32>().expect("scalar"), 0.0);
         let reps = mem.repeat_interleave(4).expect("repeat");
         assert_eq!(reps.len(), 12);
         assert_eq!(
             max_abs_diff(
-                &reps.obs.get(5).expect("row"),
-                &mem.obs.get(1).expect("row")
+                &reps.obs().get(5).expect("row"),
+                &mem.obs().get(1).expect("row")
             ),
             0.0
         );

@@ -10,7 +10,8 @@ use rand_chacha::ChaCha8Rng;
 use crate::config::{PolicyConfig, PolicyError};
 use crate::diffusion::{network_to_waypoints, standard_normal};
 use crate::guidance::Guidance;
-use crate::model::{Memory, Policy};
+use crate::memory::Memory;
+use crate::model::Policy;
 
 /// Candidate chunks of one sampling call, robot-frame waypoints in metres.
 #[derive(Debug, Clone)]
