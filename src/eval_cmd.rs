@@ -9,12 +9,13 @@ use xnavdp_deploy::eval::{
     EVAL_CANDIDATES, EvalConfig, OraclePlanner, Planner, SceneEpisodes, first_scenes, report,
     run_episodes,
 };
-use xnavdp_deploy::policy_planner::{Pick, PolicyPlanner};
+use xnavdp_deploy::policy_planner::{ChunkScorer, Pick, PolicyPlanner};
 use xnavdp_deploy::rtc::RtcConfig;
 use xnavdp_env::dataset::DatasetConfig;
 use xnavdp_policy::checkpoint;
 use xnavdp_policy::critic::TwinCritic;
 use xnavdp_policy::load::load_policy;
+use xnavdp_policy::model::Policy;
 use xnavdp_scenes::render::{Overlay, render};
 use xnavdp_scenes::split::{SceneEntry, Split};
 use xnavdp_scenes::{RobotBody, RobotId, RobotMap};
@@ -56,7 +57,9 @@ pub struct EvalArgs {
     /// Which candidate runs: `filter` (the policy's filtering score, as deployed),
     /// `progress` (the oracle's label on the map: privileged, how good the candidates are
     /// under a perfect selector), `reach` (the same label with its progress read one macro
-    /// step along the chunk: privileged) or `first` (no selection).
+    /// step along the chunk: privileged), `first` (no selection), `critic` (a training
+    /// run's critic: privileged when it reads the cost-to-go) or `cost-to-go` (the score
+    /// the actor update can use instead of a critic: privileged).
     #[arg(long, default_value = "filter", conflicts_with = "oracle")]
     pick: String,
     #[arg(long)]
@@ -134,8 +137,20 @@ pub fn run(args: EvalArgs) -> Result<()> {
         Some(path) => {
             let policy = load_policy(path)?;
             let pick: Pick = args.pick.parse().map_err(anyhow::Error::msg)?;
+            let critic = match pick {
+                Pick::Critic => Some(load_critic(path, &policy)?.with_context(|| {
+                    format!(
+                        "--pick critic: {} holds no critic (a training run's checkpoint does)",
+                        path.display()
+                    )
+                })?),
+                _ => None,
+            };
             let mut planner =
                 PolicyPlanner::new(policy, EVAL_CANDIDATES, args.seed).with_pick(pick);
+            if let Some(critic) = critic {
+                planner = planner.with_critic(critic);
+            }
             if args.rtc {
                 planner = planner.with_rtc(RtcConfig::default());
             }
@@ -150,6 +165,10 @@ pub fn run(args: EvalArgs) -> Result<()> {
                     "best of {EVAL_CANDIDATES} samples by the oracle's label read one macro step along: privileged"
                 ),
                 Pick::First => "the first sample".to_string(),
+                Pick::Critic => format!("best of {EVAL_CANDIDATES} samples by the run's critic"),
+                Pick::CostToGo => format!(
+                    "best of {EVAL_CANDIDATES} samples by the cost-to-go patch's score: privileged"
+                ),
             };
             let method = format!(
                 "policy {}{} ({selection})",
@@ -224,18 +243,23 @@ pub struct ProbeArgs {
     json: Option<PathBuf>,
 }
 
+/// The critic of a training run's checkpoint (with the cost-to-go input when its tensors
+/// have one); `None` for a checkpoint without one, a pretrained base.
+fn load_critic(path: &Path, policy: &Policy) -> Result<Option<TwinCritic>> {
+    let meta = checkpoint::read_meta(path)?;
+    if !meta.parts.iter().any(|p| p == "critic") {
+        return Ok(None);
+    }
+    let privileged = TwinCritic::names_read_cost_to_go(meta.shapes.keys().map(String::as_str));
+    let critic = TwinCritic::build(policy.config(), privileged, 0, policy.device())?;
+    checkpoint::load_parts_into(path, critic.varmap(), &["critic"])
+        .with_context(|| format!("cannot load the critic of {}", path.display()))?;
+    Ok(Some(critic))
+}
+
 pub fn probe(args: ProbeArgs) -> Result<()> {
     let policy = load_policy(&args.checkpoint)?;
-    let meta = checkpoint::read_meta(&args.checkpoint)?;
-    let critic = if meta.parts.iter().any(|p| p == "critic") {
-        let privileged = TwinCritic::names_read_cost_to_go(meta.shapes.keys().map(String::as_str));
-        let critic = TwinCritic::build(policy.config(), privileged, 0, policy.device())?;
-        checkpoint::load_parts_into(&args.checkpoint, critic.varmap(), &["critic"])
-            .with_context(|| format!("cannot load the critic of {}", args.checkpoint.display()))?;
-        Some(critic)
-    } else {
-        None
-    };
+    let critic = load_critic(&args.checkpoint, &policy)?;
     let config = ProbeConfig {
         split: args.split.parse().map_err(anyhow::Error::msg)?,
         robots: parse_robots(&args.robots)?,
@@ -259,7 +283,8 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
         config.decisions
     );
     let progress = Progress::new("scene × robot jobs");
-    let r = critic_probe::probe(&policy, critic.as_ref(), &config, &|done, total| {
+    let scorer = critic.as_ref().map(|c| c as &dyn ChunkScorer);
+    let r = critic_probe::probe(&policy, scorer, &config, &|done, total| {
         progress.tell(done, total)
     })?;
     let opt =

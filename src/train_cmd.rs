@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 use xnavdp_actor::process::{ActorConfig, ActorRun, run_actor};
 use xnavdp_env::vec_env::EnvConfig;
 use xnavdp_learner::critic_update::CriticConfig;
-use xnavdp_learner::gqrm::{GqrmConfig, Method};
+use xnavdp_learner::gqrm::{ActorScore, GqrmConfig, Method};
 use xnavdp_learner::process::{LearnerConfig, LearnerRun, run_learner};
 use xnavdp_policy::perturb::PerturbConfig;
 use xnavdp_scenes::split::{self, Split};
@@ -310,7 +310,7 @@ pub fn actor(args: ActorArgs) -> Result<()> {
             .wrapping_add(u64::from(args.actor_id) << 16 | args.incarnation),
         sequence_start: xnavdp_shm_protocol::first_sequence(args.incarnation),
         max_steps: args.max_steps,
-        config: config.actor.clone(),
+        config: actor_config(&config),
     })?;
     let path = actors_dir.join(format!("actor-{}.jsonl", args.actor_id));
     let mut file = std::fs::OpenOptions::new()
@@ -323,6 +323,14 @@ pub fn actor(args: ActorArgs) -> Result<()> {
         args.actor_id, summary.steps, summary.sent, summary.stop
     );
     Ok(())
+}
+
+/// The actors' config: the run's, recording the cost-to-go patch where the actor update
+/// scores by it.
+fn actor_config(config: &TrainConfig) -> ActorConfig {
+    let mut actor = config.actor.clone();
+    actor.env.cost_to_go_patch |= config.learner.actor.score == ActorScore::CostToGo;
+    actor
 }
 
 pub fn learner(args: LearnerArgs) -> Result<()> {

@@ -374,7 +374,9 @@ pub fn run_actor(run: ActorRun<'_>) -> Result<ActorSummary, ActorError> {
     let robot = c.robot_at(run.actor_id, 0);
     let mut env_config = c.env.clone();
     env_config.render_depth = true;
-    env_config.cost_to_go_patch = run.critic.cost_to_go;
+    // Recorded for a critic that reads it, or when the config asks (the privileged actor
+    // score, docs/METHOD.md §4).
+    env_config.cost_to_go_patch |= run.critic.cost_to_go;
     env_config.seed = run.seed;
     let mut env = VecEnv::new(run.scene.clone(), env_config, &[Embodiment::builtin(robot)])?;
     let m = env.len();

@@ -15,8 +15,6 @@ use xnavdp_env::embodiment::Embodiment;
 use xnavdp_env::oracle::Oracle;
 use xnavdp_env::progress::{JobCounter, Progress};
 use xnavdp_env::vec_env::{EnvConfig, EnvError, VecEnv};
-use xnavdp_policy::cost_to_go;
-use xnavdp_policy::critic::TwinCritic;
 use xnavdp_policy::model::Policy;
 use xnavdp_policy::perturb::{chunks_of, network_units};
 use xnavdp_policy::rank::spearman;
@@ -25,7 +23,7 @@ use xnavdp_scenes::RobotId;
 use xnavdp_scenes::split::Split;
 
 use crate::eval::first_scenes;
-use crate::policy_planner::{env_err, observation_batch};
+use crate::policy_planner::{ChunkScorer, env_err, observation_batch, scorer_values};
 
 const H: usize = xnavdp_env::oracle::CHUNK_LEN;
 
@@ -182,7 +180,7 @@ fn std_dev(v: &[f64]) -> f64 {
 /// fixed.
 pub fn probe(
     policy: &Policy,
-    critic: Option<&TwinCritic>,
+    critic: Option<&dyn ChunkScorer>,
     config: &ProbeConfig,
     progress: Progress<'_>,
 ) -> Result<ProbeReport, EnvError> {
@@ -202,7 +200,7 @@ pub fn probe(
             let env_config = EnvConfig {
                 envs: config.envs,
                 render_depth: true,
-                cost_to_go_patch: critic.is_some_and(TwinCritic::reads_cost_to_go),
+                cost_to_go_patch: critic.is_some_and(|c| c.reads_cost_to_go()),
                 seed: config.seed.wrapping_mul(7919).wrapping_add(k as u64),
                 ..EnvConfig::default()
             };
@@ -221,7 +219,7 @@ pub fn probe(
 
 fn probe_env(
     policy: &Policy,
-    critic: Option<&TwinCritic>,
+    critic: Option<&dyn ChunkScorer>,
     config: &ProbeConfig,
     env: &mut VecEnv,
     job: u64,
@@ -257,25 +255,13 @@ fn probe_env(
             .flatten()
             .collect();
         let x = Tensor::from_vec(flat, (b * per_state, H, 2), &device).map_err(env_err)?;
-        let mut memory = samples.memory.clone();
-        if critic.is_some_and(TwinCritic::reads_cost_to_go) {
-            let flat: Vec<f32> = env
-                .observations()
-                .iter()
-                .flat_map(|o| o.cost_to_go.clone())
-                .collect();
-            let patch = Tensor::from_vec(flat, (b, cost_to_go::CELLS), &device).map_err(env_err)?;
-            memory = memory.with_cost_to_go(patch).map_err(env_err)?;
-        }
-        let memory = memory.repeat_interleave(per_state).map_err(env_err)?;
         let q = critic
-            .map(|critic| {
-                critic
-                    .q_min(&memory, &x)
-                    .and_then(|t| Ok(t.to_vec1::<f32>()?))
-                    .map_err(env_err)
-            })
+            .map(|critic| scorer_values(critic, env, &samples.memory, &x, per_state))
             .transpose()?;
+        let memory = samples
+            .memory
+            .repeat_interleave(per_state)
+            .map_err(env_err)?;
         let filter = policy
             .score(&memory, &x)
             .and_then(|t| Ok(t.to_vec1::<f32>()?))
@@ -350,6 +336,94 @@ fn probe_env(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::{Rng, SeedableRng};
+    use std::path::PathBuf;
+    use std::sync::Mutex;
+    use xnavdp_policy::config::PolicyError;
+    use xnavdp_policy::cost_to_go;
+    use xnavdp_policy::diffusion::network_to_waypoints;
+    use xnavdp_policy::memory::Memory;
+
+    /// Scores a chunk by how far the cost-to-go patch says its point one macro step along
+    /// is closer to the goal: what the probe's Δ measures, read off the privileged input.
+    struct ByPatch {
+        scale: f64,
+        reach: f64,
+    }
+
+    impl ChunkScorer for ByPatch {
+        fn reads_cost_to_go(&self) -> bool {
+            true
+        }
+
+        fn values(&self, memory: &Memory, chunks: &Tensor) -> Result<Vec<f32>, PolicyError> {
+            let patches = memory.cost_to_go().expect("the patch").to_vec2::<f32>()?;
+            let waypoints = network_to_waypoints(chunks, self.scale)?.to_vec3::<f32>()?;
+            Ok(patches
+                .iter()
+                .zip(&waypoints)
+                .map(|(patch, chunk)| {
+                    let chunk: Vec<[f64; 2]> = chunk
+                        .iter()
+                        .map(|p| [f64::from(p[0]), f64::from(p[1])])
+                        .collect();
+                    -cost_to_go::lookup(patch, point_at(&chunk, self.reach))
+                })
+                .collect())
+        }
+    }
+
+    /// Uniform noise, whatever the chunk.
+    struct Random(Mutex<rand_chacha::ChaCha8Rng>);
+
+    impl ChunkScorer for Random {
+        fn reads_cost_to_go(&self) -> bool {
+            false
+        }
+
+        fn values(&self, memory: &Memory, _: &Tensor) -> Result<Vec<f32>, PolicyError> {
+            let mut rng = self.0.lock().expect("not poisoned");
+            Ok((0..memory.len()).map(|_| rng.random::<f32>()).collect())
+        }
+    }
+
+    #[test]
+    fn a_scorer_built_to_rank_by_progress_probes_near_one_and_noise_near_zero() {
+        let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("../checkpoints/navdp-tiny-onerun.safetensors");
+        let policy = xnavdp_policy::load::load_policy(&path).unwrap();
+        let config = ProbeConfig {
+            split: Split::Train,
+            robots: vec![RobotId::Dingo],
+            scenes: 1,
+            envs: 2,
+            decisions: 4,
+            candidates: 12,
+            seed: 7,
+        };
+        let reach = EnvConfig::default().macro_reach_m();
+        let by_patch = ByPatch {
+            scale: policy.config().action_scale,
+            reach,
+        };
+        let quiet = |_: usize, _: usize| {};
+        let r = probe(&policy, Some(&by_patch), &config, &quiet).unwrap();
+        assert!(r.states >= 8, "{r:?}");
+        let rho = r.rho_q.unwrap();
+        // 0.74 measured: the patch is 0.3 m coarse and clipped, the probe's Δ is read on
+        // the exact field; far from the noise below.
+        assert!(
+            rho > 0.6,
+            "ρ of a scorer that reads progress off the map: {rho}"
+        );
+        let noise = Random(Mutex::new(rand_chacha::ChaCha8Rng::seed_from_u64(1)));
+        let r = probe(&policy, Some(&noise), &config, &quiet).unwrap();
+        let rho = r.rho_q.unwrap();
+        assert!(rho.abs() < 0.25, "ρ of noise: {rho}");
+        // Without a scorer only the filtering score is reported, on the same states.
+        let r = probe(&policy, None, &config, &quiet).unwrap();
+        assert!(r.rho_q.is_none() && r.q_spread.is_none());
+    }
 
     #[test]
     fn points_along_a_chunk_by_arc_length() {

@@ -22,6 +22,10 @@ pub trait Planner: Send {
     fn fork(&self) -> Box<dyn Planner>;
     /// Whether it looks at depth (the env then renders it).
     fn needs_depth(&self) -> bool;
+    /// Whether it reads the privileged cost-to-go patch (the env then computes it).
+    fn needs_cost_to_go(&self) -> bool {
+        false
+    }
     /// One chunk per env, robot frame.
     fn plan(&mut self, env: &VecEnv) -> Result<Vec<Vec<[f64; 2]>>, EnvError>;
 }
@@ -217,6 +221,7 @@ pub fn run_episodes(
             let env_config = EnvConfig {
                 envs: config.episodes_per_scene,
                 render_depth: planner.needs_depth(),
+                cost_to_go_patch: planner.needs_cost_to_go(),
                 seed: config.seed.wrapping_mul(7919).wrapping_add(k as u64),
                 ..EnvConfig::default()
             };

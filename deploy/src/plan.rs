@@ -5,6 +5,7 @@ use candle_core::Tensor;
 use xnavdp_policy::config::PolicyError;
 use xnavdp_policy::diffusion::waypoints_to_network;
 use xnavdp_policy::guidance::Guidance;
+use xnavdp_policy::memory::Memory;
 use xnavdp_policy::model::Policy;
 use xnavdp_policy::sample::sample_guided;
 
@@ -17,6 +18,10 @@ pub struct Plan {
     pub values: Vec<Vec<f32>>,
     /// The index of each state's best candidate.
     pub best: Vec<usize>,
+    /// The states' encoding the candidates were sampled and scored with (one per state).
+    pub memory: Memory,
+    /// The candidates in network units, [B·N, H, 2], as the filtering score read them.
+    pub network: Tensor,
 }
 
 impl Plan {
@@ -104,6 +109,8 @@ pub fn plan(
         candidates,
         values,
         best,
+        memory,
+        network: net,
     })
 }
 

@@ -6,6 +6,10 @@ use std::sync::Arc;
 use candle_core::Tensor;
 use xnavdp_env::oracle::Oracle;
 use xnavdp_env::vec_env::{EnvError, VecEnv};
+use xnavdp_policy::config::PolicyError;
+use xnavdp_policy::cost_to_go;
+use xnavdp_policy::critic::TwinCritic;
+use xnavdp_policy::memory::Memory;
 use xnavdp_policy::model::Policy;
 
 use crate::eval::Planner;
@@ -26,6 +30,13 @@ pub enum Pick {
     Reach,
     /// The first sample: no selection at all.
     First,
+    /// The best by a training run's critic (the smaller of its twin Q): a diagnostic of
+    /// whether what the critic prefers is what succeeds; privileged when the critic reads
+    /// the cost-to-go patch.
+    Critic,
+    /// The best by [`xnavdp_policy::cost_to_go::chunk_score`] on the cost-to-go patch, the
+    /// privileged score the actor update can use instead of a critic: privileged.
+    CostToGo,
 }
 
 impl std::str::FromStr for Pick {
@@ -36,8 +47,10 @@ impl std::str::FromStr for Pick {
             "progress" => Ok(Pick::Progress),
             "reach" => Ok(Pick::Reach),
             "first" => Ok(Pick::First),
+            "critic" => Ok(Pick::Critic),
+            "cost-to-go" => Ok(Pick::CostToGo),
             other => Err(format!(
-                "unknown pick {other:?}: filter, progress, reach or first"
+                "unknown pick {other:?}: filter, progress, reach, first, critic or cost-to-go"
             )),
         }
     }
@@ -54,6 +67,8 @@ pub struct PolicyPlanner {
     calls: u64,
     rtc: Option<RtcConfig>,
     pick: Pick,
+    /// The critic [`Pick::Critic`] ranks by.
+    critic: Option<Arc<TwinCritic>>,
     oracle: Oracle,
     /// Per env: the episode it is in (start, goal) and its chunk memory.
     memories: Vec<([f64; 2], [f64; 2], ChunkMemory)>,
@@ -68,6 +83,7 @@ impl PolicyPlanner {
             calls: 0,
             rtc: None,
             pick: Pick::Filter,
+            critic: None,
             oracle: Oracle::new(),
             memories: Vec::new(),
         }
@@ -82,6 +98,7 @@ impl PolicyPlanner {
             calls: 0,
             rtc: self.rtc.clone(),
             pick,
+            critic: self.critic.clone(),
             oracle: Oracle::new(),
             memories: Vec::new(),
         }
@@ -90,6 +107,13 @@ impl PolicyPlanner {
     /// The same planner executing the candidate `pick` chooses.
     pub fn with_pick(mut self, pick: Pick) -> PolicyPlanner {
         self.pick = pick;
+        self
+    }
+
+    /// The same planner executing the candidate `critic` rates highest ([`Pick::Critic`]).
+    pub fn with_critic(mut self, critic: TwinCritic) -> PolicyPlanner {
+        self.pick = Pick::Critic;
+        self.critic = Some(Arc::new(critic));
         self
     }
 
@@ -150,6 +174,68 @@ pub(crate) fn observation_batch(
     Ok((depth, goals, ids))
 }
 
+/// A value per chunk besides the filtering score: a training run's critic, or in tests a
+/// scorer built to rank a known way.
+pub trait ChunkScorer: Sync {
+    /// Whether it reads the privileged cost-to-go patch.
+    fn reads_cost_to_go(&self) -> bool;
+    /// One value per row: `memory` and `chunks` ([rows, H, 2], network units) row by row.
+    fn values(&self, memory: &Memory, chunks: &Tensor) -> Result<Vec<f32>, PolicyError>;
+}
+
+impl ChunkScorer for TwinCritic {
+    fn reads_cost_to_go(&self) -> bool {
+        TwinCritic::reads_cost_to_go(self)
+    }
+
+    fn values(&self, memory: &Memory, chunks: &Tensor) -> Result<Vec<f32>, PolicyError> {
+        Ok(self.q_min(memory, chunks)?.to_vec1::<f32>()?)
+    }
+}
+
+/// [`cost_to_go::chunk_score`] as a [`ChunkScorer`] (`scale` network units per metre).
+pub struct PatchScore {
+    pub scale: f64,
+}
+
+impl ChunkScorer for PatchScore {
+    fn reads_cost_to_go(&self) -> bool {
+        true
+    }
+
+    fn values(&self, memory: &Memory, chunks: &Tensor) -> Result<Vec<f32>, PolicyError> {
+        let patches = memory
+            .cost_to_go()
+            .ok_or_else(|| PolicyError::InvalidRequest("no cost-to-go patch".into()))?;
+        cost_to_go::chunk_scores(patches, chunks, self.scale, 1)
+    }
+}
+
+/// `scorer`'s value of `per_state` chunks for each of `env`'s states (`memory` one row per
+/// state, `chunks` [B·per_state, H, 2] in network units), with each env's cost-to-go patch
+/// attached when the scorer reads it.
+pub(crate) fn scorer_values(
+    scorer: &dyn ChunkScorer,
+    env: &VecEnv,
+    memory: &Memory,
+    chunks: &Tensor,
+    per_state: usize,
+) -> Result<Vec<f32>, EnvError> {
+    let mut memory = memory.clone();
+    if scorer.reads_cost_to_go() {
+        let flat: Vec<f32> = env
+            .observations()
+            .iter()
+            .flat_map(|o| o.cost_to_go.iter().copied())
+            .collect();
+        let patch = Tensor::from_vec(flat, (env.len(), cost_to_go::CELLS), chunks.device())
+            .map_err(env_err)?;
+        memory = memory.with_cost_to_go(patch).map_err(env_err)?;
+    }
+    let memory = memory.repeat_interleave(per_state).map_err(env_err)?;
+    scorer.values(&memory, chunks).map_err(env_err)
+}
+
 impl Planner for PolicyPlanner {
     fn fork(&self) -> Box<dyn Planner> {
         Box::new(self.fork_with(self.pick))
@@ -157,6 +243,10 @@ impl Planner for PolicyPlanner {
 
     fn needs_depth(&self) -> bool {
         true
+    }
+
+    fn needs_cost_to_go(&self) -> bool {
+        self.pick == Pick::CostToGo || self.critic.as_ref().is_some_and(|c| c.reads_cost_to_go())
     }
 
     fn plan(&mut self, env: &VecEnv) -> Result<Vec<Vec<[f64; 2]>>, EnvError> {
@@ -209,6 +299,32 @@ impl Planner for PolicyPlanner {
                             .and_then(|s| xnavdp_policy::perturb::argmax(&s))
                             .unwrap_or(0);
                         candidates.swap_remove(j)
+                    })
+                    .collect()
+            }
+            Pick::Critic | Pick::CostToGo => {
+                let by_patch = PatchScore { scale };
+                let scorer: &dyn ChunkScorer = match (self.pick, &self.critic) {
+                    (Pick::CostToGo, _) => &by_patch,
+                    (_, Some(critic)) => critic.as_ref(),
+                    (_, None) => {
+                        return Err(EnvError::Config(
+                            "policy: the critic pick needs a critic".into(),
+                        ));
+                    }
+                };
+                let q = scorer_values(
+                    scorer,
+                    env,
+                    &decision.memory,
+                    &decision.network,
+                    self.candidates,
+                )?;
+                q.chunks(self.candidates)
+                    .enumerate()
+                    .map(|(i, q)| {
+                        let j = xnavdp_policy::perturb::argmax(q).unwrap_or(0);
+                        decision.candidate(i, j)
                     })
                     .collect()
             }
@@ -266,5 +382,65 @@ mod tests {
         assert_eq!("progress".parse::<Pick>(), Ok(Pick::Progress));
         assert_eq!("reach".parse::<Pick>(), Ok(Pick::Reach));
         assert!("best".parse::<Pick>().is_err());
+    }
+
+    #[test]
+    fn the_critic_pick_runs_the_candidate_the_critic_rates_highest() {
+        let device = candle_core::Device::Cpu;
+        let policy = Policy::new(PolicyConfig::tiny(), &device).unwrap();
+        let critic = TwinCritic::build(policy.config(), true, 5, &device).unwrap();
+        let entry = split::entries(Split::Train).remove(0);
+        let config = EnvConfig {
+            envs: 2,
+            seed: 3,
+            render_depth: true,
+            cost_to_go_patch: true,
+            ..EnvConfig::default()
+        };
+        let env = VecEnv::new(
+            entry.generate(),
+            config,
+            &[Embodiment::builtin(RobotId::Dingo)],
+        )
+        .unwrap();
+        let (n, seed) = (8, 11);
+        let planner = PolicyPlanner::new(policy, n, seed).with_critic(critic);
+        assert!(planner.needs_cost_to_go());
+        let chosen = planner.fork().plan(&env).unwrap();
+        // The decision the fork made: its first call's seed, the same samples.
+        let (depth, goals, ids) = observation_batch(&planner.policy, &env).unwrap();
+        let call_seed = seed.wrapping_mul(1_000_003).wrapping_add(1);
+        let decision = plan(
+            &planner.policy,
+            &depth,
+            Some(&goals),
+            &ids,
+            n,
+            call_seed,
+            None,
+        )
+        .unwrap();
+        let critic = planner.critic.as_ref().unwrap();
+        for (i, chunk) in chosen.iter().enumerate() {
+            let patch = &env.observations()[i].cost_to_go;
+            assert_eq!(patch.len(), cost_to_go::CELLS);
+            let patch = Tensor::from_vec(patch.clone(), (1, cost_to_go::CELLS), &device).unwrap();
+            let memory = decision
+                .memory
+                .narrow(i, 1)
+                .unwrap()
+                .with_cost_to_go(patch)
+                .unwrap();
+            // Every candidate scored on its own, not in the planner's batch.
+            let q: Vec<f32> = (0..n)
+                .map(|j| {
+                    let x = decision.network.narrow(0, i * n + j, 1).unwrap();
+                    critic.q_min(&memory, &x).unwrap().to_vec1::<f32>().unwrap()[0]
+                })
+                .collect();
+            let best = xnavdp_policy::perturb::argmax(&q).unwrap();
+            assert_eq!(chunk, &decision.candidate(i, best), "env {i}: Q {q:?}");
+        }
+        assert_eq!("critic".parse::<Pick>(), Ok(Pick::Critic));
     }
 }

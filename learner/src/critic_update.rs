@@ -5,6 +5,10 @@
 //!
 //!   y = r + gamma * (1 - terminal) * min(Q1', Q2')(s', a'),   a' ~ pi(. | s') unperturbed
 //!   L = MSE(Q1(s, a), y) + MSE(Q2(s, a), y)
+//!
+//! With `n_step` = n > 1 the target is the m-step return (m ≤ n, shorter at an episode's end
+//! or the replay's newest record), y = Σ_{k<m} gamma^k r_{t+k} + gamma^m (1 - terminal)
+//! min Q'(s_{t+m}, a'), uncorrected for the exploration's actions (docs/METHOD.md §3).
 
 use candle_core::backprop::GradStore;
 use candle_core::{Device, Tensor};
@@ -30,6 +34,8 @@ use crate::replay::{Sampled, Shard};
 pub struct CriticConfig {
     /// Discount per macro step.
     pub gamma: f64,
+    /// Rewards summed before the target bootstraps (1: the one-step TD target).
+    pub n_step: usize,
     /// Polyak coefficient and how often (in updates) the targets move.
     pub tau: f64,
     pub polyak_every: u64,
@@ -51,6 +57,7 @@ impl Default for CriticConfig {
     fn default() -> Self {
         CriticConfig {
             gamma: 0.99,
+            n_step: 1,
             tau: 0.005,
             polyak_every: 2,
             lr: 2e-5,
@@ -117,9 +124,11 @@ struct TdBatch {
     depth: Tensor,
     goal: Tensor,
     chunk: Tensor,
+    /// The m-step discounted return of every row.
     reward: Tensor,
-    /// Rows of the non-terminal transitions and their successors' observations.
+    /// Rows that bootstrap, gamma^m of each, and their successors' observations.
     bootstrap: Vec<usize>,
+    discount: Vec<f64>,
     next_depth: Option<Tensor>,
     next_goal: Option<Tensor>,
     next_embodiment: Vec<u32>,
@@ -150,7 +159,7 @@ pub(crate) fn observation(
     ))
 }
 
-fn td_batch(samples: &[Sampled<'_>], device: &Device) -> candle_core::Result<TdBatch> {
+fn td_batch(samples: &[Sampled<'_>], gamma: f64, device: &Device) -> candle_core::Result<TdBatch> {
     let ts: Vec<&Transition> = samples.iter().map(|s| s.transition).collect();
     let (depth, goal) = observation(&ts, device)?;
     let chunk: Vec<f32> = ts
@@ -158,9 +167,24 @@ fn td_batch(samples: &[Sampled<'_>], device: &Device) -> candle_core::Result<TdB
         .flat_map(|t| t.chunk.iter().flatten())
         .copied()
         .collect();
-    let reward: Vec<f32> = ts.iter().map(|t| t.reward).collect();
+    let reward: Vec<f32> = samples
+        .iter()
+        .map(|s| {
+            let mut discount = 1.0;
+            let mut sum = 0.0;
+            for &r in &s.rewards {
+                sum += discount * f64::from(r);
+                discount *= gamma;
+            }
+            sum as f32
+        })
+        .collect();
     let bootstrap: Vec<usize> = (0..samples.len())
         .filter(|&i| samples[i].next.is_some())
+        .collect();
+    let discount = bootstrap
+        .iter()
+        .map(|&i| gamma.powi(samples[i].rewards.len() as i32))
         .collect();
     let next: Vec<&Transition> = samples.iter().filter_map(|s| s.next).collect();
     let (next_depth, next_goal, next_patch) = if next.is_empty() {
@@ -175,6 +199,7 @@ fn td_batch(samples: &[Sampled<'_>], device: &Device) -> candle_core::Result<TdB
         chunk: Tensor::from_vec(chunk, (ts.len(), CHUNK_LEN, 2), device)?,
         reward: Tensor::from_vec(reward, ts.len(), device)?,
         bootstrap,
+        discount,
         next_depth,
         next_goal,
         next_embodiment: next.iter().map(|t| t.header.embodiment).collect(),
@@ -188,7 +213,6 @@ fn td_target(
     policy: &Policy,
     critic: &TwinCritic,
     b: &TdBatch,
-    gamma: f64,
     seed: u64,
 ) -> Result<Tensor, PolicyError> {
     let (Some(depth), Some(goal), Some(patch)) = (&b.next_depth, &b.next_goal, &b.next_patch)
@@ -206,8 +230,8 @@ fn td_target(
         .with_cost_to_go(patch.clone())?;
     let q_next = critic.target_min(&memory, &a_next)?.to_vec1::<f32>()?;
     let mut bootstrap = vec![0f32; b.reward.dims()[0]];
-    for (&row, q) in b.bootstrap.iter().zip(q_next) {
-        bootstrap[row] = (gamma * f64::from(q)) as f32;
+    for ((&row, q), discount) in b.bootstrap.iter().zip(q_next).zip(&b.discount) {
+        bootstrap[row] = (discount * f64::from(q)) as f32;
     }
     let bootstrap = Tensor::from_vec(bootstrap, b.reward.dims()[0], b.reward.device())?;
     Ok((&b.reward + bootstrap)?)
@@ -222,8 +246,8 @@ fn shard_gradients(
     seed: u64,
 ) -> Result<(GradStore, TdStats), PolicyError> {
     let device = policy.device();
-    let b = td_batch(samples, device)?;
-    let y = td_target(policy, critic, &b, config.gamma, seed)?.detach();
+    let b = td_batch(samples, config.gamma, device)?;
+    let y = td_target(policy, critic, &b, seed)?.detach();
     let memory = policy
         .encode_observation(&b.depth, Some(&b.goal))?
         .detach()
@@ -263,7 +287,10 @@ pub fn critic_updates(
     for _ in 0..updates {
         let draws: Vec<(Vec<Sampled<'_>>, u64)> = live
             .iter()
-            .map(|s| (s.sample(config.minibatch, rng), rng.random()))
+            .map(|s| {
+                let draw = s.sample_n_step(config.minibatch, config.n_step, rng);
+                (draw, rng.random())
+            })
             .collect();
         let per_shard: Vec<(GradStore, TdStats)> = draws
             .par_iter()
@@ -393,5 +420,67 @@ mod tests {
         lost.push(&record(0, 0, 1.5, flags::TERMINAL | flags::TRUNCATED));
         lost.push(&record(0, 2, 1.0, flags::TERMINAL));
         assert!((target_of(&lost) - 1.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn n_step_targets_sum_discounted_rewards_and_bootstrap_with_gamma_to_the_m() {
+        let (gamma, device) = (0.5, Device::Cpu);
+        // Rewards 1, 2, 4, 8; the last step is a true terminal.
+        let mut shard = Shard::new(1, 10);
+        for (seq, (r, f)) in [(1.0, 0), (2.0, 0), (4.0, 0), (8.0, flags::TERMINAL)]
+            .into_iter()
+            .enumerate()
+        {
+            shard.push(&record(0, seq as u64, r, f));
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let samples = shard.sample_n_step(64, 2, &mut rng);
+        let b = td_batch(&samples, gamma, &device).unwrap();
+        let reward = b.reward.to_vec1::<f32>().unwrap();
+        // By start: (the 2-step return by hand, gamma^m where it bootstraps).
+        let expected = |seq: u64| match seq {
+            0 => (1.0 + 0.5 * 2.0, Some(0.25)),
+            1 => (2.0 + 0.5 * 4.0, Some(0.25)),
+            2 => (4.0 + 0.5 * 8.0, None),
+            3 => (8.0, None),
+            _ => unreachable!(),
+        };
+        let mut discounts = b.discount.iter();
+        for (s, r) in samples.iter().zip(&reward) {
+            let (want, discount) = expected(s.transition.header.sequence);
+            assert!((f64::from(*r) - want).abs() < 1e-6, "{r} vs {want}");
+            assert_eq!(discount, s.next.map(|_| *discounts.next().unwrap()));
+        }
+        assert!(discounts.next().is_none());
+        // Terminal rows are their return exactly; a bootstrapped row adds gamma^m Q'(s_{t+m}):
+        // a 2-step row from 0 and a 1-step row from 1 bootstrap from the same record 2.
+        let config = PolicyConfig::tiny();
+        let policy = Policy::new(config.clone(), &device).unwrap();
+        let critic = TwinCritic::new(&config, 5, &device).unwrap();
+        let y = |s: Sampled<'_>| {
+            let b = td_batch(&[s], gamma, &device).unwrap();
+            let y = td_target(&policy, &critic, &b, 9)
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            f64::from(y[0])
+        };
+        let ts: Vec<&Transition> = shard.iter().collect();
+        let row = |i: usize, rewards: Vec<f32>, next: Option<usize>| Sampled {
+            transition: ts[i],
+            rewards,
+            next: next.map(|j| ts[j]),
+        };
+        assert!((y(row(2, vec![4.0, 8.0], None)) - 8.0).abs() < 1e-6);
+        let two_step = (y(row(0, vec![1.0, 2.0], Some(2))) - 2.0) / 0.25;
+        let one_step = (y(row(1, vec![2.0], Some(2))) - 2.0) / 0.5;
+        assert!(
+            two_step.abs() > 1e-4,
+            "Q' is not zero for an untrained critic"
+        );
+        assert!(
+            (two_step - one_step).abs() < 1e-4,
+            "{two_step} vs {one_step}"
+        );
     }
 }

@@ -28,6 +28,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use xnavdp_policy::config::PolicyError;
+use xnavdp_policy::cost_to_go;
 use xnavdp_policy::critic::TwinCritic;
 use xnavdp_policy::diffusion::standard_normal;
 use xnavdp_policy::memory::Memory;
@@ -99,6 +100,17 @@ pub enum Targets {
     Unperturbed,
 }
 
+/// What scores the candidates the update reweights.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ActorScore {
+    /// min(Q1, Q2) of the learned critics (the paper).
+    Critic,
+    /// The privileged cost-to-go patch's [`xnavdp_policy::cost_to_go::chunk_score`] instead of
+    /// a learned critic: a training-only teacher (docs/METHOD.md §4, "Privileged score").
+    CostToGo,
+}
+
 /// Hyperparameters of the actor update (docs/METHOD.md §3–§4 values as defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -134,6 +146,7 @@ pub struct GqrmConfig {
     pub critic_only_updates: u64,
     pub actor_every: u64,
     pub targets: Targets,
+    pub score: ActorScore,
     /// β_anchor: weight of the trust region toward the frozen starting policy, β ‖ε_ft(x_k)
     /// − ε_start(x_k)‖² on the same noised candidates as the loss (0 = off, the paper).
     pub anchor: f64,
@@ -164,6 +177,7 @@ impl Default for GqrmConfig {
             actor_every: 2,
             anchor: 0.0,
             targets: Targets::Explore,
+            score: ActorScore::Critic,
         }
     }
 }
@@ -485,6 +499,20 @@ impl Groups {
         let q = critic.q_min(&memory, &self.x0)?.to_vec1::<f32>()?;
         Ok(q.chunks(self.candidates).map(<[f32]>::to_vec).collect())
     }
+
+    /// The privileged score of every candidate from its state's cost-to-go patch, per state
+    /// (`scale` network units per metre).
+    pub fn cost_to_go_scores(&self, scale: f64) -> Result<Vec<Vec<f32>>, PolicyError> {
+        let patches = self
+            .memory
+            .cost_to_go()
+            .ok_or_else(|| PolicyError::InvalidRequest("the states carry no patch".into()))?;
+        let scores = cost_to_go::chunk_scores(patches, &self.x0, scale, self.candidates)?;
+        Ok(scores
+            .chunks(self.candidates)
+            .map(<[f32]>::to_vec)
+            .collect())
+    }
 }
 
 /// The trust region of [`weighted_denoising_loss`]: the frozen starting policy and β.
@@ -678,7 +706,12 @@ impl ActorUpdate {
             .filter(|(states, _)| !states.is_empty())
             .map(|(states, seed)| {
                 let groups = draw_groups(policy, states, c, &self.perturb, *seed)?;
-                let q = groups.q_values(critic)?;
+                let q = match c.score {
+                    ActorScore::Critic => groups.q_values(critic)?,
+                    ActorScore::CostToGo => {
+                        groups.cost_to_go_scores(policy.config().action_scale)?
+                    }
+                };
                 let z = normalised_scores(&q, c);
                 Ok(Scored {
                     groups,
@@ -1010,6 +1043,69 @@ mod tests {
             ActorUpdate::new(&policy, GqrmConfig::default(), PerturbConfig::default()).unwrap();
         let drawn = perturbed_candidates(goals, nogoals, 8, &explore.perturb, &mut rng);
         assert!(drawn[0].iter().enumerate().any(|(j, c)| *c != goal[j % 4]));
+    }
+
+    #[test]
+    fn the_privileged_score_reads_each_states_own_patch_along_the_candidates() {
+        let device = Device::Cpu;
+        let policy = Policy::new(PolicyConfig::tiny(), &device).unwrap();
+        let scale = policy.config().action_scale;
+        // State 0's goal lies ahead (cost-to-go −x), state 1's behind (+x): planes, which the
+        // bilinear lookup reproduces exactly inside the patch.
+        let plane = |sign: f64| -> Vec<f32> {
+            (0..cost_to_go::CELLS)
+                .map(|k| {
+                    (-sign * cost_to_go::point(k / cost_to_go::SIDE, k % cost_to_go::SIDE)[0])
+                        as f32
+                })
+                .collect()
+        };
+        let mut states = [state(0, 1.5, [2.0, 0.0]), state(0, 1.5, [-2.0, 0.0])];
+        states[0].cost_to_go.copy_from_slice(&plane(1.0));
+        states[1].cost_to_go.copy_from_slice(&plane(-1.0));
+        let refs: Vec<&Transition> = states.iter().collect();
+        let (depth, goal) = observation(&refs, &device).unwrap();
+        let memory = policy
+            .encode_observation(&depth, Some(&goal))
+            .unwrap()
+            .with_cost_to_go(patches(&refs, &device).unwrap())
+            .unwrap();
+        // Two candidates per state: 1.2 m straight ahead, and 0.4 m back then 0.8 m ahead.
+        let ahead: Vec<[f64; 2]> = (1..=CHUNK_LEN).map(|k| [0.05 * k as f64, 0.0]).collect();
+        let detour: Vec<[f64; 2]> = (1..=CHUNK_LEN)
+            .map(|k| {
+                let x = if k <= 8 {
+                    -0.05 * k as f64
+                } else {
+                    -0.4 + 0.075 * (k - 8) as f64
+                };
+                [x, 0.1]
+            })
+            .collect();
+        let flat: Vec<f32> = [&ahead, &detour, &ahead, &detour]
+            .iter()
+            .flat_map(|ch| network_units::<CHUNK_LEN>(ch, scale))
+            .flatten()
+            .collect();
+        let groups = Groups {
+            memory,
+            embodiments: vec![0, 0],
+            x0: Tensor::from_vec(flat, (4, CHUNK_LEN, 2), &device).unwrap(),
+            candidates: 2,
+        };
+        let scores = groups.cost_to_go_scores(scale).unwrap();
+        // Ahead, state 0: 1.2 m of progress, no climb. Detour: ends 0.8 m ahead after
+        // climbing 0.4 m. State 1 (goal behind): ahead loses 1.2 m and climbs 1.2 m;
+        // the detour ends 0.8 m further away, climbing 0.8 m.
+        let want = [[1.2, 0.8 - 0.4], [-2.4, -1.6]];
+        for (got, want) in scores.iter().zip(want) {
+            for (g, w) in got.iter().zip(want) {
+                assert!((f64::from(*g) - w).abs() < 1e-4, "{scores:?}");
+            }
+        }
+        let config: GqrmConfig = serde_json::from_str(r#"{"score": "cost-to-go"}"#).unwrap();
+        assert_eq!(config.score, ActorScore::CostToGo);
+        assert_eq!(GqrmConfig::default().score, ActorScore::Critic);
     }
 
     #[test]

@@ -67,6 +67,7 @@ impl LearnerConfig {
             ("learner.dump_every", self.dump_every),
             ("learner.critic.minibatch", self.critic.minibatch as u64),
             ("learner.critic.polyak_every", self.critic.polyak_every),
+            ("learner.critic.n_step", self.critic.n_step as u64),
         ];
         if let Some((name, _)) = counts.iter().find(|(_, v)| *v == 0) {
             return Err(format!("{name} must be at least 1"));

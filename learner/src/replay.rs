@@ -22,9 +22,13 @@ pub struct Shard {
     pub dropped: u64,
 }
 
-/// A sampled transition and, unless it is terminal, its successor's observation.
+/// A sampled transition, the rewards of its m-step return and, unless the episode ended
+/// in a true terminal within those m steps, the record it bootstraps from.
 pub struct Sampled<'a> {
     pub transition: &'a Transition,
+    /// r_t … r_{t+m−1}, 1 ≤ m ≤ n (the transition's own reward first).
+    pub rewards: Vec<f32>,
+    /// The record holding s_{t+m} (a time-out's FINAL record when the episode was cut).
     pub next: Option<&'a Transition>,
 }
 
@@ -113,8 +117,43 @@ impl Shard {
             .sum()
     }
 
-    /// `n` usable transitions drawn uniformly with replacement; empty when none is usable.
+    /// The m-step return of `ring[i]` (a usable index), m ≤ `n`: the walk stops at a true
+    /// terminal (no bootstrap), at a time-out (bootstrap from its FINAL record), after `n`
+    /// rewards, or where the ring holds no further usable step (docs/METHOD.md §3, "n-step").
+    fn n_step(ring: &VecDeque<Box<Transition>>, i: usize, n: usize) -> Sampled<'_> {
+        let mut rewards = vec![ring[i].reward];
+        let mut j = i;
+        let next = loop {
+            let t = &*ring[j];
+            if Self::ends_td(t) {
+                break None;
+            }
+            // `usable(ring, j)` holds here, so the successor exists.
+            let next = &*ring[j + 1];
+            let extend = rewards.len() < n
+                && t.header.flags & flags::TRUNCATED == 0
+                && Self::usable(ring, j + 1);
+            if !extend {
+                break Some(next);
+            }
+            rewards.push(next.reward);
+            j += 1;
+        };
+        Sampled {
+            transition: &ring[i],
+            rewards,
+            next,
+        }
+    }
+
+    /// `n` usable transitions drawn uniformly with replacement, each with its one-step
+    /// successor; empty when none is usable.
     pub fn sample<R: Rng>(&self, n: usize, rng: &mut R) -> Vec<Sampled<'_>> {
+        self.sample_n_step(n, 1, rng)
+    }
+
+    /// As [`Shard::sample`], each with its return over up to `n_step` steps.
+    pub fn sample_n_step<R: Rng>(&self, n: usize, n_step: usize, rng: &mut R) -> Vec<Sampled<'_>> {
         let index: Vec<(usize, usize)> = self
             .rings
             .iter()
@@ -131,12 +170,7 @@ impl Shard {
         (0..n)
             .map(|_| {
                 let (e, i) = index[rng.random_range(0..index.len())];
-                let ring = &self.rings[e];
-                let transition = &*ring[i];
-                Sampled {
-                    transition,
-                    next: (!Self::ends_td(transition)).then(|| &*ring[i + 1]),
-                }
+                Self::n_step(&self.rings[e], i, n_step.max(1))
             })
             .collect()
     }
@@ -207,5 +241,73 @@ mod tests {
         }
         assert!(s.iter().any(|s| s.next.is_some()) && s.iter().any(|s| s.next.is_none()));
         assert!(Shard::new(1, 4).sample(3, &mut rng).is_empty());
+    }
+
+    /// One env's records with rewards 1, 2, 4, … (the k-th reward 2^k) and the given flags.
+    fn episode(shard: &mut Shard, flag_list: &[u32]) {
+        for (k, &f) in flag_list.iter().enumerate() {
+            let mut t = record(0, k as u64, f);
+            t.reward = (1u32 << k) as f32;
+            shard.push(&t);
+        }
+    }
+
+    /// Each usable start's (rewards, the sequence it bootstraps from), by start sequence.
+    fn returns(shard: &Shard, n_step: usize) -> Vec<(u64, Vec<f32>, Option<u64>)> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let mut seen: Vec<(u64, Vec<f32>, Option<u64>)> = shard
+            .sample_n_step(200, n_step, &mut rng)
+            .into_iter()
+            .map(|s| {
+                let next = s.next.map(|t| t.header.sequence);
+                (s.transition.header.sequence, s.rewards, next)
+            })
+            .collect();
+        seen.sort_by_key(|a| a.0);
+        seen.dedup();
+        seen
+    }
+
+    #[test]
+    fn n_step_returns_stop_at_terminals_time_outs_and_the_ring_end() {
+        let (terminal, time_out) = (flags::TERMINAL, flags::TERMINAL | flags::TRUNCATED);
+        // Steps 0-2 then a true terminal at 3; a new episode 4-5 with no successor of 5 yet.
+        let mut shard = Shard::new(1, 16);
+        episode(&mut shard, &[0, 0, 0, terminal, 0, 0]);
+        assert_eq!(
+            returns(&shard, 3),
+            vec![
+                (0, vec![1.0, 2.0, 4.0], Some(3)),
+                (1, vec![2.0, 4.0, 8.0], None),
+                (2, vec![4.0, 8.0], None),
+                (3, vec![8.0], None),
+                // 5 has no successor: 4 bootstraps from it after one reward.
+                (4, vec![16.0], Some(5)),
+            ]
+        );
+        // n = 1 is the one-step target.
+        assert_eq!(
+            returns(&shard, 1),
+            vec![
+                (0, vec![1.0], Some(1)),
+                (1, vec![2.0], Some(2)),
+                (2, vec![4.0], Some(3)),
+                (3, vec![8.0], None),
+                (4, vec![16.0], Some(5)),
+            ]
+        );
+        // A time-out at 2 bootstraps from its FINAL record 3 and does not run into 4.
+        let mut cut = Shard::new(1, 16);
+        episode(&mut cut, &[0, 0, time_out, flags::FINAL, 0, 0, 0]);
+        assert_eq!(
+            returns(&cut, 4),
+            vec![
+                (0, vec![1.0, 2.0, 4.0], Some(3)),
+                (1, vec![2.0, 4.0], Some(3)),
+                (2, vec![4.0], Some(3)),
+                (4, vec![16.0, 32.0], Some(6)),
+                (5, vec![32.0], Some(6)),
+            ]
+        );
     }
 }

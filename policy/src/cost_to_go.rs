@@ -3,6 +3,11 @@
 //! reads. The env fills the patch ([`point`] says where each cell lies), the replay carries
 //! it, and a critic that reads it looks up every waypoint of a chunk in it ([`lookup`]).
 
+use candle_core::Tensor;
+
+use crate::config::PolicyError;
+use crate::diffusion::network_to_waypoints;
+
 /// Cells per side of the square patch.
 pub const SIDE: usize = 17;
 /// Cells of one patch, row-major (`i * SIDE + j`).
@@ -42,6 +47,45 @@ pub fn lookup(patch: &[f32], p: [f64; 2]) -> f32 {
     let top = at(i0, j0) * (1.0 - fv) + at(i0, j1) * fv;
     let bottom = at(i1, j0) * (1.0 - fv) + at(i1, j1) * fv;
     top * (1.0 - fu) + bottom * fu
+}
+
+/// A privileged score of a robot-frame chunk (metres): the progress its end makes (minus
+/// the patch's value there) less its worst climb above the robot's own value along the
+/// way, so a chunk through an obstacle (+[`LIMIT_M`]) or up a detour scores below one that
+/// runs downhill toward the goal. Training only (docs/METHOD.md §4, "Privileged score").
+pub fn chunk_score(patch: &[f32], chunk: &[[f64; 2]]) -> f32 {
+    let (mut climb, mut end) = (0f32, 0f32);
+    for &p in chunk {
+        end = lookup(patch, p);
+        climb = climb.max(end);
+    }
+    -end - climb
+}
+
+/// [`chunk_score`] of every row of `chunks` ([rows, H, 2] in network units, `scale` per
+/// metre), row r read in row r / `per_patch` of `patches` ([states, CELLS]).
+pub fn chunk_scores(
+    patches: &Tensor,
+    chunks: &Tensor,
+    scale: f64,
+    per_patch: usize,
+) -> Result<Vec<f32>, PolicyError> {
+    let patches = patches.to_vec2::<f32>()?;
+    let waypoints = network_to_waypoints(chunks, scale)?.to_vec3::<f32>()?;
+    waypoints
+        .iter()
+        .enumerate()
+        .map(|(r, chunk)| {
+            let patch = patches.get(r / per_patch.max(1)).ok_or_else(|| {
+                PolicyError::InvalidRequest(format!("no cost-to-go patch for chunk {r}"))
+            })?;
+            let chunk: Vec<[f64; 2]> = chunk
+                .iter()
+                .map(|p| [f64::from(p[0]), f64::from(p[1])])
+                .collect();
+            Ok(chunk_score(patch, &chunk))
+        })
+        .collect()
 }
 
 /// The patch of one robot pose from the cost-to-go `cost(world point)` (infinite where the
@@ -108,6 +152,42 @@ mod tests {
         assert!((v - (2.0 * 0.47 + 1.13) as f32).abs() < 1e-5, "{v}");
         // Beyond the edge: the edge's value.
         assert!((lookup(&patch, [9.0, 0.0]) - lookup(&patch, [2.4, 0.0])).abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_chunk_score_prefers_progress_toward_the_goal_and_free_space() {
+        // The goal lies ahead (+x): the cost-to-go falls 1 m per metre forward; a wall
+        // fills the cells 0.9 m and more to the left (+y) from x = 0.6 m on.
+        let patch: Vec<f32> = (0..CELLS)
+            .map(|k| {
+                let p = point(k / SIDE, k % SIDE);
+                if p[1] >= 0.9 && p[0] >= 0.6 {
+                    LIMIT_M
+                } else {
+                    (-p[0]) as f32
+                }
+            })
+            .collect();
+        let line = |dx: f64, dy: f64| -> Vec<[f64; 2]> {
+            (1..=8)
+                .map(|k| [dx * k as f64 / 8.0, dy * k as f64 / 8.0])
+                .collect()
+        };
+        let ahead = chunk_score(&patch, &line(1.5, -0.3));
+        let shorter = chunk_score(&patch, &line(0.7, 0.0));
+        let away = chunk_score(&patch, &line(-1.0, 0.0));
+        let into_wall = chunk_score(&patch, &line(1.5, 1.5));
+        assert!((ahead - 1.5).abs() < 1e-5, "{ahead}");
+        assert!(
+            ahead > shorter && shorter > away,
+            "{ahead} {shorter} {away}"
+        );
+        // Turning toward the goal beats turning away from it.
+        assert!(chunk_score(&patch, &line(0.3, -1.0)) > chunk_score(&patch, &line(-0.3, -1.0)));
+        // Through the wall: below standing still (0) and below going backwards.
+        assert!(into_wall < away && into_wall < -LIMIT_M, "{into_wall}");
+        // Backing out: the end's value counts once as lost progress, once as climb.
+        assert!((away + 2.0).abs() < 1e-5, "{away}");
     }
 
     #[test]
