@@ -347,21 +347,26 @@ mod tests {
     use xnavdp_scenes::RobotId;
     use xnavdp_scenes::split::{self, Split};
 
-    #[test]
-    fn the_progress_pick_runs_the_candidate_the_oracle_labels_best() {
-        let policy = Policy::new(PolicyConfig::tiny(), &candle_core::Device::Cpu).unwrap();
+    /// Two Dingo envs on the first train scene, seed 3, otherwise `config`.
+    fn dingo_env(config: EnvConfig) -> VecEnv {
         let entry = split::entries(Split::Train).remove(0);
         let config = EnvConfig {
             envs: 2,
             seed: 3,
-            ..EnvConfig::default()
+            ..config
         };
-        let env = VecEnv::new(
+        VecEnv::new(
             entry.generate(),
             config,
             &[Embodiment::builtin(RobotId::Dingo)],
         )
-        .unwrap();
+        .unwrap()
+    }
+
+    #[test]
+    fn the_progress_pick_runs_the_candidate_the_oracle_labels_best() {
+        let policy = Policy::new(PolicyConfig::tiny(), &candle_core::Device::Cpu).unwrap();
+        let env = dingo_env(EnvConfig::default());
         let planner = PolicyPlanner::new(policy, 8, 11);
         // Same seed and call count: the three planners sample the same candidates.
         let run = |pick| planner.fork_with(pick).plan(&env).unwrap();
@@ -389,20 +394,11 @@ mod tests {
         let device = candle_core::Device::Cpu;
         let policy = Policy::new(PolicyConfig::tiny(), &device).unwrap();
         let critic = TwinCritic::build(policy.config(), true, 5, &device).unwrap();
-        let entry = split::entries(Split::Train).remove(0);
-        let config = EnvConfig {
-            envs: 2,
-            seed: 3,
+        let env = dingo_env(EnvConfig {
             render_depth: true,
             cost_to_go_patch: true,
             ..EnvConfig::default()
-        };
-        let env = VecEnv::new(
-            entry.generate(),
-            config,
-            &[Embodiment::builtin(RobotId::Dingo)],
-        )
-        .unwrap();
+        });
         let (n, seed) = (8, 11);
         let planner = PolicyPlanner::new(policy, n, seed).with_critic(critic);
         assert!(planner.needs_cost_to_go());
