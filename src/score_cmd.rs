@@ -23,7 +23,7 @@ use crate::overrides;
 use crate::plot::{self, Series};
 use crate::progress::Progress;
 use crate::scenes_cmd::write_file;
-use crate::train_cmd::SHIPPED_CHECKPOINT;
+use xnavdp_fleet::SHIPPED_CHECKPOINT;
 
 #[derive(Args)]
 pub struct ScoreArgs {

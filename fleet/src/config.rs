@@ -1,0 +1,265 @@
+//! Everything a run is (`config.toml`), its presets, and what each process derives from it.
+
+use std::path::PathBuf;
+
+use serde::{Deserialize, Serialize};
+use xnavdp_actor::process::ActorConfig;
+use xnavdp_env::vec_env::EnvConfig;
+use xnavdp_learner::critic_update::CriticConfig;
+use xnavdp_learner::gqrm::{ActorScore, GqrmConfig};
+use xnavdp_learner::process::LearnerConfig;
+use xnavdp_scenes::split::{self, Split};
+
+use crate::error::FleetError;
+
+/// Everything a run is, as `config.toml`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    pub preset: String,
+    pub actors: u32,
+    pub seed: u64,
+    /// The pretrained policy every process starts from.
+    pub pretrained: PathBuf,
+    /// How the fine-tuned path sees the embodiment (the paper's ablation).
+    #[serde(default)]
+    pub embodiment_conditioning: Conditioning,
+    /// Which train scene each actor owns; a `config.toml` without it is a run made before
+    /// the order alternated, and keeps the split order it ran with.
+    #[serde(default = "SceneOrder::earlier_runs")]
+    pub scene_order: SceneOrder,
+    /// Stop after this many critic updates / minutes (the first reached).
+    pub max_updates: Option<u64>,
+    pub max_minutes: Option<f64>,
+    /// Restarts of one actor before the launcher gives up on the run.
+    pub max_restarts: u32,
+    pub actor: ActorConfig,
+    pub learner: LearnerConfig,
+}
+
+/// The embodiment conditioning of the ft path that RL trains.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Conditioning {
+    /// z_e through the delta MLP on the action tokens and FiLM after the final norm, both
+    /// zero-initialised, so training starts from exactly the pretrained policy.
+    #[default]
+    Film,
+    /// "Soft-prompt concat": z_e as one extra memory token only. The untrained token changes
+    /// the ft path from the first step.
+    SoftPrompt,
+}
+
+/// Which train scene actor `a` owns.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SceneOrder {
+    /// Scene seed + a of [`split::alternating`]: neighbouring actors cover a home and a
+    /// commercial floor (the presets).
+    Alternating,
+    /// Scene (seed + a) mod 56 in split order, homes first (47 of them): every run before
+    /// the eighth session, so every post-training figure in docs/RESULTS.md.
+    Split,
+}
+
+impl SceneOrder {
+    fn earlier_runs() -> SceneOrder {
+        SceneOrder::Split
+    }
+}
+
+/// The shipped pretrained base post-training starts from, relative to the repository
+/// (docs/RESULTS.md, seventh session; the post-training figures of earlier sessions started
+/// from `checkpoints/navdp-tiny.safetensors`).
+pub const SHIPPED_CHECKPOINT: &str = "checkpoints/navdp-tiny-onerun.safetensors";
+
+impl TrainConfig {
+    /// `paper`: docs/METHOD.md §2–§3 values. `quick`: the same algorithm scaled for a 2-core
+    /// machine (paper values in the comments).
+    pub fn preset(name: &str) -> Result<TrainConfig, FleetError> {
+        let paper = TrainConfig {
+            preset: name.into(),
+            actors: 8,
+            seed: 0,
+            pretrained: SHIPPED_CHECKPOINT.into(),
+            embodiment_conditioning: Conditioning::Film,
+            scene_order: SceneOrder::Alternating,
+            max_updates: Some(10_000),
+            max_minutes: None,
+            max_restarts: 10,
+            actor: ActorConfig::default(),
+            learner: LearnerConfig::default(),
+        };
+        match name {
+            "paper" => Ok(paper),
+            "quick" => Ok(TrainConfig {
+                actors: 2,
+                max_updates: Some(1200),
+                actor: ActorConfig {
+                    env: EnvConfig {
+                        envs: 2,          // 8
+                        episode_pool: 16, // 64
+                        ..EnvConfig::default()
+                    },
+                    goal_candidates: 4,      // 8
+                    perturbed_candidates: 4, // 8
+                    warmup_steps: 8,         // 3000
+                    first_switch: 40,        // 30,000
+                    switch_every: 30,        // 24,000
+                    round_steps: 4,          // 75
+                    weight_timeout_s: 60.0,
+                    ..ActorConfig::default()
+                },
+                learner: LearnerConfig {
+                    critic: CriticConfig {
+                        lr: 3e-4,               // 2e-5
+                        lr_final: 1e-4,         // 1e-5
+                        lr_decay_updates: 1000, // 10,000
+                        minibatch: 16,          // 24
+                        ..CriticConfig::default()
+                    },
+                    actor: GqrmConfig {
+                        candidates: 16,           // 64
+                        samples: 8,               // 64
+                        states: 8,                // 24
+                        top_k: 3,                 // 5
+                        lr: 3e-5,                 // 2e-5
+                        lr_final: 1.5e-5,         // 1e-5
+                        lr_decay_updates: 1000,   // 10,000
+                        critic_only_updates: 400, // 100
+                        // Not in the paper: without it the update collapses the base to a
+                        // robot that stands still (RESULTS, tenth session).
+                        anchor: 10.0,
+                        ..GqrmConfig::default()
+                    },
+                    replay_warmup: 8,     // 192
+                    checkpoint_every: 25, // 50
+                    dump_every: 10,       // 50
+                    ..LearnerConfig::default()
+                },
+                ..paper
+            }),
+            other => Err(FleetError::UnknownPreset(other.into())),
+        }
+    }
+
+    /// Every value a process would fail on, refused before any process starts.
+    pub fn validate(&self) -> Result<(), FleetError> {
+        if self.actors == 0 {
+            return Err(FleetError::Invalid("--actors must be at least 1".into()));
+        }
+        if let Some(m) = self.max_minutes.filter(|m| !(m.is_finite() && *m > 0.0)) {
+            return Err(FleetError::Invalid(format!(
+                "--minutes must be positive, got {m}"
+            )));
+        }
+        self.learner.validate().map_err(FleetError::Invalid)?;
+        self.actor.validate().map_err(FleetError::Invalid)
+    }
+
+    /// The train scene actor `a` owns ([`SceneOrder`]).
+    pub fn scene_of(&self, a: u32) -> split::SceneEntry {
+        let k = self.seed.wrapping_add(u64::from(a));
+        match self.scene_order {
+            SceneOrder::Alternating => split::alternating(Split::Train, k),
+            SceneOrder::Split => {
+                let scenes = split::entries(Split::Train);
+                scenes[(k % scenes.len() as u64) as usize].clone()
+            }
+        }
+    }
+
+    /// The seed of the critics' initialisation, the same in the learner and every actor.
+    pub fn critic_seed(&self) -> u64 {
+        self.seed.wrapping_add(0xc217)
+    }
+
+    /// Actor `id`'s seed in its `incarnation`: a restarted actor draws new episodes.
+    pub fn actor_seed(&self, id: u32, incarnation: u64) -> u64 {
+        self.seed
+            .wrapping_mul(1_000_003)
+            .wrapping_add(u64::from(id) << 16 | incarnation)
+    }
+
+    /// The actors' config: the run's, recording the cost-to-go patch where the actor update
+    /// scores by it.
+    pub fn actor_config(&self) -> ActorConfig {
+        let mut actor = self.actor.clone();
+        actor.env.cost_to_go_patch |= self.learner.actor.score == ActorScore::CostToGo;
+        actor
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn two_actors_cover_both_scene_kinds_and_earlier_runs_keep_their_scenes() {
+        use xnavdp_scenes::SceneKind;
+        let quick = TrainConfig::preset("quick").unwrap();
+        for seed in [0, 30, 20_261_216, u64::MAX] {
+            let c = TrainConfig {
+                seed,
+                ..quick.clone()
+            };
+            let kinds = [c.scene_of(0).kind, c.scene_of(1).kind];
+            assert!(
+                kinds.contains(&SceneKind::Home) && kinds.contains(&SceneKind::Commercial),
+                "seed {seed}: {kinds:?}"
+            );
+        }
+        // A config.toml written before the field existed runs the split order it ran with.
+        let mut table: toml::Table = toml::from_str(&toml::to_string(&quick).unwrap()).unwrap();
+        table.remove("scene_order");
+        let earlier: TrainConfig = toml::from_str(&toml::to_string(&table).unwrap()).unwrap();
+        assert_eq!(earlier.scene_order, SceneOrder::Split);
+        assert_eq!(earlier.scene_of(0).id, "train-home-000");
+        assert_eq!(earlier.scene_of(1).id, "train-home-001");
+    }
+
+    #[test]
+    fn presets_validate_and_bad_values_are_refused_by_name() {
+        for name in ["quick", "paper"] {
+            TrainConfig::preset(name).unwrap().validate().unwrap();
+        }
+        assert!(matches!(
+            TrainConfig::preset("fast"),
+            Err(FleetError::UnknownPreset(p)) if p == "fast"
+        ));
+        let quick = TrainConfig::preset("quick").unwrap();
+        let no_actors = TrainConfig {
+            actors: 0,
+            ..quick.clone()
+        };
+        assert!(
+            no_actors
+                .validate()
+                .unwrap_err()
+                .to_string()
+                .contains("--actors")
+        );
+        let minutes = TrainConfig {
+            max_minutes: Some(f64::NAN),
+            ..quick
+        };
+        assert!(
+            minutes
+                .validate()
+                .unwrap_err()
+                .to_string()
+                .contains("--minutes")
+        );
+    }
+
+    #[test]
+    fn actors_record_the_patch_only_when_the_update_scores_by_it() {
+        let mut c = TrainConfig::preset("quick").unwrap();
+        assert!(!c.actor_config().env.cost_to_go_patch);
+        c.learner.actor.score = ActorScore::CostToGo;
+        assert!(c.actor_config().env.cost_to_go_patch);
+        // Restarted actors draw new episodes; different actors differ.
+        assert_ne!(c.actor_seed(0, 0), c.actor_seed(0, 1));
+        assert_ne!(c.actor_seed(0, 0), c.actor_seed(1, 0));
+    }
+}

@@ -1,0 +1,96 @@
+//! What can go wrong with a run, as one type for the binary to report.
+
+use std::path::PathBuf;
+use std::process::ExitStatus;
+
+use xnavdp_actor::process::ActorError;
+use xnavdp_learner::process::LearnerError;
+use xnavdp_policy::load::LoadError;
+
+#[derive(Debug, thiserror::Error)]
+pub enum FleetError {
+    #[error("cannot {what} {}", path.display())]
+    Io {
+        what: &'static str,
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{} is not a valid run config", path.display())]
+    Config {
+        path: PathBuf,
+        #[source]
+        source: toml::de::Error,
+    },
+    #[error("{} is not a valid run file", path.display())]
+    RunFile {
+        path: PathBuf,
+        #[source]
+        source: serde_json::Error,
+    },
+    /// A value no process could run with, refused before any starts.
+    #[error("{0}")]
+    Invalid(String),
+    #[error("unknown preset `{0}` (expected quick or paper)")]
+    UnknownPreset(String),
+    #[error("{d} already holds a run: continue it with --resume {d} or choose another --out", d = .0.display())]
+    Exists(PathBuf),
+    #[error("{} was just started by another launcher", .0.display())]
+    Raced(PathBuf),
+    #[error("{} has no checkpoint to resume from", .0.display())]
+    NothingToResume(PathBuf),
+    #[error("{} is in use by another launcher (pid {pid}): stop it, or wait for it to finish", dir.display())]
+    InUse { dir: PathBuf, pid: String },
+    #[error(
+        "the pretrained checkpoint {} does not exist (run from the repository root, or pass --checkpoint)",
+        .0.display()
+    )]
+    NoPretrained(PathBuf),
+    #[error("cannot use {} as the pretrained policy", path.display())]
+    Pretrained {
+        path: PathBuf,
+        #[source]
+        source: LoadError,
+    },
+    #[error("actor id {id} out of range: the run has {actors} actors")]
+    ActorId { id: u32, actors: u32 },
+    #[error("iceoryx2: {0}")]
+    Ipc(String),
+    #[error("cannot start a child process")]
+    Spawn(#[source] std::io::Error),
+    #[error("actor {actor} died {times} times (last: {status}); see {}", log.display())]
+    ActorDied {
+        actor: usize,
+        times: u32,
+        status: ExitStatus,
+        log: PathBuf,
+    },
+    #[error("the learner failed ({status}); see {}. Continue with --resume {}", log.display(), dir.display())]
+    LearnerFailed {
+        status: ExitStatus,
+        log: PathBuf,
+        dir: PathBuf,
+    },
+    #[error(transparent)]
+    Actor(#[from] ActorError),
+    #[error(transparent)]
+    Learner(#[from] LearnerError),
+    #[error("cannot encode the run's {what}: {message}")]
+    Encode { what: &'static str, message: String },
+}
+
+impl FleetError {
+    /// An I/O error on `path`, saying what was being done ("read", "write", "open"…).
+    pub fn io(what: &'static str, path: impl Into<PathBuf>) -> impl FnOnce(std::io::Error) -> Self {
+        let path = path.into();
+        move |source| FleetError::Io { what, path, source }
+    }
+
+    /// A value of the run (`what`) that serde could not encode.
+    pub fn encode<E: std::fmt::Display>(what: &'static str) -> impl FnOnce(E) -> Self {
+        move |e| FleetError::Encode {
+            what,
+            message: e.to_string(),
+        }
+    }
+}

@@ -1,0 +1,103 @@
+//! The two kinds of process a run starts, each reading the run folder it is given.
+
+use std::io::Write;
+use std::path::Path;
+
+use xnavdp_actor::process::{ActorRun, run_actor};
+use xnavdp_learner::process::{LearnerRun, run_learner};
+
+use crate::error::FleetError;
+use crate::folder::{read_config, read_run_id, start_checkpoint, write_file};
+
+/// Actor `actor_id`'s `incarnation` (how many times the launcher has started it, so its
+/// sequence numbers stay unique): steps its envs and sends transitions until the learner
+/// stops it or `max_steps` vectorised steps.
+pub fn actor(
+    run_dir: &Path,
+    actor_id: u32,
+    incarnation: u64,
+    max_steps: Option<u64>,
+) -> Result<(), FleetError> {
+    let config = read_config(run_dir)?;
+    let run_id = read_run_id(run_dir)?;
+    if actor_id >= config.actors {
+        return Err(FleetError::ActorId {
+            id: actor_id,
+            actors: config.actors,
+        });
+    }
+    let entry = config.scene_of(actor_id);
+    eprintln!(
+        "actor {actor_id} (incarnation {incarnation}): scene {}, {} envs",
+        entry.id, config.actor.env.envs
+    );
+    // The pid lets operators (and the crash test) find this incarnation.
+    let actors_dir = run_dir.join("actors");
+    write_file(
+        &actors_dir.join(format!("actor-{actor_id}.pid")),
+        &std::process::id().to_string(),
+    )?;
+    let summary = run_actor(ActorRun {
+        run_id,
+        actor_id,
+        actors: config.actors,
+        scene: entry.generate(),
+        checkpoint: &start_checkpoint(run_dir, &config),
+        critic_seed: config.critic_seed(),
+        critic: config.learner.critic.spec(),
+        seed: config.actor_seed(actor_id, incarnation),
+        sequence_start: xnavdp_shm_protocol::first_sequence(incarnation),
+        max_steps,
+        config: config.actor_config(),
+    })?;
+    let path = actors_dir.join(format!("actor-{actor_id}.jsonl"));
+    let line = serde_json::to_string(&summary).map_err(FleetError::encode("actor summary"))?;
+    std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&path)
+        .and_then(|mut file| writeln!(file, "{line}"))
+        .map_err(FleetError::io("append to", &path))?;
+    eprintln!(
+        "actor {actor_id}: {} steps, {} transitions sent, stopped ({})",
+        summary.steps, summary.sent, summary.stop
+    );
+    Ok(())
+}
+
+/// The run's learner: receives the actors' transitions, trains, broadcasts weights and
+/// writes metrics and checkpoints until the run's budget is spent.
+pub fn learner(run_dir: &Path, resume: bool) -> Result<(), FleetError> {
+    let config = read_config(run_dir)?;
+    let run_id = read_run_id(run_dir)?;
+    let scenes: Vec<_> = (0..config.actors)
+        .map(|a| config.scene_of(a).generate())
+        .collect();
+    let config_text = toml::to_string(&config).map_err(FleetError::encode("config"))?;
+    let summary = run_learner(LearnerRun {
+        run_id,
+        actors: config.actors,
+        envs_per_actor: config.actor.env.envs as u32,
+        round_steps: config.actor.round_steps,
+        pretrained: &start_checkpoint(run_dir, &config),
+        critic_seed: config.critic_seed(),
+        critic: config.learner.critic.spec(),
+        seed: config.seed,
+        run_dir,
+        max_updates: config.max_updates,
+        max_seconds: config.max_minutes.map(|m| m * 60.0),
+        resume,
+        scenes,
+        config_text,
+        config: config.learner.clone(),
+        perturb: config.actor.perturb.clone(),
+    })?;
+    let text =
+        serde_json::to_string_pretty(&summary).map_err(FleetError::encode("learner summary"))?;
+    write_file(&run_dir.join("learner.json"), &text)?;
+    eprintln!(
+        "learner: {} rounds, {} updates, stopped ({})",
+        summary.rounds, summary.updates, summary.stop
+    );
+    Ok(())
+}

@@ -1,0 +1,356 @@
+//! The launcher: starts the learner and the actors as child processes of one executable,
+//! restarts an actor that dies, shows one status line per round, and stops the fleet on
+//! Ctrl-C or when the learner ends.
+//!
+//! The executable must accept `learner --run-dir DIR [--resume]` and `actor --run-dir DIR
+//! --actor-id I --incarnation K` and run [`crate::process::learner`] / [`crate::process::actor`]
+//! (the `xnavdp` binary does).
+
+use std::io::{BufRead, IsTerminal, Seek, SeekFrom};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use iceoryx2::prelude::*;
+use iceoryx2::service::ipc::Service as Ipc;
+
+use crate::error::FleetError;
+use crate::folder::RunFolder;
+
+/// A run the launcher saw to its end.
+pub struct Finished {
+    pub seconds: f64,
+}
+
+/// Runs `run`'s fleet from `exe` until the learner ends; an actor that dies is restarted
+/// up to the config's `max_restarts`.
+pub fn supervise(run: &RunFolder, exe: &Path) -> Result<Finished, FleetError> {
+    let config = &run.config;
+    let dir = &run.dir;
+    let dir_s = dir.to_string_lossy().into_owned();
+    let node = NodeBuilder::new()
+        .name(&NodeName::new("xnavdp-train").map_err(|e| FleetError::Ipc(format!("{e:?}")))?)
+        .create::<Ipc>()
+        .map_err(|e| {
+            FleetError::Ipc(format!("cannot create the launcher's iceoryx2 node: {e:?}"))
+        })?;
+    clean_stale(&node);
+    let logs = dir.join("logs");
+    std::fs::create_dir_all(&logs).map_err(FleetError::io("create", &logs))?;
+    eprintln!(
+        "run {:016x} in {}: {} actors x {} envs, preset {}, {}",
+        run.run_id,
+        dir.display(),
+        config.actors,
+        config.actor.env.envs,
+        config.preset,
+        if run.resumed { "resumed" } else { "new" }
+    );
+
+    let mut learner_args = vec!["learner".to_string(), "--run-dir".into(), dir_s.clone()];
+    if run.resumed {
+        learner_args.push("--resume".into());
+    }
+    let learner_log = logs.join("learner.log");
+    let mut log_offset = std::fs::metadata(&learner_log).map_or(0, |m| m.len());
+    let mut learner = spawn(exe, learner_args, learner_log)?;
+    let actor_args = |i: u32, incarnation: u64| {
+        vec![
+            "actor".to_string(),
+            "--run-dir".into(),
+            dir_s.clone(),
+            "--actor-id".into(),
+            i.to_string(),
+            "--incarnation".into(),
+            incarnation.to_string(),
+        ]
+    };
+    let mut incarnation: Vec<u64> = vec![0; config.actors as usize];
+    let mut restarts = vec![0u32; config.actors as usize];
+    let mut actors: Vec<Option<Proc>> = (0..config.actors)
+        .map(|i| spawn(exe, actor_args(i, 0), logs.join(format!("actor-{i}.log"))).map(Some))
+        .collect::<Result<_, _>>()?;
+
+    let tty = std::io::stderr().is_terminal();
+    let metrics = run.metrics();
+    let mut offset = std::fs::metadata(&metrics).map_or(0, |m| m.len());
+    let started = Instant::now();
+    let mut interrupted = false;
+    let learner_status = loop {
+        if node.wait(Duration::from_millis(200)).is_err() && !interrupted {
+            interrupted = true;
+            eprintln!("\nstopping: asking the learner and actors to finish…");
+            terminate(&learner.child);
+            for p in actors.iter().flatten() {
+                terminate(&p.child);
+            }
+        }
+        if let Some(status) = learner.try_wait()? {
+            break status;
+        }
+        for i in 0..actors.len() {
+            let Some(p) = actors[i].as_mut() else {
+                continue;
+            };
+            let Some(status) = p.try_wait()? else {
+                continue;
+            };
+            if interrupted || status.success() {
+                actors[i] = None;
+                continue;
+            }
+            clean_stale(&node);
+            restarts[i] += 1;
+            if restarts[i] > config.max_restarts {
+                terminate(&learner.child);
+                return Err(FleetError::ActorDied {
+                    actor: i,
+                    times: restarts[i],
+                    status,
+                    log: p.log.clone(),
+                });
+            }
+            incarnation[i] += 1;
+            eprintln!(
+                "\nactor {i} died ({status}); restarting it (restart {})",
+                restarts[i]
+            );
+            let args = actor_args(i as u32, incarnation[i]);
+            let log = p.log.clone();
+            actors[i] = Some(spawn(exe, args, log)?);
+        }
+        forward_warnings(&learner.log, &mut log_offset, tty);
+        if let Some(m) = newest_metrics(&metrics, &mut offset) {
+            let line = status_line(&m);
+            if tty {
+                eprint!("\r{line}\x1b[K");
+            } else {
+                eprintln!("{line}");
+            }
+        }
+    };
+    forward_warnings(&learner.log, &mut log_offset, tty);
+    // A learner that finished sent the actors their shutdown; one that died did not.
+    if !learner_status.success() {
+        for p in actors.iter().flatten() {
+            terminate(&p.child);
+        }
+    }
+    let deadline = Instant::now() + Duration::from_secs(20);
+    for p in actors.iter_mut().flatten() {
+        while p.try_wait()?.is_none() {
+            if Instant::now() > deadline {
+                let _ = p.child.kill();
+                let _ = p.child.wait();
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+    clean_stale(&node);
+    if tty {
+        eprintln!();
+    }
+    if !learner_status.success() {
+        return Err(FleetError::LearnerFailed {
+            status: learner_status,
+            log: learner.log,
+            dir: dir.clone(),
+        });
+    }
+    Ok(Finished {
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// One child process the launcher owns.
+struct Proc {
+    child: Child,
+    log: PathBuf,
+}
+
+impl Proc {
+    fn try_wait(&mut self) -> Result<Option<std::process::ExitStatus>, FleetError> {
+        self.child
+            .try_wait()
+            .map_err(FleetError::io("wait for a child of", &self.log))
+    }
+}
+
+fn spawn(exe: &Path, args: Vec<String>, log: PathBuf) -> Result<Proc, FleetError> {
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log)
+        .map_err(FleetError::io("open", &log))?;
+    let stdout = file.try_clone().map_err(FleetError::io("open", &log))?;
+    let mut command = Command::new(exe);
+    command
+        .args(&args)
+        .stdin(Stdio::null())
+        .stdout(stdout)
+        .stderr(file);
+    die_with_launcher(&mut command);
+    let child = command.spawn().map_err(FleetError::Spawn)?;
+    Ok(Proc { child, log })
+}
+
+/// The child gets SIGTERM when the launcher dies, however it dies (a `kill -9` of
+/// `xnavdp train` must not leave a fleet training under pid 1). The launcher spawns every
+/// child from its main thread, whose exit is what the kernel watches.
+#[cfg(target_os = "linux")]
+fn die_with_launcher(command: &mut Command) {
+    use std::os::unix::process::CommandExt;
+    let launcher = std::process::id();
+    // SAFETY: between fork and exec the closure only makes async-signal-safe calls
+    // (prctl, getppid, raise) and touches no memory the parent shares.
+    unsafe {
+        command.pre_exec(move || {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            // The launcher may have died before prctl took effect.
+            if libc::getppid() as u32 != launcher {
+                libc::raise(libc::SIGTERM);
+            }
+            Ok(())
+        });
+    }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn die_with_launcher(_command: &mut Command) {}
+
+/// Asks a child to stop (SIGTERM: iceoryx2 nodes see it as a termination request).
+fn terminate(child: &Child) {
+    // SAFETY: kill(2) with a pid we own and a valid signal number has no memory effects.
+    unsafe {
+        libc::kill(child.id() as libc::pid_t, libc::SIGTERM);
+    }
+}
+
+/// Removes the iceoryx2 resources of dead processes (a killed earlier run, a crashed actor).
+fn clean_stale(node: &Node<Ipc>) {
+    let state = node.try_cleanup_dead_nodes();
+    if state.cleanups > 0 || state.failed_cleanups > 0 {
+        eprintln!(
+            "cleaned the iceoryx2 resources of {} dead processes ({} failed)",
+            state.cleanups, state.failed_cleanups
+        );
+    }
+}
+
+/// The whole lines appended to `path` since `offset` (which moves past them).
+fn new_lines(path: &Path, offset: &mut u64) -> Vec<String> {
+    let mut lines = Vec::new();
+    let Ok(mut file) = std::fs::File::open(path) else {
+        return lines;
+    };
+    if file.seek(SeekFrom::Start(*offset)).is_err() {
+        return lines;
+    }
+    let mut reader = std::io::BufReader::new(file);
+    let mut line = Vec::new();
+    // Bytes, not text: a line that is not UTF-8 must not stop the tail there.
+    while reader.read_until(b'\n', &mut line).is_ok_and(|n| n > 0) && line.ends_with(b"\n") {
+        *offset += line.len() as u64;
+        lines.push(String::from_utf8_lossy(&line).into_owned());
+        line.clear();
+    }
+    lines
+}
+
+/// The learner's warnings (a damaged replay dump on resume) reach the user on the
+/// launcher's stderr, not only in its log.
+fn forward_warnings(log: &Path, offset: &mut u64, tty: bool) {
+    for line in new_lines(log, offset) {
+        if line.contains("warning:") {
+            eprint!("{}{line}", if tty { "\r\x1b[K" } else { "" });
+        }
+    }
+}
+
+/// The newest complete line of metrics.jsonl since `offset`.
+fn newest_metrics(path: &Path, offset: &mut u64) -> Option<serde_json::Value> {
+    new_lines(path, offset)
+        .iter()
+        .rev()
+        .find_map(|l| serde_json::from_str(l).ok())
+}
+
+fn status_line(m: &serde_json::Value) -> String {
+    let f = |k: &str| m[k].as_f64().unwrap_or(0.0);
+    let eval = if f("eval_episodes") > 0.0 {
+        format!(
+            "{:.0}% of {}",
+            100.0 * f("eval_successes") / f("eval_episodes"),
+            f("eval_episodes")
+        )
+    } else {
+        "-".into()
+    };
+    let num = |v: &serde_json::Value, digits: usize| {
+        v.as_f64().map_or("-".into(), |x| format!("{x:.digits$}"))
+    };
+    let actor = &m["actor"];
+    format!(
+        "round {:>4}  v{:<4} updates {:>5}  env steps/s {:>6.0}  replay {:>5}  critic loss {}  q {}  actor loss {}  λ {}  q spread {}  behind kept/all {}/{}  length kept/all {}/{} m  eval SR {eval}  ({:.0} s)",
+        f("round"),
+        f("version"),
+        f("updates"),
+        f("env_steps_per_s"),
+        f("replay"),
+        num(&m["critic"]["loss"], 3),
+        num(&m["critic"]["q"], 2),
+        num(&actor["loss"], 4),
+        num(&actor["temperature"], 2),
+        num(&actor["q_spread"], 3),
+        num(&actor["backward_kept"], 2),
+        num(&actor["backward_all"], 2),
+        num(&actor["length_kept"], 2),
+        num(&actor["length_all"], 2),
+        f("seconds"),
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_tail_reads_whole_lines_once_and_survives_bytes_that_are_not_text() {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("metrics.jsonl");
+        let mut offset = 0;
+        assert!(new_lines(&path, &mut offset).is_empty(), "no file yet");
+        std::fs::write(&path, b"{\"round\": 1}\n\xff\xfe\n{\"round\": 2").unwrap();
+        let lines = new_lines(&path, &mut offset);
+        assert_eq!(lines.len(), 2, "the unfinished third line waits");
+        assert_eq!(offset, 16);
+        let mut file = std::fs::OpenOptions::new()
+            .append(true)
+            .open(&path)
+            .unwrap();
+        std::io::Write::write_all(&mut file, b"}\n").unwrap();
+        let m = newest_metrics(&path, &mut offset).unwrap();
+        assert_eq!(m["round"], 2);
+        assert!(new_lines(&path, &mut offset).is_empty());
+    }
+
+    #[test]
+    fn the_status_line_shows_what_a_round_has_and_dashes_for_what_it_lacks() {
+        let m = serde_json::json!({
+            "round": 51, "version": 51, "updates": 408, "env_steps_per_s": 612.4,
+            "replay": 900, "critic": {"loss": 0.1234, "q": -0.5},
+            "eval_episodes": 4, "eval_successes": 1, "seconds": 70.2,
+        });
+        let line = status_line(&m);
+        assert!(line.starts_with("round   51  v51"), "{line}");
+        assert!(
+            line.contains("critic loss 0.123  q -0.50  actor loss -"),
+            "{line}"
+        );
+        assert!(line.contains("eval SR 25% of 4"), "{line}");
+        assert!(line.ends_with("(70 s)"), "{line}");
+    }
+}
