@@ -23,7 +23,7 @@ use xnavdp_scenes::RobotId;
 use xnavdp_scenes::split::Split;
 
 use crate::eval::first_scenes;
-use crate::policy_planner::{ChunkScorer, env_err, observation_batch, scorer_values};
+use crate::policy_planner::{ChunkScorer, observation_batch, scorer_values};
 
 const H: usize = xnavdp_env::oracle::CHUNK_LEN;
 
@@ -234,12 +234,10 @@ fn probe_env(
         let seed = config.seed ^ (job << 32) ^ decision as u64;
         // The candidates `plan` would choose among (same seed, same samples), with the
         // states' encoding that sampling made.
-        let samples =
-            sample(policy, &depth, &goals, &ids, config.candidates, 0, seed).map_err(env_err)?;
+        let samples = sample(policy, &depth, &goals, &ids, config.candidates, 0, seed)?;
         let oracle_chunks: Vec<Vec<[f64; 2]>> = (0..b).map(|i| oracle.chunk(env, i)).collect();
         // Per state: the N candidates then the oracle's chunk, robot frame, metres.
-        let chunks: Vec<Vec<Vec<[f64; 2]>>> = chunks_of(&samples.goal)
-            .map_err(env_err)?
+        let chunks: Vec<Vec<Vec<[f64; 2]>>> = chunks_of(&samples.goal)?
             .into_iter()
             .zip(&oracle_chunks)
             .map(|(mut all, o)| {
@@ -254,18 +252,14 @@ fn probe_env(
             .flat_map(|ch| network_units::<H>(ch, c.action_scale))
             .flatten()
             .collect();
-        let x = Tensor::from_vec(flat, (b * per_state, H, 2), &device).map_err(env_err)?;
+        let x = Tensor::from_vec(flat, (b * per_state, H, 2), &device)?;
         let q = critic
             .map(|critic| scorer_values(critic, env, &samples.memory, &x, per_state))
             .transpose()?;
-        let memory = samples
-            .memory
-            .repeat_interleave(per_state)
-            .map_err(env_err)?;
+        let memory = samples.memory.repeat_interleave(per_state)?;
         let filter = policy
             .score(&memory, &x)
-            .and_then(|t| Ok(t.to_vec1::<f32>()?))
-            .map_err(env_err)?;
+            .and_then(|t| Ok(t.to_vec1::<f32>()?))?;
         let reach = env.config().macro_reach_m();
         for i in 0..b {
             let (xy, yaw) = env.pose(i);

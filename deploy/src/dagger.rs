@@ -22,7 +22,7 @@ use xnavdp_scenes::RobotId;
 use xnavdp_scenes::split::SceneEntry;
 
 use crate::plan::plan;
-use crate::policy_planner::{env_err, observation_batch};
+use crate::policy_planner::observation_batch;
 
 /// How the DAgger rounds run.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -233,8 +233,7 @@ fn scene_round(
             config.candidates,
             call_seed,
             None,
-        )
-        .map_err(env_err)?;
+        )?;
         let chosen = decided.chosen();
         let due = decision.is_multiple_of(config.record_every);
         decision += 1;

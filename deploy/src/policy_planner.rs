@@ -142,10 +142,6 @@ impl PolicyPlanner {
     }
 }
 
-pub(crate) fn env_err(e: impl std::fmt::Display) -> EnvError {
-    EnvError::Config(format!("policy: {e}"))
-}
-
 /// The envs' current observations as the policy's batch: depth [B, 1, h, w], goals [B, 2]
 /// and embodiment ids; an error when a robot's camera is not the policy's.
 pub(crate) fn observation_batch(
@@ -159,8 +155,8 @@ pub(crate) fn observation_batch(
         .iter()
         .find(|o| (o.width as usize, o.height as usize) != (w, h))
     {
-        return Err(env_err(format!(
-            "the robot's camera is {}x{}, the policy's {w}x{h}",
+        return Err(EnvError::Config(format!(
+            "policy: the robot's camera is {}x{}, the policy's {w}x{h}",
             o.width, o.height
         )));
     }
@@ -169,8 +165,8 @@ pub(crate) fn observation_batch(
     let goals: Vec<f32> = obs.iter().flat_map(|o| o.goal).collect();
     let ids: Vec<u32> = obs.iter().map(|o| o.embodiment.index() as u32).collect();
     let device = policy.device();
-    let depth = Tensor::from_vec(depth, (b, 1, h, w), device).map_err(env_err)?;
-    let goals = Tensor::from_vec(goals, (b, 2), device).map_err(env_err)?;
+    let depth = Tensor::from_vec(depth, (b, 1, h, w), device)?;
+    let goals = Tensor::from_vec(goals, (b, 2), device)?;
     Ok((depth, goals, ids))
 }
 
@@ -228,12 +224,11 @@ pub(crate) fn scorer_values(
             .iter()
             .flat_map(|o| o.cost_to_go.iter().copied())
             .collect();
-        let patch = Tensor::from_vec(flat, (env.len(), cost_to_go::CELLS), chunks.device())
-            .map_err(env_err)?;
-        memory = memory.with_cost_to_go(patch).map_err(env_err)?;
+        let patch = Tensor::from_vec(flat, (env.len(), cost_to_go::CELLS), chunks.device())?;
+        memory = memory.with_cost_to_go(patch)?;
     }
-    let memory = memory.repeat_interleave(per_state).map_err(env_err)?;
-    scorer.values(&memory, chunks).map_err(env_err)
+    let memory = memory.repeat_interleave(per_state)?;
+    scorer.values(&memory, chunks).map_err(EnvError::from)
 }
 
 impl Planner for PolicyPlanner {
@@ -268,7 +263,7 @@ impl Planner for PolicyPlanner {
                     .zip(&poses)
                     .map(|(m, &p)| (&m.2, Some(p)))
                     .collect();
-                let g = guidance(&rtc, &envs, self.candidates, scale, &device).map_err(env_err)?;
+                let g = guidance(&rtc, &envs, self.candidates, scale, &device)?;
                 Some((poses, g))
             }
             None => None,
@@ -281,8 +276,7 @@ impl Planner for PolicyPlanner {
             self.candidates,
             seed,
             guide.as_ref().and_then(|(_, g)| g.as_ref()),
-        )
-        .map_err(env_err)?;
+        )?;
         let chosen = match self.pick {
             Pick::Filter => decision.chosen(),
             Pick::First => (0..env.len()).map(|i| decision.candidate(i, 0)).collect(),

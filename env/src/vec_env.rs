@@ -93,6 +93,15 @@ pub enum EnvError {
     Mpc { env: usize, source: MpcError },
     #[error("{0}")]
     Config(String),
+    /// A network the env's planner runs (the policy, a critic) failed.
+    #[error("policy: {0}")]
+    Policy(#[from] xnavdp_policy::config::PolicyError),
+}
+
+impl From<candle_core::Error> for EnvError {
+    fn from(e: candle_core::Error) -> Self {
+        EnvError::Policy(e.into())
+    }
 }
 
 /// What the policy sees before planning.

@@ -54,8 +54,8 @@ pub enum FleetError {
     },
     #[error("actor id {id} out of range: the run has {actors} actors")]
     ActorId { id: u32, actors: u32 },
-    #[error("iceoryx2: {0}")]
-    Ipc(String),
+    #[error(transparent)]
+    Ipc(#[from] xnavdp_shm_protocol::services::IpcError),
     #[error("cannot start a child process")]
     Spawn(#[source] std::io::Error),
     #[error("actor {actor} died {times} times (last: {status}); see {}", log.display())]

@@ -14,6 +14,8 @@ use std::time::{Duration, Instant};
 use iceoryx2::prelude::*;
 use iceoryx2::service::ipc::Service as Ipc;
 
+use xnavdp_shm_protocol::services::ipc;
+
 use crate::error::FleetError;
 use crate::folder::RunFolder;
 
@@ -29,11 +31,9 @@ pub fn supervise(run: &RunFolder, exe: &Path) -> Result<Finished, FleetError> {
     let dir = &run.dir;
     let dir_s = dir.to_string_lossy().into_owned();
     let node = NodeBuilder::new()
-        .name(&NodeName::new("xnavdp-train").map_err(|e| FleetError::Ipc(format!("{e:?}")))?)
+        .name(&NodeName::new("xnavdp-train").map_err(ipc("name the launcher's node"))?)
         .create::<Ipc>()
-        .map_err(|e| {
-            FleetError::Ipc(format!("cannot create the launcher's iceoryx2 node: {e:?}"))
-        })?;
+        .map_err(ipc("create the launcher's node"))?;
     clean_stale(&node);
     let logs = dir.join("logs");
     std::fs::create_dir_all(&logs).map_err(FleetError::io("create", &logs))?;

@@ -8,20 +8,23 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 
 use crate::{Control, Heartbeat, ServiceLimits, ServiceNames, Transition, WeightHeader};
 
-/// An iceoryx2 failure, with what was being done.
+/// An iceoryx2 failure, with what was being done and iceoryx2's own error as the source.
 #[derive(Debug, thiserror::Error)]
-#[error("iceoryx2: cannot {what}: {detail}")]
+#[error("iceoryx2: cannot {what}: {source}")]
 pub struct IpcError {
     pub what: String,
-    pub detail: String,
+    #[source]
+    pub source: Box<dyn std::error::Error + Send + Sync>,
 }
 
 /// Wraps any iceoryx2 error with a description of the step.
-pub fn ipc<E: std::fmt::Debug>(what: impl Into<String>) -> impl FnOnce(E) -> IpcError {
+pub fn ipc<E: std::error::Error + Send + Sync + 'static>(
+    what: impl Into<String>,
+) -> impl FnOnce(E) -> IpcError {
     let what = what.into();
     move |e| IpcError {
         what,
-        detail: format!("{e:?}"),
+        source: Box::new(e),
     }
 }
 
