@@ -1,0 +1,85 @@
+//! What can stop a pretraining run, as one type for the binary to report.
+
+use std::path::PathBuf;
+
+use xnavdp_env::vec_env::EnvError;
+use xnavdp_policy::checkpoint::CheckpointError;
+use xnavdp_policy::config::PolicyError;
+use xnavdp_policy::load::LoadError;
+
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    #[error("unknown preset `{0}` (expected quick or paper)")]
+    UnknownPreset(String),
+    /// A value the run cannot use, refused before anything is written.
+    #[error("{0}")]
+    Invalid(String),
+    #[error("nothing to resume for {}: cannot read {}", out.display(), path.display())]
+    NothingToResume {
+        out: PathBuf,
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{} is not a pretraining state", path.display())]
+    State {
+        path: PathBuf,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("cannot {what} {}", path.display())]
+    Io {
+        what: &'static str,
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// A checkpoint the run reads or writes (`--init`, a round's, the optimiser state).
+    #[error("{what} {}", path.display())]
+    Checkpoint {
+        what: &'static str,
+        path: PathBuf,
+        #[source]
+        source: CheckpointError,
+    },
+    #[error("{} has no {key}", path.display())]
+    MissingMeta { path: PathBuf, key: &'static str },
+    #[error("cannot encode the run's {what}: {message}")]
+    Encode { what: &'static str, message: String },
+    #[error(transparent)]
+    Load(#[from] LoadError),
+    #[error(transparent)]
+    Policy(#[from] PolicyError),
+    #[error(transparent)]
+    Data(#[from] xnavdp_policy::dataset::DatasetError),
+    #[error(transparent)]
+    Generate(#[from] xnavdp_env::dataset::DatasetError),
+    #[error(transparent)]
+    Env(#[from] EnvError),
+    #[error(transparent)]
+    Train(#[from] xnavdp_learner::pretrain::PretrainError),
+}
+
+impl RunError {
+    /// An I/O error on `path`, saying what was being done.
+    pub fn io(what: &'static str, path: impl Into<PathBuf>) -> impl FnOnce(std::io::Error) -> Self {
+        let path = path.into();
+        move |source| RunError::Io { what, path, source }
+    }
+
+    /// A value of the run (`what`) that serde could not encode.
+    pub fn encode<E: std::fmt::Display>(what: &'static str) -> impl FnOnce(E) -> Self {
+        move |e| RunError::Encode {
+            what,
+            message: e.to_string(),
+        }
+    }
+
+    pub(crate) fn checkpoint(
+        what: &'static str,
+        path: impl Into<PathBuf>,
+    ) -> impl FnOnce(CheckpointError) -> Self {
+        let path = path.into();
+        move |source| RunError::Checkpoint { what, path, source }
+    }
+}

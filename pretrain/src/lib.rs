@@ -1,0 +1,18 @@
+//! One pretraining run of the diffusion policy (docs/METHOD.md, "Pretraining" and
+//! "DAgger"): the config and its presets ([`config`]), the run's files ([`files`]) and the
+//! round loop ([`run`]). `xnavdp pretrain` parses arguments, shows progress and draws the
+//! curves.
+//!
+//! Files, for `--out OUT.safetensors`: the checkpoint, the expert data
+//! `OUT.data.safetensors`, `OUT.loss.csv` and `OUT.rounds.csv`, and `OUT.pretrain/` with
+//! each round's data shard, policy, optimiser state and `state.json`.
+
+pub mod config;
+pub mod error;
+pub mod files;
+pub mod run;
+
+pub use config::{RunConfig, RunState};
+pub use error::RunError;
+pub use files::RunFiles;
+pub use run::{Report, Step, Summary, run};
