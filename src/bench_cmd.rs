@@ -7,7 +7,7 @@ use clap::Args;
 
 use xnavdp_scenes::bench::Figure;
 
-use crate::scenes_cmd::write_file;
+use xnavdp_scenes::files::write_file;
 
 #[derive(Args)]
 pub struct BenchArgs {

@@ -21,7 +21,7 @@ use xnavdp_scenes::split::{SceneEntry, Split};
 use xnavdp_scenes::{RobotBody, RobotId, RobotMap};
 
 use crate::progress::Progress;
-use crate::scenes_cmd::write_file;
+use xnavdp_scenes::files::write_file;
 
 #[derive(Args)]
 pub struct EvalArgs {

@@ -6,6 +6,7 @@ use anyhow::{Context, Result, bail};
 use clap::Subcommand;
 use xnavdp_scenes::astar::plan;
 use xnavdp_scenes::episode::{EpisodeConfig, sample_episodes};
+use xnavdp_scenes::files::write_file;
 use xnavdp_scenes::render::{Overlay, render};
 use xnavdp_scenes::split::{self, Split};
 use xnavdp_scenes::{RobotId, RobotMap, rosmap};
@@ -208,13 +209,6 @@ pub fn run(cmd: ScenesCommand) -> Result<()> {
             Ok(())
         }
     }
-}
-
-pub fn write_file(path: &Path, text: &str) -> Result<()> {
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    }
-    std::fs::write(path, text).with_context(|| format!("cannot write {}", path.display()))
 }
 
 fn generate(out: &Path, which: &str) -> Result<()> {

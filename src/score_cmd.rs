@@ -22,8 +22,8 @@ use xnavdp_scenes::RobotId;
 use crate::overrides;
 use crate::plot::{self, Series};
 use crate::progress::Progress;
-use crate::scenes_cmd::write_file;
 use xnavdp_fleet::SHIPPED_CHECKPOINT;
+use xnavdp_scenes::files::write_file;
 
 #[derive(Args)]
 pub struct ScoreArgs {

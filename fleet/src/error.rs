@@ -6,16 +6,12 @@ use std::process::ExitStatus;
 use xnavdp_actor::process::ActorError;
 use xnavdp_learner::process::LearnerError;
 use xnavdp_policy::load::LoadError;
+use xnavdp_scenes::files::FileError;
 
 #[derive(Debug, thiserror::Error)]
 pub enum FleetError {
-    #[error("cannot {what} {}", path.display())]
-    Io {
-        what: &'static str,
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    File(#[from] FileError),
     #[error("{} is not a valid run config", path.display())]
     Config {
         path: PathBuf,
@@ -58,6 +54,8 @@ pub enum FleetError {
     Ipc(#[from] xnavdp_shm_protocol::services::IpcError),
     #[error("cannot start a child process")]
     Spawn(#[source] std::io::Error),
+    #[error("cannot wait for a child process")]
+    Wait(#[source] std::io::Error),
     #[error("actor {actor} died {times} times (last: {status}); see {}", log.display())]
     ActorDied {
         actor: usize,
@@ -75,22 +73,9 @@ pub enum FleetError {
     Actor(#[from] ActorError),
     #[error(transparent)]
     Learner(#[from] LearnerError),
-    #[error("cannot encode the run's {what}: {message}")]
-    Encode { what: &'static str, message: String },
-}
-
-impl FleetError {
-    /// An I/O error on `path`, saying what was being done ("read", "write", "open"…).
-    pub fn io(what: &'static str, path: impl Into<PathBuf>) -> impl FnOnce(std::io::Error) -> Self {
-        let path = path.into();
-        move |source| FleetError::Io { what, path, source }
-    }
-
-    /// A value of the run (`what`) that serde could not encode.
-    pub fn encode<E: std::fmt::Display>(what: &'static str) -> impl FnOnce(E) -> Self {
-        move |e| FleetError::Encode {
-            what,
-            message: e.to_string(),
-        }
-    }
+    #[error("cannot encode the run's {0}")]
+    Encode(
+        &'static str,
+        #[source] Box<dyn std::error::Error + Send + Sync>,
+    ),
 }

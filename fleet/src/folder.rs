@@ -7,6 +7,8 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::config::{Conditioning, TrainConfig};
+use xnavdp_scenes::files::{FileError, write_file};
+
 use crate::error::FleetError;
 
 /// A run folder held by this launcher (the lock is released when it is dropped).
@@ -38,7 +40,7 @@ impl RunFolder {
         config.pretrained = config
             .pretrained
             .canonicalize()
-            .map_err(FleetError::io("resolve", &config.pretrained))?;
+            .map_err(FileError::on("resolve", &config.pretrained))?;
         xnavdp_policy::load::load_policy(&config.pretrained).map_err(|source| {
             FleetError::Pretrained {
                 path: config.pretrained.clone(),
@@ -46,7 +48,7 @@ impl RunFolder {
             }
         })?;
         let logs = dir.join("logs");
-        std::fs::create_dir_all(&logs).map_err(FleetError::io("create", &logs))?;
+        std::fs::create_dir_all(&logs).map_err(FileError::on("create", &logs))?;
         let lock = lock_run(dir)?;
         if dir.join("config.toml").exists() {
             return Err(FleetError::Raced(dir.into()));
@@ -65,8 +67,8 @@ impl RunFolder {
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.as_nanos() as u64)
             ^ u64::from(std::process::id()) << 32;
-        let info =
-            serde_json::to_string(&RunInfo { run_id }).map_err(FleetError::encode("run id"))?;
+        let info = serde_json::to_string(&RunInfo { run_id })
+            .map_err(|e| FleetError::Encode("run id", e.into()))?;
         write_file(&dir.join("run.json"), &info)?;
         Ok(RunFolder {
             dir: dir.into(),
@@ -121,19 +123,19 @@ impl RunFolder {
 /// The run's `config.toml`, as every process reads it.
 pub fn read_config(dir: &Path) -> Result<TrainConfig, FleetError> {
     let path = dir.join("config.toml");
-    let text = std::fs::read_to_string(&path).map_err(FleetError::io("read", &path))?;
+    let text = std::fs::read_to_string(&path).map_err(FileError::on("read", &path))?;
     toml::from_str(&text).map_err(|source| FleetError::Config { path, source })
 }
 
 fn write_config(dir: &Path, config: &TrainConfig) -> Result<(), FleetError> {
-    let text = toml::to_string(config).map_err(FleetError::encode("config"))?;
-    write_file(&dir.join("config.toml"), &text)
+    let text = toml::to_string(config).map_err(|e| FleetError::Encode("config", e.into()))?;
+    Ok(write_file(&dir.join("config.toml"), &text)?)
 }
 
 /// The run id every process of the run shares (its iceoryx2 services carry it).
 pub fn read_run_id(dir: &Path) -> Result<u64, FleetError> {
     let path = dir.join("run.json");
-    let text = std::fs::read_to_string(&path).map_err(FleetError::io("read", &path))?;
+    let text = std::fs::read_to_string(&path).map_err(FileError::on("read", &path))?;
     let info: RunInfo =
         serde_json::from_str(&text).map_err(|source| FleetError::RunFile { path, source })?;
     Ok(info.run_id)
@@ -146,13 +148,6 @@ pub fn start_checkpoint(dir: &Path, config: &TrainConfig) -> PathBuf {
         Conditioning::Film => config.pretrained.clone(),
         Conditioning::SoftPrompt => dir.join("start-soft-prompt.safetensors"),
     }
-}
-
-pub(crate) fn write_file(path: &Path, text: &str) -> Result<(), FleetError> {
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(FleetError::io("create", dir))?;
-    }
-    std::fs::write(path, text).map_err(FleetError::io("write", path))
 }
 
 /// An advisory lock on the run folder, held by the launcher while it runs (and released by
@@ -168,7 +163,7 @@ fn lock_run(dir: &Path) -> Result<File, FleetError> {
         .create(true)
         .truncate(false)
         .open(&path)
-        .map_err(FleetError::io("open", &path))?;
+        .map_err(FileError::on("open", &path))?;
     // SAFETY: flock(2) on a descriptor this function owns.
     if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
         let holder = std::fs::read_to_string(&path).unwrap_or_default();
@@ -179,7 +174,7 @@ fn lock_run(dir: &Path) -> Result<File, FleetError> {
     }
     file.set_len(0)
         .and_then(|()| write!(file, "{}", std::process::id()))
-        .map_err(FleetError::io("write", &path))?;
+        .map_err(FileError::on("write", &path))?;
     Ok(file)
 }
 

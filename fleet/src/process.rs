@@ -6,8 +6,10 @@ use std::path::Path;
 use xnavdp_actor::process::{ActorRun, run_actor};
 use xnavdp_learner::process::{LearnerRun, run_learner};
 
+use xnavdp_scenes::files::{FileError, write_file};
+
 use crate::error::FleetError;
-use crate::folder::{read_config, read_run_id, start_checkpoint, write_file};
+use crate::folder::{read_config, read_run_id, start_checkpoint};
 
 /// Actor `actor_id`'s `incarnation` (how many times the launcher has started it, so its
 /// sequence numbers stay unique): steps its envs and sends transitions until the learner
@@ -51,13 +53,14 @@ pub fn actor(
         config: config.actor_config(),
     })?;
     let path = actors_dir.join(format!("actor-{actor_id}.jsonl"));
-    let line = serde_json::to_string(&summary).map_err(FleetError::encode("actor summary"))?;
+    let line = serde_json::to_string(&summary)
+        .map_err(|e| FleetError::Encode("actor summary", e.into()))?;
     std::fs::OpenOptions::new()
         .create(true)
         .append(true)
         .open(&path)
         .and_then(|mut file| writeln!(file, "{line}"))
-        .map_err(FleetError::io("append to", &path))?;
+        .map_err(FileError::on("append to", &path))?;
     eprintln!(
         "actor {actor_id}: {} steps, {} transitions sent, stopped ({})",
         summary.steps, summary.sent, summary.stop
@@ -73,7 +76,8 @@ pub fn learner(run_dir: &Path, resume: bool) -> Result<(), FleetError> {
     let scenes: Vec<_> = (0..config.actors)
         .map(|a| config.scene_of(a).generate())
         .collect();
-    let config_text = toml::to_string(&config).map_err(FleetError::encode("config"))?;
+    let config_text =
+        toml::to_string(&config).map_err(|e| FleetError::Encode("config", e.into()))?;
     let summary = run_learner(LearnerRun {
         run_id,
         actors: config.actors,
@@ -92,8 +96,8 @@ pub fn learner(run_dir: &Path, resume: bool) -> Result<(), FleetError> {
         config: config.learner.clone(),
         perturb: config.actor.perturb.clone(),
     })?;
-    let text =
-        serde_json::to_string_pretty(&summary).map_err(FleetError::encode("learner summary"))?;
+    let text = serde_json::to_string_pretty(&summary)
+        .map_err(|e| FleetError::Encode("learner summary", e.into()))?;
     write_file(&run_dir.join("learner.json"), &text)?;
     eprintln!(
         "learner: {} rounds, {} updates, stopped ({})",

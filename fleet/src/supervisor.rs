@@ -16,6 +16,8 @@ use iceoryx2::service::ipc::Service as Ipc;
 
 use xnavdp_shm_protocol::services::ipc;
 
+use xnavdp_scenes::files::FileError;
+
 use crate::error::FleetError;
 use crate::folder::RunFolder;
 
@@ -36,7 +38,7 @@ pub fn supervise(run: &RunFolder, exe: &Path) -> Result<Finished, FleetError> {
         .map_err(ipc("create the launcher's node"))?;
     clean_stale(&node);
     let logs = dir.join("logs");
-    std::fs::create_dir_all(&logs).map_err(FleetError::io("create", &logs))?;
+    std::fs::create_dir_all(&logs).map_err(FileError::on("create", &logs))?;
     eprintln!(
         "run {:016x} in {}: {} actors x {} envs, preset {}, {}",
         run.run_id,
@@ -171,9 +173,7 @@ struct Proc {
 
 impl Proc {
     fn try_wait(&mut self) -> Result<Option<std::process::ExitStatus>, FleetError> {
-        self.child
-            .try_wait()
-            .map_err(FleetError::io("wait for a child of", &self.log))
+        self.child.try_wait().map_err(FleetError::Wait)
     }
 }
 
@@ -182,8 +182,8 @@ fn spawn(exe: &Path, args: Vec<String>, log: PathBuf) -> Result<Proc, FleetError
         .create(true)
         .append(true)
         .open(&log)
-        .map_err(FleetError::io("open", &log))?;
-    let stdout = file.try_clone().map_err(FleetError::io("open", &log))?;
+        .map_err(FileError::on("open", &log))?;
+    let stdout = file.try_clone().map_err(FileError::on("open", &log))?;
     let mut command = Command::new(exe);
     command
         .args(&args)

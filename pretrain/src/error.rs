@@ -6,6 +6,7 @@ use xnavdp_env::vec_env::EnvError;
 use xnavdp_policy::checkpoint::CheckpointError;
 use xnavdp_policy::config::PolicyError;
 use xnavdp_policy::load::LoadError;
+use xnavdp_scenes::files::FileError;
 
 #[derive(Debug, thiserror::Error)]
 pub enum RunError {
@@ -27,13 +28,8 @@ pub enum RunError {
         #[source]
         source: serde_json::Error,
     },
-    #[error("cannot {what} {}", path.display())]
-    Io {
-        what: &'static str,
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    File(#[from] FileError),
     /// A checkpoint the run reads or writes (`--init`, a round's, the optimiser state).
     #[error("{what} {}", path.display())]
     Checkpoint {
@@ -44,8 +40,11 @@ pub enum RunError {
     },
     #[error("{} has no {key}", path.display())]
     MissingMeta { path: PathBuf, key: &'static str },
-    #[error("cannot encode the run's {what}: {message}")]
-    Encode { what: &'static str, message: String },
+    #[error("cannot encode the run's {0}")]
+    Encode(
+        &'static str,
+        #[source] Box<dyn std::error::Error + Send + Sync>,
+    ),
     #[error(transparent)]
     Load(#[from] LoadError),
     #[error(transparent)]
@@ -61,20 +60,6 @@ pub enum RunError {
 }
 
 impl RunError {
-    /// An I/O error on `path`, saying what was being done.
-    pub fn io(what: &'static str, path: impl Into<PathBuf>) -> impl FnOnce(std::io::Error) -> Self {
-        let path = path.into();
-        move |source| RunError::Io { what, path, source }
-    }
-
-    /// A value of the run (`what`) that serde could not encode.
-    pub fn encode<E: std::fmt::Display>(what: &'static str) -> impl FnOnce(E) -> Self {
-        move |e| RunError::Encode {
-            what,
-            message: e.to_string(),
-        }
-    }
-
     pub(crate) fn checkpoint(
         what: &'static str,
         path: impl Into<PathBuf>,

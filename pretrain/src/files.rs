@@ -2,6 +2,8 @@
 
 use std::path::{Path, PathBuf};
 
+use xnavdp_scenes::files::write_file;
+
 use crate::config::RunState;
 use crate::error::RunError;
 
@@ -73,24 +75,8 @@ impl RunState {
     }
 
     pub(crate) fn write(&self, files: &RunFiles) -> Result<(), RunError> {
-        let text = serde_json::to_string_pretty(self).map_err(RunError::encode("state"))?;
-        write_file(&files.state(), &text)
+        let text =
+            serde_json::to_string_pretty(self).map_err(|e| RunError::Encode("state", e.into()))?;
+        Ok(write_file(&files.state(), &text)?)
     }
-}
-
-pub(crate) fn write_file(path: &Path, text: &str) -> Result<(), RunError> {
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(RunError::io("create", dir))?;
-    }
-    std::fs::write(path, text).map_err(RunError::io("write", path))
-}
-
-pub(crate) fn append(path: &Path, text: &str) -> Result<(), RunError> {
-    use std::io::Write;
-    std::fs::OpenOptions::new()
-        .append(true)
-        .create(true)
-        .open(path)
-        .and_then(|mut f| f.write_all(text.as_bytes()))
-        .map_err(RunError::io("write", path))
 }

@@ -16,11 +16,12 @@ use xnavdp_policy::dataset::{self, Dataset};
 use xnavdp_policy::load::load_policy;
 use xnavdp_policy::model::Policy;
 use xnavdp_scenes::RobotId;
+use xnavdp_scenes::files::{FileError, append_file, write_file};
 use xnavdp_scenes::split::SceneEntry;
 
 use crate::config::{RunConfig, RunState};
 use crate::error::RunError;
-use crate::files::{ROUNDS_HEADER, RunFiles, append, write_file};
+use crate::files::{ROUNDS_HEADER, RunFiles};
 
 /// How a run shows what it does.
 pub trait Report {
@@ -63,7 +64,7 @@ pub fn run(
     report: &dyn Report,
 ) -> Result<Summary, RunError> {
     config.validate()?;
-    std::fs::create_dir_all(&files.work).map_err(RunError::io("create", &files.work))?;
+    std::fs::create_dir_all(&files.work).map_err(FileError::on("create", &files.work))?;
 
     // The schedule spans every round's steps.
     let round0_steps = config.train.steps;
@@ -254,7 +255,7 @@ pub fn run(
             trainer.steps_taken(),
             start.elapsed().as_secs_f64()
         );
-        append(&files.rounds(), &row)?;
+        append_file(&files.rounds(), &row)?;
         let state = RunState {
             config: config.clone(),
             rounds_done: round,
@@ -263,7 +264,8 @@ pub fn run(
     }
 
     let last = config.dagger.rounds.max(first.saturating_sub(1));
-    std::fs::copy(files.checkpoint(last), &files.out).map_err(RunError::io("write", &files.out))?;
+    std::fs::copy(files.checkpoint(last), &files.out)
+        .map_err(FileError::on("write", &files.out))?;
     Ok(Summary {
         round: last,
         samples: data.len(),
@@ -323,7 +325,7 @@ fn append_losses(path: &Path, first_step: usize, losses: &[StepLoss]) -> Result<
     for (i, l) in losses.iter().enumerate() {
         csv.push_str(&format!("{},{},{}\n", first_step + i, l.denoise, l.score));
     }
-    append(path, &csv)
+    Ok(append_file(path, &csv)?)
 }
 
 /// The policy after `round` (loadable by `eval`) and the optimiser state `--resume` needs.
@@ -388,7 +390,7 @@ fn save_policy(
 }
 
 fn json<T: serde::Serialize>(value: &T) -> Result<String, RunError> {
-    serde_json::to_string(value).map_err(RunError::encode("config"))
+    serde_json::to_string(value).map_err(|e| RunError::Encode("config", e.into()))
 }
 
 /// "commercial 43009 poses from 7 scenes (6144 each), home …": how the data weighs the

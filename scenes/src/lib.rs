@@ -10,6 +10,7 @@ pub mod bench;
 pub mod camera;
 pub mod edt;
 pub mod episode;
+pub mod files;
 pub mod generate;
 pub mod grid;
 pub mod raycast;
