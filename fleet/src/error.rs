@@ -48,6 +48,8 @@ pub enum FleetError {
         #[source]
         source: LoadError,
     },
+    #[error("no new weights from the learner within {seconds} s")]
+    LearnerSilent { seconds: f64 },
     #[error("actor id {id} out of range: the run has {actors} actors")]
     ActorId { id: u32, actors: u32 },
     #[error(transparent)]

@@ -65,6 +65,14 @@ pub fn actor(
         "actor {actor_id}: {} steps, {} transitions sent, stopped ({})",
         summary.steps, summary.sent, summary.stop
     );
+    // The actor gave up on a learner that may only be slow (a loaded machine): a failed
+    // exit, so the launcher restarts it while the learner lives instead of leaving the
+    // learner waiting for actors that are gone.
+    if summary.stop == "learner-timeout" {
+        return Err(FleetError::LearnerSilent {
+            seconds: config.actor.weight_timeout_s,
+        });
+    }
     Ok(())
 }
 
