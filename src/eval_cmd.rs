@@ -1,24 +1,20 @@
 //! `xnavdp eval`: closed-loop SR/SPL on held-out scenes in the paper's table layout.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use xnavdp_deploy::critic_probe::{self, ProbeConfig};
 use xnavdp_deploy::eval::{
-    EVAL_CANDIDATES, EvalConfig, OraclePlanner, Planner, SceneEpisodes, first_scenes, report,
-    run_episodes,
+    EVAL_CANDIDATES, EvalConfig, OraclePlanner, Planner, first_scenes, report, run_episodes,
 };
 use xnavdp_deploy::policy_planner::{ChunkScorer, Pick, PolicyPlanner};
 use xnavdp_deploy::rtc::RtcConfig;
+use xnavdp_deploy::trace::write_traces;
 use xnavdp_env::dataset::DatasetConfig;
-use xnavdp_policy::checkpoint;
-use xnavdp_policy::critic::TwinCritic;
-use xnavdp_policy::load::load_policy;
-use xnavdp_policy::model::Policy;
-use xnavdp_scenes::render::{Overlay, render};
-use xnavdp_scenes::split::{SceneEntry, Split};
-use xnavdp_scenes::{RobotBody, RobotId, RobotMap};
+use xnavdp_policy::load::{load_critic, load_policy};
+use xnavdp_scenes::RobotId;
+use xnavdp_scenes::split::Split;
 
 use crate::progress::Progress;
 use xnavdp_scenes::files::write_file;
@@ -73,50 +69,8 @@ pub struct EvalArgs {
     trace: Option<PathBuf>,
 }
 
-/// `DIR/SCENE-ROBOT-EPISODE-CAUSE.png` for every episode.
-fn write_traces(dir: &Path, scenes: &[SceneEntry], episodes: &[SceneEpisodes]) -> Result<usize> {
-    // An earlier picture of the same episode may carry another cause in its name.
-    let earlier: Vec<PathBuf> = std::fs::read_dir(dir)
-        .with_context(|| format!("cannot read {}", dir.display()))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|x| x == "png"))
-        .collect();
-    let mut written = 0;
-    for e in episodes {
-        let spec = scenes[e.scene].generate();
-        let map = RobotMap::build(&spec, RobotBody::of(e.robot));
-        for (i, o) in e.outcomes.iter().enumerate() {
-            let cause = match (o.success, o.termination) {
-                (true, _) => "success".to_string(),
-                (false, Some(t)) => format!("{t:?}").to_lowercase(),
-                (false, None) => "none".to_string(),
-            };
-            let overlay = Overlay {
-                map: Some(&map),
-                path: Some(&o.trace.path),
-                chunks: &o.trace.chunks,
-                marks: &o.trace.collisions,
-                goal: Some(o.episode.goal),
-            };
-            let prefix = format!("{}-{}-{i}-", spec.id, e.robot);
-            for stale in earlier.iter().filter(|p| {
-                p.file_name()
-                    .and_then(|n| n.to_str())
-                    .is_some_and(|n| n.starts_with(&prefix))
-            }) {
-                std::fs::remove_file(stale)
-                    .with_context(|| format!("cannot remove {}", stale.display()))?;
-            }
-            let png = dir.join(format!("{prefix}{cause}.png"));
-            render(&spec, overlay, 20.0).write_png(&png)?;
-            written += 1;
-        }
-    }
-    Ok(written)
-}
-
 pub fn run(args: EvalArgs) -> Result<()> {
-    let robots = parse_robots(&args.robots)?;
+    let robots = RobotId::parse_list(&args.robots)?;
     if !(args.latency.is_finite() && args.latency > 0.0) {
         bail!("--latency must be positive, got {}", args.latency);
     }
@@ -154,22 +108,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
             if args.rtc {
                 planner = planner.with_rtc(RtcConfig::default());
             }
-            let selection = match pick {
-                Pick::Filter => format!("best of {EVAL_CANDIDATES} samples by its filtering score"),
-                Pick::Progress => {
-                    format!(
-                        "best of {EVAL_CANDIDATES} samples by the oracle's progress label: privileged"
-                    )
-                }
-                Pick::Reach => format!(
-                    "best of {EVAL_CANDIDATES} samples by the oracle's label read one macro step along: privileged"
-                ),
-                Pick::First => "the first sample".to_string(),
-                Pick::Critic => format!("best of {EVAL_CANDIDATES} samples by the run's critic"),
-                Pick::CostToGo => format!(
-                    "best of {EVAL_CANDIDATES} samples by the cost-to-go patch's score: privileged"
-                ),
-            };
+            let selection = pick.describe(EVAL_CANDIDATES);
             let method = format!(
                 "policy {}{} ({selection})",
                 path.display(),
@@ -243,26 +182,12 @@ pub struct ProbeArgs {
     json: Option<PathBuf>,
 }
 
-/// The critic of a training run's checkpoint (with the cost-to-go input when its tensors
-/// have one); `None` for a checkpoint without one, a pretrained base.
-fn load_critic(path: &Path, policy: &Policy) -> Result<Option<TwinCritic>> {
-    let meta = checkpoint::read_meta(path)?;
-    if !meta.parts.iter().any(|p| p == "critic") {
-        return Ok(None);
-    }
-    let privileged = TwinCritic::names_read_cost_to_go(meta.shapes.keys().map(String::as_str));
-    let critic = TwinCritic::build(policy.config(), privileged, 0, policy.device())?;
-    checkpoint::load_parts_into(path, critic.varmap(), &["critic"])
-        .with_context(|| format!("cannot load the critic of {}", path.display()))?;
-    Ok(Some(critic))
-}
-
 pub fn probe(args: ProbeArgs) -> Result<()> {
     let policy = load_policy(&args.checkpoint)?;
     let critic = load_critic(&args.checkpoint, &policy)?;
     let config = ProbeConfig {
         split: args.split.parse().map_err(anyhow::Error::msg)?,
-        robots: parse_robots(&args.robots)?,
+        robots: RobotId::parse_list(&args.robots)?,
         scenes: args.scenes,
         envs: args.envs,
         decisions: args.decisions,
@@ -287,41 +212,10 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
     let r = critic_probe::probe(&policy, scorer, &config, &|done, total| {
         progress.tell(done, total)
     })?;
-    let opt =
-        |v: Option<f64>, digits: usize| v.map_or("n/a".to_string(), |v| format!("{v:.digits$}"));
-    println!(
-        "{} states: Spearman ρ(progress, Q) {}, ρ(progress, filtering score) {:.3} \
-         (the label at the chunk's end: {:.3}, one macro step along: {:.3})\n\
-         oracle chunk above the candidates by Q {}, by filtering score {:.3}, by progress {:.3}\n\
-         progress Δ (0.1 m cells): candidates {:.2}, oracle {:.2}, within a state's candidates \
-         ±{:.2}; candidates blocked {:.3}; Q spread {}\n\
-         path length (m): candidates {:.2}, oracle {:.2}",
-        r.states,
-        opt(r.rho_q, 3),
-        r.rho_filter,
-        r.rho_label,
-        r.rho_label_reach,
-        opt(r.oracle_above_q, 3),
-        r.oracle_above_filter,
-        r.oracle_above_progress,
-        r.progress_candidates,
-        r.progress_oracle,
-        r.progress_spread,
-        r.blocked,
-        opt(r.q_spread, 4),
-        r.length_candidates,
-        r.length_oracle
-    );
+    println!("{r}");
     if let Some(path) = args.json {
         let value = serde_json::json!({ "config": config, "report": r });
         write_file(&path, &serde_json::to_string_pretty(&value)?)?;
     }
     Ok(())
-}
-
-fn parse_robots(list: &str) -> Result<Vec<RobotId>> {
-    Ok(list
-        .split(',')
-        .map(|r| r.trim().parse::<RobotId>())
-        .collect::<Result<Vec<_>, _>>()?)
 }

@@ -4,7 +4,6 @@ mod bench_cmd;
 mod env_cmd;
 mod eval_cmd;
 mod overrides;
-mod plot;
 mod pretrain_cmd;
 mod progress;
 mod replay_cmd;

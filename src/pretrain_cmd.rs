@@ -1,19 +1,17 @@
 //! `xnavdp pretrain`: imitation pretraining from the A* oracle (nominal robot only), then
 //! optional DAgger rounds (docs/METHOD.md, "DAgger"), resumable at round boundaries. The run
-//! is `xnavdp_pretrain`; this file is its arguments, its progress output and its curves.
+//! is `xnavdp_pretrain`; this file is its arguments and its progress output.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Mutex;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use xnavdp_policy::load::read_model_config;
-use xnavdp_pretrain::files::rounds_column;
 use xnavdp_pretrain::{Report, RunConfig, RunFiles, RunState, Step};
 
 use crate::overrides;
-use crate::plot::{self, Series};
 use crate::progress::Progress;
 
 #[derive(Args)]
@@ -142,7 +140,7 @@ pub fn run(args: PretrainArgs) -> Result<()> {
     }
     let report = Terminal::default();
     let done = xnavdp_pretrain::run(&files, &config, rounds_done, &report)?;
-    write_plots(&files)?;
+    xnavdp_pretrain::curves::write_plots(&files)?;
     println!(
         "wrote {} (round {}, {} samples, {} steps), {:.0} s",
         files.out.display(),
@@ -202,57 +200,4 @@ impl Report for Terminal {
             *guard = None;
         }
     }
-}
-
-/// OUT.loss.png (denoising blue, score orange) and OUT.rounds.png (held-out SR blue, rollout
-/// SR orange, per round), from the CSVs so a resumed run plots its whole history.
-fn write_plots(files: &RunFiles) -> Result<()> {
-    let read = |path: &Path| -> Result<Vec<Vec<f32>>> {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("cannot read {}", path.display()))?;
-        Ok(text
-            .lines()
-            .skip(1)
-            .map(|l| {
-                l.split(',')
-                    .map(|v| v.parse().unwrap_or(f32::NAN))
-                    .collect()
-            })
-            .collect())
-    };
-    let col = |rows: &[Vec<f32>], i: usize| -> Vec<f32> {
-        rows.iter()
-            .map(|r| r.get(i).copied().unwrap_or(f32::NAN))
-            .collect()
-    };
-    let losses = read(&files.losses())?;
-    plot::write_loss_png(
-        &files.out.with_extension("loss.png"),
-        &[
-            Series {
-                values: &col(&losses, 1),
-                color: [31, 119, 180],
-            },
-            Series {
-                values: &col(&losses, 2),
-                color: [255, 127, 14],
-            },
-        ],
-    )?;
-    let rounds = read(&files.rounds())?;
-    plot::write_curves_png(
-        &files.out.with_extension("rounds.png"),
-        &[
-            Series {
-                values: &col(&rounds, rounds_column("heldout_sr")),
-                color: [31, 119, 180],
-            },
-            Series {
-                values: &col(&rounds, rounds_column("rollout_sr")),
-                color: [255, 127, 14],
-            },
-        ],
-        plot::Axis::Linear,
-    )?;
-    Ok(())
 }

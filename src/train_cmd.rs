@@ -140,7 +140,8 @@ pub fn train(args: TrainArgs) -> Result<()> {
     let exe = std::env::current_exe().context("cannot find the xnavdp executable")?;
     let finished = xnavdp_fleet::supervise(&run, &exe)?;
     let plots = run.plots();
-    crate::plot::write_training_plots(&run.metrics(), &plots)?;
+    let rows = xnavdp_fleet::curves::read_metrics(&run.metrics())?;
+    xnavdp_fleet::curves::write_training_plots(&rows, &plots)?;
     println!(
         "run finished in {:.0} s: metrics in {}, curves in {}, checkpoints in {}",
         finished.seconds,

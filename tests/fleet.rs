@@ -263,6 +263,60 @@ fn a_killed_actor_is_restarted_and_the_run_finishes() {
     assert!(steps.windows(2).all(|w| w[0] <= w[1]), "{steps:?}");
 }
 
+#[test]
+fn actors_that_give_up_on_a_stalled_learner_are_restarted_and_the_run_finishes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("stall");
+    let dir_s = dir.to_str().unwrap().to_string();
+    let child = spawn_train(&[
+        "--out",
+        &dir_s,
+        "--updates",
+        "80",
+        "--set",
+        "actor.weight_timeout_s=3.0",
+        // A loaded machine makes rounds slower than that short patience: restarts may
+        // repeat until the learner catches up, and must not end the run.
+        "--set",
+        "max_restarts=1000",
+    ]);
+    wait_for_rounds(&dir, 2);
+    // Freeze the learner past the actors' patience, as a starved learner on a loaded
+    // machine is: both actors stop waiting, exit as failures and come back.
+    let learner = processes_mentioning(&format!("learner\0--run-dir\0{dir_s}"));
+    assert_eq!(learner.len(), 1, "{learner:?}");
+    let signal = |sig: &str| {
+        let sent = Command::new("kill")
+            .args([sig, &learner[0].to_string()])
+            .status()
+            .unwrap();
+        assert!(sent.success());
+    };
+    signal("-STOP");
+    let start = Instant::now();
+    let lives = dir.join("actors/actor-0.jsonl");
+    while std::fs::read_to_string(&lives).map_or(0, |t| t.lines().count()) == 0 {
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "actor 0 kept waiting"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    signal("-CONT");
+    let o = child.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("actor 0 died"), "{}", stderr(&o));
+    let lives = jsonl(&lives);
+    assert_eq!(
+        lives.first().unwrap()["stop"],
+        "learner-timeout",
+        "{lives:?}"
+    );
+    assert_eq!(lives.last().unwrap()["stop"], "shutdown", "{lives:?}");
+    let learner = json(&dir.join("learner.json"));
+    assert!(learner["updates"].as_u64().unwrap() >= 80, "{learner}");
+}
+
 /// Pids of running processes whose command line mentions `needle`.
 fn processes_mentioning(needle: &str) -> Vec<u32> {
     let mut found = Vec::new();

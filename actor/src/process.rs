@@ -229,7 +229,7 @@ impl Ports {
         // sequence gap the learner could count): wait for it first.
         let waited = Instant::now();
         while service.dynamic_config().number_of_subscribers() == 0 {
-            if node.wait(Duration::from_millis(10)).is_err()
+            if services::stop_requested(&node, Duration::from_millis(10))
                 || waited.elapsed().as_secs_f64() > run.config.weight_timeout_s
             {
                 return Err(ActorError::Config(
@@ -394,7 +394,7 @@ pub fn run_actor(run: ActorRun<'_>) -> Result<ActorSummary, ActorError> {
     // most of its records dropped (issue 17).
     let waited = Instant::now();
     while !brain.adopt(&ports, run.run_id, &mut summary)? {
-        if ports.node.wait(Duration::from_millis(2)).is_err() {
+        if services::stop_requested(&ports.node, Duration::from_millis(2)) {
             return Ok(stopped(summary, "signal"));
         }
         if shutdown_requested(&ports, run.run_id)? {
@@ -414,7 +414,7 @@ pub fn run_actor(run: ActorRun<'_>) -> Result<ActorSummary, ActorError> {
         if run.max_steps.is_some_and(|n| summary.steps >= n) {
             break 'run "max-steps";
         }
-        if ports.node.wait(Duration::ZERO).is_err() {
+        if services::stop_requested(&ports.node, Duration::ZERO) {
             break 'run "signal";
         }
         if shutdown_requested(&ports, run.run_id)? {
@@ -483,7 +483,7 @@ pub fn run_actor(run: ActorRun<'_>) -> Result<ActorSummary, ActorError> {
             let needed = (start_version + rounds).saturating_sub(c.max_policy_lag);
             let waited = Instant::now();
             while brain.version < needed {
-                if ports.node.wait(Duration::from_millis(2)).is_err() {
+                if services::stop_requested(&ports.node, Duration::from_millis(2)) {
                     break 'run "signal";
                 }
                 if shutdown_requested(&ports, run.run_id)? {

@@ -79,6 +79,46 @@ pub struct ProbeReport {
     pub progress_spread: f64,
 }
 
+impl std::fmt::Display for ProbeReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let opt = |v: Option<f64>, digits: usize| {
+            v.map_or("n/a".to_string(), |v| format!("{v:.digits$}"))
+        };
+        writeln!(
+            f,
+            "{} states: Spearman ρ(progress, Q) {}, ρ(progress, filtering score) {:.3} \
+             (the label at the chunk's end: {:.3}, one macro step along: {:.3})",
+            self.states,
+            opt(self.rho_q, 3),
+            self.rho_filter,
+            self.rho_label,
+            self.rho_label_reach
+        )?;
+        writeln!(
+            f,
+            "oracle chunk above the candidates by Q {}, by filtering score {:.3}, by progress {:.3}",
+            opt(self.oracle_above_q, 3),
+            self.oracle_above_filter,
+            self.oracle_above_progress
+        )?;
+        writeln!(
+            f,
+            "progress Δ (0.1 m cells): candidates {:.2}, oracle {:.2}, within a state's \
+             candidates ±{:.2}; candidates blocked {:.3}; Q spread {}",
+            self.progress_candidates,
+            self.progress_oracle,
+            self.progress_spread,
+            self.blocked,
+            opt(self.q_spread, 4)
+        )?;
+        write!(
+            f,
+            "path length (m): candidates {:.2}, oracle {:.2}",
+            self.length_candidates, self.length_oracle
+        )
+    }
+}
+
 /// The share of `others` strictly below `x` (ties count half).
 fn share_below(x: f64, others: &[f64]) -> f64 {
     let score: f64 = others

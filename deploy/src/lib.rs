@@ -8,3 +8,4 @@ pub mod plan;
 pub mod policy_planner;
 pub mod rtc;
 pub mod server;
+pub mod trace;

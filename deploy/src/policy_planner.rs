@@ -56,6 +56,26 @@ impl std::str::FromStr for Pick {
     }
 }
 
+impl Pick {
+    /// What the evaluation table says about the selection among `n` samples.
+    pub fn describe(self, n: usize) -> String {
+        match self {
+            Pick::Filter => format!("best of {n} samples by its filtering score"),
+            Pick::Progress => {
+                format!("best of {n} samples by the oracle's progress label: privileged")
+            }
+            Pick::Reach => format!(
+                "best of {n} samples by the oracle's label read one macro step along: privileged"
+            ),
+            Pick::First => "the first sample".to_string(),
+            Pick::Critic => format!("best of {n} samples by the run's critic"),
+            Pick::CostToGo => {
+                format!("best of {n} samples by the cost-to-go patch's score: privileged")
+            }
+        }
+    }
+}
+
 /// Samples `candidates` goal-conditioned chunks per env and executes the one the policy's
 /// filtering score rates highest (NavDP's selection among its own samples; see [`Pick`] for
 /// the diagnostic alternatives); with `rtc`, the candidates are guided toward what is left

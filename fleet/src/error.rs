@@ -75,6 +75,15 @@ pub enum FleetError {
     Actor(#[from] ActorError),
     #[error(transparent)]
     Learner(#[from] LearnerError),
+    #[error("{}, line {line}: not a metrics record", path.display())]
+    Metrics {
+        path: PathBuf,
+        line: usize,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("cannot draw the training curves")]
+    Plot(#[source] Box<xnavdp_plots::PlotError>),
     #[error("cannot encode the run's {0}")]
     Encode(
         &'static str,

@@ -1,5 +1,5 @@
 //! One post-training run (docs/ARCHITECTURE.md): its config and presets ([`config`]), the
-//! run folder ([`folder`]), the two process entry points ([`process`]) and the launcher
+//! run folder ([`folder`]), its training curves ([`curves`]), the two process entry points ([`process`]) and the launcher
 //! that starts and supervises them ([`supervisor`]). The `xnavdp` binary only parses
 //! arguments and calls these.
 //!
@@ -9,6 +9,7 @@
 //! `learner.json` and `plots/` (training curves, written when the run ends).
 
 pub mod config;
+pub mod curves;
 pub mod error;
 pub mod folder;
 pub mod process;

@@ -14,7 +14,10 @@ use std::time::{Duration, Instant};
 use iceoryx2::prelude::*;
 use iceoryx2::service::ipc::Service as Ipc;
 
-use xnavdp_shm_protocol::services::ipc;
+use xnavdp_learner::critic_update::TdStats;
+use xnavdp_learner::gqrm::ActorStats;
+use xnavdp_learner::process::RoundMetrics;
+use xnavdp_shm_protocol::services::{self, ipc};
 
 use xnavdp_scenes::files::FileError;
 
@@ -79,7 +82,7 @@ pub fn supervise(run: &RunFolder, exe: &Path) -> Result<Finished, FleetError> {
     let started = Instant::now();
     let mut interrupted = false;
     let learner_status = loop {
-        if node.wait(Duration::from_millis(200)).is_err() && !interrupted {
+        if services::stop_requested(&node, Duration::from_millis(200)) && !interrupted {
             interrupted = true;
             eprintln!("\nstopping: asking the learner and actors to finish…");
             terminate(&learner.child);
@@ -271,45 +274,43 @@ fn forward_warnings(log: &Path, offset: &mut u64, tty: bool) {
 }
 
 /// The newest complete line of metrics.jsonl since `offset`.
-fn newest_metrics(path: &Path, offset: &mut u64) -> Option<serde_json::Value> {
+fn newest_metrics(path: &Path, offset: &mut u64) -> Option<RoundMetrics> {
     new_lines(path, offset)
         .iter()
         .rev()
         .find_map(|l| serde_json::from_str(l).ok())
 }
 
-fn status_line(m: &serde_json::Value) -> String {
-    let f = |k: &str| m[k].as_f64().unwrap_or(0.0);
-    let eval = if f("eval_episodes") > 0.0 {
+fn status_line(m: &RoundMetrics) -> String {
+    let eval = if m.eval_episodes > 0 {
         format!(
             "{:.0}% of {}",
-            100.0 * f("eval_successes") / f("eval_episodes"),
-            f("eval_episodes")
+            100.0 * m.eval_successes as f64 / m.eval_episodes as f64,
+            m.eval_episodes
         )
     } else {
         "-".into()
     };
-    let num = |v: &serde_json::Value, digits: usize| {
-        v.as_f64().map_or("-".into(), |x| format!("{x:.digits$}"))
-    };
-    let actor = &m["actor"];
+    let num = |v: Option<f64>, digits: usize| v.map_or("-".into(), |x| format!("{x:.digits$}"));
+    let critic = |f: fn(&TdStats) -> f64, digits| num(m.critic.as_ref().map(f), digits);
+    let actor = |f: fn(&ActorStats) -> f64, digits| num(m.actor.as_ref().map(f), digits);
     format!(
         "round {:>4}  v{:<4} updates {:>5}  env steps/s {:>6.0}  replay {:>5}  critic loss {}  q {}  actor loss {}  λ {}  q spread {}  behind kept/all {}/{}  length kept/all {}/{} m  eval SR {eval}  ({:.0} s)",
-        f("round"),
-        f("version"),
-        f("updates"),
-        f("env_steps_per_s"),
-        f("replay"),
-        num(&m["critic"]["loss"], 3),
-        num(&m["critic"]["q"], 2),
-        num(&actor["loss"], 4),
-        num(&actor["temperature"], 2),
-        num(&actor["q_spread"], 3),
-        num(&actor["backward_kept"], 2),
-        num(&actor["backward_all"], 2),
-        num(&actor["length_kept"], 2),
-        num(&actor["length_all"], 2),
-        f("seconds"),
+        m.round,
+        m.version,
+        m.updates,
+        m.env_steps_per_s,
+        m.replay,
+        critic(|c| c.loss, 3),
+        critic(|c| c.q, 2),
+        actor(|a| a.loss, 4),
+        actor(|a| a.temperature, 2),
+        actor(|a| a.q_spread, 3),
+        actor(|a| a.backward_kept, 2),
+        actor(|a| a.backward_all, 2),
+        actor(|a| a.length_kept, 2),
+        actor(|a| a.length_all, 2),
+        m.seconds,
     )
 }
 
@@ -333,17 +334,28 @@ mod tests {
             .unwrap();
         std::io::Write::write_all(&mut file, b"}\n").unwrap();
         let m = newest_metrics(&path, &mut offset).unwrap();
-        assert_eq!(m["round"], 2);
+        assert_eq!(m.round, 2);
         assert!(new_lines(&path, &mut offset).is_empty());
     }
 
     #[test]
     fn the_status_line_shows_what_a_round_has_and_dashes_for_what_it_lacks() {
-        let m = serde_json::json!({
-            "round": 51, "version": 51, "updates": 408, "env_steps_per_s": 612.4,
-            "replay": 900, "critic": {"loss": 0.1234, "q": -0.5},
-            "eval_episodes": 4, "eval_successes": 1, "seconds": 70.2,
-        });
+        let m = RoundMetrics {
+            round: 51,
+            version: 51,
+            updates: 408,
+            env_steps_per_s: 612.4,
+            replay: 900,
+            critic: Some(TdStats {
+                loss: 0.1234,
+                q: -0.5,
+                ..TdStats::default()
+            }),
+            eval_episodes: 4,
+            eval_successes: 1,
+            seconds: 70.2,
+            ..RoundMetrics::default()
+        };
         let line = status_line(&m);
         assert!(line.starts_with("round   51  v51"), "{line}");
         assert!(

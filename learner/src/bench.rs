@@ -5,10 +5,12 @@ use std::time::Instant;
 use candle_core::Device;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use xnavdp_policy::config::PolicyConfig;
+use xnavdp_policy::config::{PolicyConfig, PolicyError};
+use xnavdp_policy::critic::TwinCritic;
 use xnavdp_policy::dataset::{CHUNK_LEN, Dataset, SCORE_CANDIDATES};
-use xnavdp_policy::flops;
 use xnavdp_policy::model::Policy;
+use xnavdp_policy::{flops, weights};
+use xnavdp_scenes::bench::Figure;
 
 use crate::pretrain::{PretrainConfig, PretrainError, pretrain};
 
@@ -200,4 +202,92 @@ pub fn ipc_rates(n: usize, weight_bytes: usize) -> Result<IpcRates, String> {
         iceoryx2_weight_broadcast_s: broadcast,
         memcpy_weight_s: memcpy_weight,
     })
+}
+
+/// The network figures on the calling thread's pool: sampling decisions/s and FLOP/s,
+/// pretraining samples/s and FLOP/s, each against its baseline.
+pub fn network_figures(seconds: f64) -> Result<Vec<Figure>, PretrainError> {
+    let rates = xnavdp_policy::bench::decision_rates(seconds)?;
+    let training = pretrain_rate(32, seconds)?;
+    let matmul = xnavdp_policy::bench::matmul_flops_per_second(512, seconds)?;
+    Ok(vec![
+        Figure::new(
+            "policy decisions/s per core, 16 candidates x 10 denoising steps, batch of 8 states",
+            rates.batch8,
+            "decisions/s",
+            "one state per call",
+            rates.single,
+        ),
+        Figure::new(
+            "policy sampling FLOP/s per core (batch of 8 states)",
+            rates.batch8_flops,
+            "FLOP/s",
+            "512x512 f32 matmul",
+            matmul,
+        ),
+        Figure::new(
+            "pretraining samples/s per core (batch 32, both branches + filtering score)",
+            training.samples_per_second,
+            "samples/s",
+            "sampling decisions/s, batch of 8",
+            rates.batch8,
+        ),
+        Figure::new(
+            "pretraining FLOP/s per core (forward + backward)",
+            training.flops,
+            "FLOP/s",
+            "512x512 f32 matmul",
+            matmul,
+        ),
+    ])
+}
+
+/// The transport figures for about `seconds`: transitions through iceoryx2 against a memcpy
+/// and a Unix socket, and the broadcast of the default model's real weight blob.
+pub fn ipc_figures(seconds: f64) -> Result<Vec<Figure>, String> {
+    let config = PolicyConfig::default();
+    let blob = || -> Result<usize, PolicyError> {
+        let policy = Policy::new(config.clone(), &Device::Cpu)?;
+        let critic = TwinCritic::new(&config, 0, &Device::Cpu)?;
+        Ok(weights::byte_len(&weights::broadcast_vars(
+            &policy, &critic,
+        )?))
+    };
+    let weight_bytes = blob().map_err(|e| e.to_string())?;
+    let n = (20_000.0 * seconds) as usize;
+    let r = ipc_rates(n.max(1000), weight_bytes)?;
+    let gb = |rate: f64| rate * r.record_bytes as f64 / 1e9;
+    Ok(vec![
+        Figure::new(
+            &format!(
+                "transitions/s through iceoryx2 ({} B records, loan + write in place)",
+                r.record_bytes
+            ),
+            r.iceoryx2_transitions_per_s,
+            "transitions/s",
+            "memcpy of the same record",
+            r.memcpy_transitions_per_s,
+        ),
+        Figure::new(
+            "transitions/s through iceoryx2",
+            r.iceoryx2_transitions_per_s,
+            "transitions/s",
+            "a Unix socket copy between two threads",
+            r.unix_socket_transitions_per_s,
+        ),
+        Figure::new(
+            "GB/s through iceoryx2",
+            gb(r.iceoryx2_transitions_per_s),
+            "GB/s",
+            "Unix socket GB/s",
+            gb(r.unix_socket_transitions_per_s),
+        ),
+        Figure::new(
+            &format!("weight broadcast, {} B blob, ms", r.weight_bytes),
+            r.iceoryx2_weight_broadcast_s * 1e3,
+            "ms",
+            "memcpy of the blob, ms",
+            r.memcpy_weight_s * 1e3,
+        ),
+    ])
 }

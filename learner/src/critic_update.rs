@@ -91,7 +91,8 @@ impl CriticConfig {
 }
 
 /// What one update measured (means over shards).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct TdStats {
     pub loss: f64,
     pub q: f64,

@@ -229,7 +229,8 @@ impl GqrmConfig {
 }
 
 /// What the actor updates of one round measured (means over updates and shards).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct ActorStats {
     /// Actor updates taken in the round.
     pub updates: u64,

@@ -160,8 +160,9 @@ pub struct LearnerSummary {
     pub stop: String,
 }
 
-/// One line of metrics.jsonl.
-#[derive(Clone, Debug, Default, Serialize)]
+/// One line of metrics.jsonl (read back with defaults for what older runs did not write).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct RoundMetrics {
     pub round: u64,
     pub version: u64,
@@ -632,7 +633,7 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
     let mut round_started = Instant::now();
 
     let stop = loop {
-        if ports.node.wait(Duration::from_millis(1)).is_err() {
+        if services::stop_requested(&ports.node, Duration::from_millis(1)) {
             break "signal";
         }
         // iceoryx2 hands its history (the latest blob, a shutdown) to an actor that

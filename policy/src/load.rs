@@ -6,6 +6,7 @@ use candle_core::Device;
 
 use crate::checkpoint::{self, CheckpointError};
 use crate::config::{PolicyConfig, PolicyError};
+use crate::critic::TwinCritic;
 use crate::model::Policy;
 
 #[derive(Debug, thiserror::Error)]
@@ -134,6 +135,19 @@ pub fn load_policy(path: &Path) -> Result<Policy, LoadError> {
         .collect();
     checkpoint::load_parts_into(path, policy.varmap(), &parts)?;
     Ok(policy)
+}
+
+/// The critic of a training run's checkpoint (with the cost-to-go input when its tensors
+/// have one), for `policy`'s config; `None` for a checkpoint without one (a pretrained base).
+pub fn load_critic(path: &Path, policy: &Policy) -> Result<Option<TwinCritic>, LoadError> {
+    let meta = checkpoint::read_meta(path)?;
+    if !meta.parts.iter().any(|p| p == "critic") {
+        return Ok(None);
+    }
+    let privileged = TwinCritic::names_read_cost_to_go(meta.shapes.keys().map(String::as_str));
+    let critic = TwinCritic::build(policy.config(), privileged, 0, policy.device())?;
+    checkpoint::load_parts_into(path, critic.varmap(), &["critic"])?;
+    Ok(Some(critic))
 }
 
 /// Writes `src` as the "soft-prompt concat" variant of the paper's embodiment ablation to

@@ -40,6 +40,8 @@ pub enum RunError {
     },
     #[error("{} has no {key}", path.display())]
     MissingMeta { path: PathBuf, key: &'static str },
+    #[error("cannot draw the run's curves")]
+    Plot(#[source] Box<xnavdp_plots::PlotError>),
     #[error("cannot encode the run's {0}")]
     Encode(
         &'static str,

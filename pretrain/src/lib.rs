@@ -1,16 +1,19 @@
 //! One pretraining run of the diffusion policy (docs/METHOD.md, "Pretraining" and
 //! "DAgger"): the config and its presets ([`config`]), the run's files ([`files`]) and the
-//! round loop ([`run`]). `xnavdp pretrain` parses arguments, shows progress and draws the
-//! curves.
+//! round loop ([`run`]) and its curves ([`curves`]); the refit of a base's filtering score on
+//! its own samples ([`score_fit`]). `xnavdp pretrain` parses arguments and
+//! shows progress.
 //!
 //! Files, for `--out OUT.safetensors`: the checkpoint, the expert data
 //! `OUT.data.safetensors`, `OUT.loss.csv` and `OUT.rounds.csv`, and `OUT.pretrain/` with
 //! each round's data shard, policy, optimiser state and `state.json`.
 
 pub mod config;
+pub mod curves;
 pub mod error;
 pub mod files;
 pub mod run;
+pub mod score_fit;
 
 pub use config::{RunConfig, RunState};
 pub use error::RunError;

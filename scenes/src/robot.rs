@@ -53,6 +53,13 @@ impl fmt::Display for RobotId {
     }
 }
 
+impl RobotId {
+    /// A comma-separated list of ids or aliases ("dingo,go2" or "wheeled, humanoid").
+    pub fn parse_list(list: &str) -> Result<Vec<RobotId>, SceneError> {
+        list.split(',').map(|r| r.trim().parse()).collect()
+    }
+}
+
 impl FromStr for RobotId {
     type Err = SceneError;
 
@@ -115,5 +122,26 @@ impl RobotBody {
                 camera_pitch: 10f64.to_radians(),
             },
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn robot_lists_take_ids_and_aliases_and_name_what_they_refuse() {
+        assert_eq!(
+            RobotId::parse_list("dingo, quadruped,G1").unwrap(),
+            vec![RobotId::Dingo, RobotId::Go2, RobotId::G1]
+        );
+        match RobotId::parse_list("dingo,spot") {
+            Err(SceneError::UnknownRobot(name)) => assert_eq!(name, "spot"),
+            other => panic!("{other:?}"),
+        }
+        assert!(
+            RobotId::parse_list("").is_err(),
+            "an empty list names no robot"
+        );
     }
 }

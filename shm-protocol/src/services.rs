@@ -8,6 +8,17 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 
 use crate::{Control, Heartbeat, ServiceLimits, ServiceNames, Transition, WeightHeader};
 
+/// Sleeps `cycle` on `node`; true once SIGINT or SIGTERM asked the process to stop. Any
+/// other signal that cuts the sleep short (SIGCONT after a Ctrl-Z or a debugger's stop,
+/// SIGWINCH, …) is not a stop: iceoryx2 reports it as `Interrupt`, and the next call sees
+/// a real termination request first.
+pub fn stop_requested(node: &Node<Ipc>, cycle: std::time::Duration) -> bool {
+    matches!(
+        node.wait(cycle),
+        Err(iceoryx2::node::NodeWaitFailure::TerminationRequest)
+    )
+}
+
 /// An iceoryx2 failure, with what was being done and iceoryx2's own error as the source.
 #[derive(Debug, thiserror::Error)]
 #[error("iceoryx2: cannot {what}: {source}")]

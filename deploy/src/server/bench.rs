@@ -152,3 +152,38 @@ pub fn pointgoal_rates(policy: Policy, batch: usize, seconds: f64) -> Result<(Ra
         .map_err(|e| e.to_string())?;
     measured
 }
+
+/// The server figures for `checkpoint`: `/pointgoal_step` requests/s and p50 / p99 latency
+/// at batch 1 and 8 over loopback HTTP, each against the same decision in-process.
+pub fn figures(
+    checkpoint: &std::path::Path,
+    seconds: f64,
+) -> Result<Vec<xnavdp_scenes::bench::Figure>, String> {
+    use xnavdp_scenes::bench::Figure;
+    let mut figures = Vec::new();
+    for batch in [1, 8] {
+        let policy = xnavdp_policy::load::load_policy(checkpoint).map_err(|e| e.to_string())?;
+        let (http, direct) = pointgoal_rates(policy, batch, seconds)?;
+        let what = format!("/pointgoal_step, batch {batch}, 8 candidates");
+        let direct_name = "the same decision in-process";
+        for (stat, unit, h, d) in [
+            (
+                "requests/s",
+                "requests/s",
+                http.per_second,
+                direct.per_second,
+            ),
+            ("p50 latency", "ms", http.p50_ms, direct.p50_ms),
+            ("p99 latency", "ms", http.p99_ms, direct.p99_ms),
+        ] {
+            figures.push(Figure::new(
+                &format!("{what}: {stat}"),
+                h,
+                unit,
+                direct_name,
+                d,
+            ));
+        }
+    }
+    Ok(figures)
+}

@@ -1,9 +1,8 @@
 //! A small blocking NavDP client, written from the API description alone (multipart JPEG +
-//! 16-bit PNG over HTTP/1.1): what the tests and the server benchmark talk to the server with,
-//! and an example of what a robot-side client sends.
+//! 16-bit PNG over HTTP on `ureq`): what the tests and the server benchmark talk to the
+//! server with, and an example of what a robot-side client sends.
 
-use std::io::{Read, Write};
-use std::net::{SocketAddr, TcpStream};
+use std::net::SocketAddr;
 use std::time::Duration;
 
 use serde_json::{Value, json};
@@ -12,10 +11,8 @@ use super::request::DEPTH_UNITS_PER_M;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
-    #[error("connection: {0}")]
-    Io(#[from] std::io::Error),
-    #[error("malformed HTTP reply: {0}")]
-    Reply(String),
+    #[error("HTTP: {0}")]
+    Http(#[from] ureq::Error),
     #[error("encoding the request: {0}")]
     Encode(String),
 }
@@ -143,18 +140,33 @@ pub fn step_parts(
     Ok(parts)
 }
 
-/// A client of one server.
+/// A client of one server, on a `ureq` agent (connections kept alive between requests).
 #[derive(Debug, Clone)]
 pub struct NavdpClient {
-    addr: SocketAddr,
+    base: String,
+    agent: ureq::Agent,
 }
+
+/// The most a reply body may hold.
+const MAX_REPLY_BYTES: u64 = 64 << 20;
+/// Bodies above this size ask for `100 Continue` first.
+const EXPECT_CONTINUE_BYTES: usize = 1 << 20;
 
 impl NavdpClient {
     pub fn new(addr: SocketAddr) -> NavdpClient {
-        NavdpClient { addr }
+        let agent = ureq::Agent::config_builder()
+            .http_status_as_error(false)
+            .timeout_global(Some(Duration::from_secs(120)))
+            .build()
+            .into();
+        NavdpClient {
+            base: format!("http://{addr}"),
+            agent,
+        }
     }
 
-    /// Any request; one connection each (`Connection: close`).
+    /// Any request; the reply's status whatever it is, and its body as JSON (as a string
+    /// when it is not JSON, null when empty).
     pub fn send(
         &self,
         method: &str,
@@ -162,23 +174,34 @@ impl NavdpClient {
         content_type: Option<&str>,
         body: &[u8],
     ) -> Result<Reply, ClientError> {
-        let mut stream = TcpStream::connect(self.addr)?;
-        stream.set_read_timeout(Some(Duration::from_secs(120)))?;
-        let mut head = format!(
-            "{method} {path} HTTP/1.1\r\nHost: {}\r\nConnection: close\r\nContent-Length: {}\r\n",
-            self.addr,
-            body.len()
-        );
+        let mut request = ureq::http::Request::builder()
+            .method(method)
+            .uri(format!("{}{path}", self.base));
         if let Some(t) = content_type {
-            head.push_str(&format!("Content-Type: {t}\r\n"));
+            request = request.header("Content-Type", t);
         }
-        head.push_str("\r\n");
-        stream.write_all(head.as_bytes())?;
-        // A server may refuse a body early (413) and close; its reply is still readable.
-        let _ = stream.write_all(body);
-        let mut raw = Vec::new();
-        stream.read_to_end(&mut raw)?;
-        parse_reply(&raw)
+        // A large body waits for the server's go-ahead, so that a server refusing its size
+        // (413) answers before the upload instead of cutting it off mid-way.
+        if body.len() > EXPECT_CONTINUE_BYTES {
+            request = request.header("Expect", "100-continue");
+        }
+        let request = request
+            .body(body)
+            .map_err(|e| ClientError::Encode(e.to_string()))?;
+        let mut reply = self.agent.run(request)?;
+        let status = reply.status().as_u16();
+        let bytes = reply
+            .body_mut()
+            .with_config()
+            .limit(MAX_REPLY_BYTES)
+            .read_to_vec()?;
+        let body = if bytes.is_empty() {
+            Value::Null
+        } else {
+            serde_json::from_slice(&bytes)
+                .unwrap_or_else(|_| Value::String(String::from_utf8_lossy(&bytes).into()))
+        };
+        Ok(Reply { status, body })
     }
 
     pub fn post_json(&self, path: &str, value: &Value) -> Result<Reply, ClientError> {
@@ -212,55 +235,4 @@ impl NavdpClient {
     ) -> Result<Reply, ClientError> {
         self.post_multipart("/pointgoal_step", &step_parts(frames, Some(goals), poses)?)
     }
-}
-
-/// Status and JSON body of a raw HTTP/1.1 reply (content-length or chunked).
-fn parse_reply(raw: &[u8]) -> Result<Reply, ClientError> {
-    let bad = |m: &str| ClientError::Reply(m.to_string());
-    let split = raw
-        .windows(4)
-        .position(|w| w == b"\r\n\r\n")
-        .ok_or_else(|| bad("no end of headers"))?;
-    let head = String::from_utf8_lossy(&raw[..split]).to_string();
-    let mut lines = head.lines();
-    let status: u16 = lines
-        .next()
-        .and_then(|l| l.split_whitespace().nth(1))
-        .and_then(|s| s.parse().ok())
-        .ok_or_else(|| bad("no status line"))?;
-    let chunked = lines.any(|l| {
-        let l = l.to_ascii_lowercase();
-        l.starts_with("transfer-encoding:") && l.contains("chunked")
-    });
-    let mut body = raw[split + 4..].to_vec();
-    if chunked {
-        let mut out = Vec::new();
-        let mut rest = &body[..];
-        loop {
-            let end = rest
-                .windows(2)
-                .position(|w| w == b"\r\n")
-                .ok_or_else(|| bad("chunk size"))?;
-            let size = usize::from_str_radix(String::from_utf8_lossy(&rest[..end]).trim(), 16)
-                .map_err(|_| bad("chunk size"))?;
-            if size == 0 {
-                break;
-            }
-            let data = rest
-                .get(end + 2..end + 2 + size)
-                .ok_or_else(|| bad("short chunk"))?;
-            out.extend_from_slice(data);
-            rest = rest
-                .get(end + 4 + size..)
-                .ok_or_else(|| bad("short chunk"))?;
-        }
-        body = out;
-    }
-    let body = if body.is_empty() {
-        Value::Null
-    } else {
-        serde_json::from_slice(&body)
-            .unwrap_or_else(|_| Value::String(String::from_utf8_lossy(&body).into()))
-    };
-    Ok(Reply { status, body })
 }
