@@ -79,21 +79,22 @@ pub fn write_training_plots(rows: &[RoundMetrics], out: &Path) -> Result<Vec<Pat
         10,
     );
     let x0 = rows.first().map_or(1.0, |r| r.round as f64);
-    let figure =
-        |file: &'static str,
-         title: &'static str,
-         y_label: &'static str,
-         axis: Axis,
-         series: Vec<(&'static str, Vec<f32>)>| { (file, title, y_label, axis, series) };
-    let figures = [
-        figure(
+    type Spec = (
+        &'static str,
+        &'static str,
+        &'static str,
+        Axis,
+        Vec<(&'static str, Vec<f32>)>,
+    );
+    let figures: [Spec; 7] = [
+        (
             "critic_loss",
             "Critic TD loss",
             "loss",
             Axis::Log,
             vec![("TD loss (mean of the twin critics)", critic(|c| c.loss))],
         ),
-        figure(
+        (
             "actor_loss",
             "Actor update loss",
             "loss",
@@ -103,21 +104,21 @@ pub fn write_training_plots(rows: &[RoundMetrics], out: &Path) -> Result<Vec<Pat
                 ("anchor term", actor(|a| a.anchor)),
             ],
         ),
-        figure(
+        (
             "temperature",
             "GQRM temperature λ",
             "λ",
             Axis::Log,
             vec![("λ", actor(|a| a.temperature))],
         ),
-        figure(
+        (
             "success",
             "Success rate over the last 10 rounds",
             "success rate",
             Axis::Linear,
             vec![("evaluation episodes", eval), ("training episodes", train)],
         ),
-        figure(
+        (
             "q",
             "Critic values",
             "Q",
@@ -129,7 +130,7 @@ pub fn write_training_plots(rows: &[RoundMetrics], out: &Path) -> Result<Vec<Pat
                 ("best minus mean", actor(|a| a.q_best_gap)),
             ],
         ),
-        figure(
+        (
             "behind",
             "Candidates ending behind the robot",
             "share",
@@ -139,7 +140,7 @@ pub fn write_training_plots(rows: &[RoundMetrics], out: &Path) -> Result<Vec<Pat
                 ("weighted (kept)", actor(|a| a.backward_kept)),
             ],
         ),
-        figure(
+        (
             "length",
             "Candidates' path length",
             "metres",

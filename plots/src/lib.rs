@@ -115,14 +115,13 @@ impl Figure<'_> {
         Y: AsRangedCoord<Value = f64>,
         Y::CoordDescType: ValueFormatter<f64>,
     {
-        let err = |e: &dyn std::fmt::Display| e.to_string();
         let mut chart = ChartBuilder::on(root)
             .caption(self.title, ("sans-serif", 22))
             .margin(12)
             .x_label_area_size(44)
             .y_label_area_size(72)
             .build_cartesian_2d(x, y)
-            .map_err(|e| err(&e))?;
+            .map_err(|e| e.to_string())?;
         chart
             .configure_mesh()
             .x_desc(self.x_label)
@@ -132,7 +131,7 @@ impl Figure<'_> {
             .axis_desc_style(("sans-serif", 16))
             .light_line_style(RGBColor(235, 235, 235))
             .draw()
-            .map_err(|e| err(&e))?;
+            .map_err(|e| e.to_string())?;
         let log = self.axis == Axis::Log;
         for (i, (series, values)) in self.series.iter().zip(curves).enumerate() {
             let color = PALETTE[i % PALETTE.len()];
@@ -142,7 +141,7 @@ impl Figure<'_> {
                 let points = run.map(|j| (self.x0 + j as f64, values[j]));
                 let drawn = chart
                     .draw_series(LineSeries::new(points, style))
-                    .map_err(|e| err(&e))?;
+                    .map_err(|e| e.to_string())?;
                 if !labelled {
                     drawn
                         .label(series.name)
@@ -158,7 +157,7 @@ impl Figure<'_> {
             .border_style(BLACK)
             .position(SeriesLabelPosition::UpperRight)
             .draw()
-            .map_err(|e| err(&e))
+            .map_err(|e| e.to_string())
     }
 }
 
