@@ -12,9 +12,11 @@ mod score_cmd;
 mod serve_cmd;
 mod train_cmd;
 
+use std::io::IsTerminal;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
+use tracing_subscriber::EnvFilter;
 
 #[derive(Parser)]
 #[command(
@@ -62,6 +64,7 @@ enum Command {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    init_logging();
     // iceoryx2 warns on every start that it runs without a config file: we want its defaults.
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
     let result = match cli.command {
@@ -86,6 +89,25 @@ fn main() -> ExitCode {
             ExitCode::FAILURE
         }
     }
+}
+
+/// Diagnostics go through `tracing` to stderr, which the launcher points at one file per
+/// process under `RUN/logs/`. `XNAVDP_LOG` sets the filter (`debug`, `warn`,
+/// `xnavdp_learner=debug`, …); the default is `info`.
+fn init_logging() {
+    let filter = match std::env::var("XNAVDP_LOG") {
+        Err(_) => EnvFilter::new("info"),
+        Ok(spec) => EnvFilter::try_new(&spec).unwrap_or_else(|e| {
+            eprintln!("warning: XNAVDP_LOG={spec:?} is not a log filter ({e}); using info");
+            EnvFilter::new("info")
+        }),
+    };
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
+        .with_target(false)
+        .init();
 }
 
 /// The error and its causes, joined by ": ", leaving out a cause that the message before it

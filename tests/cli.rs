@@ -451,6 +451,17 @@ fn mpc_tracks_a_chunk_file_and_rejects_bad_ones() {
     ]);
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("cannot read"));
+    // A log filter that does not parse is named and replaced by the default, not fatal.
+    let o = Command::new(env!("CARGO_BIN_EXE_xnavdp"))
+        .args(["mpc", "--robot", "go2", "--chunk", chunk.to_str().unwrap()])
+        .env("XNAVDP_LOG", "xnavdp=[loud")
+        .output()
+        .unwrap();
+    assert!(
+        stderr(&o).contains("XNAVDP_LOG=\"xnavdp=[loud\" is not a log filter"),
+        "{}",
+        stderr(&o)
+    );
 }
 
 #[test]

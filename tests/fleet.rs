@@ -443,7 +443,12 @@ fn a_resumed_run_continues_its_counters_and_bad_input_is_refused() {
     assert!(numbers.windows(2).all(|w| w[1] == w[0] + 1), "{numbers:?}");
 
     let log = std::fs::read_to_string(dir.join("logs/learner.log")).unwrap();
-    assert!(log.contains("resumed from"), "{log}");
+    // One log per process, through `tracing` with levels.
+    assert!(
+        log.lines()
+            .any(|l| l.contains(" INFO ") && l.contains("resumed from")),
+        "{log}"
+    );
     // A dump cut short: the resumed run keeps its whole records, says so on the launcher's
     // stderr and goes on (issue 17: the learner failed and only its log said why).
     let dump = dir.join("replay/shard-1.mcap");
@@ -452,7 +457,7 @@ fn a_resumed_run_continues_its_counters_and_bad_input_is_refused() {
     let o = resume(&dir, &["--updates", "48"]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(
-        stderr(&o).contains("warning:") && stderr(&o).contains("shard-1.mcap is damaged"),
+        stderr(&o).contains(" WARN ") && stderr(&o).contains("shard-1.mcap is damaged"),
         "{}",
         stderr(&o)
     );

@@ -23,7 +23,7 @@ use iceoryx2::service::ipc::Service as Ipc;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use xnavdp_policy::config::PolicyError;
+use xnavdp_policy::config::{ConfigError, PolicyError};
 use xnavdp_policy::critic::{CriticSpec, TwinCritic};
 use xnavdp_policy::load::{LoadError, load_policy};
 use xnavdp_policy::model::Policy;
@@ -118,7 +118,7 @@ impl ActorConfig {
     }
 
     /// A clear message for a value no actor can run with (checked before any starts).
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), ConfigError> {
         let counts = [
             ("actor.env.envs", self.env.envs as u64),
             ("actor.goal_candidates", self.goal_candidates as u64),
@@ -128,25 +128,26 @@ impl ActorConfig {
             ),
             ("actor.round_steps", self.round_steps),
         ];
-        if let Some((name, _)) = counts.iter().find(|(_, v)| *v == 0) {
-            return Err(format!("{name} must be at least 1"));
+        if let Some((key, _)) = counts.iter().find(|(_, v)| *v == 0) {
+            return Err(ConfigError::new(*key, "must be at least 1"));
         }
         let seconds = [
             ("actor.weight_timeout_s", self.weight_timeout_s),
             ("actor.heartbeat_every_s", self.heartbeat_every_s),
         ];
-        if let Some((name, v)) = seconds.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
-            return Err(format!(
-                "{name} must be a positive number of seconds, got {v}"
+        if let Some((key, v)) = seconds.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
+            return Err(ConfigError::new(
+                *key,
+                format!("must be a positive number of seconds, got {v}"),
             ));
         }
         if !(0.0..=1.0).contains(&self.greedy_prob) {
-            return Err(format!(
-                "actor.greedy_prob must lie in [0, 1], got {}",
-                self.greedy_prob
+            return Err(ConfigError::new(
+                "actor.greedy_prob",
+                format!("must lie in [0, 1], got {}", self.greedy_prob),
             ));
         }
-        self.perturb.validate()
+        self.perturb.validate().map_err(|e| e.within("actor"))
     }
 }
 
@@ -287,7 +288,7 @@ impl Brain {
         while let Some(sample) = ports.weights.receive().map_err(ipc("receive weights"))? {
             let header = *sample.user_header();
             if let Err(e) = validate_weights(&header, sample.payload(), run_id, self.blob_len) {
-                eprintln!("actor: rejected a weight blob: {e}");
+                tracing::warn!("actor: rejected a weight blob: {e}");
                 summary.rejected_weights += 1;
                 continue;
             }
@@ -510,7 +511,7 @@ fn count_send(sent: Result<(), IpcError>, summary: &mut ActorSummary, actor: u32
         Ok(()) => summary.sent += 1,
         Err(e) => {
             summary.send_failures += 1;
-            eprintln!("actor {actor}: {e}");
+            tracing::warn!("actor {actor}: {e}");
         }
     }
 }

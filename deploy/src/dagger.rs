@@ -16,6 +16,7 @@ use xnavdp_env::oracle::Oracle;
 use xnavdp_env::progress::{JobCounter, Progress};
 use xnavdp_env::rollout::run_first_episodes;
 use xnavdp_env::vec_env::{EnvConfig, EnvError, VecEnv, wrap_angle};
+use xnavdp_policy::config::ConfigError;
 use xnavdp_policy::dataset::{Dataset, SCORE_CANDIDATES};
 use xnavdp_policy::model::Policy;
 use xnavdp_scenes::RobotId;
@@ -95,34 +96,48 @@ impl DaggerConfig {
     }
 
     /// A clear message for values no round can run with.
-    pub fn validate(&self) -> Result<(), String> {
-        let unit = |x: f64| (0.0..=1.0).contains(&x);
-        if !unit(self.beta) || !unit(self.beta_decay) || !unit(self.share) {
-            return Err(format!(
-                "dagger beta {}, beta_decay {} and share {} must lie in [0, 1]",
-                self.beta, self.beta_decay, self.share
-            ));
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let bad = |key: &str, rule: String| Err(ConfigError::new(key, rule));
+        for (key, x) in [
+            ("beta", self.beta),
+            ("beta_decay", self.beta_decay),
+            ("share", self.share),
+        ] {
+            if !(0.0..=1.0).contains(&x) {
+                return bad(key, format!("must lie in [0, 1], got {x}"));
+            }
         }
-        if self.envs_per_scene == 0 || self.record_every == 0 {
-            return Err("dagger envs_per_scene and record_every must be at least 1".into());
+        for (key, n) in [
+            ("envs_per_scene", self.envs_per_scene),
+            ("record_every", self.record_every),
+            ("scored", self.scored),
+        ] {
+            if n == 0 {
+                return bad(key, "must be at least 1".into());
+            }
         }
-        if self.scored == 0 || self.candidates < self.scored {
-            return Err(format!(
-                "dagger candidates ({}) must be at least scored ({}), and scored at least 1",
-                self.candidates, self.scored
-            ));
+        if self.candidates < self.scored {
+            return bad(
+                "candidates",
+                format!(
+                    "{} must be at least scored ({})",
+                    self.candidates, self.scored
+                ),
+            );
         }
         if self.robots.is_empty() {
-            return Err("dagger robots must name at least one robot".into());
+            return bad("robots", "must name at least one robot".into());
         }
-        if !(self.min_move_m >= 0.0 && self.min_turn_rad >= 0.0) {
-            return Err(format!(
-                "dagger min_move_m {} and min_turn_rad {} must be ≥ 0",
-                self.min_move_m, self.min_turn_rad
-            ));
+        for (key, x) in [
+            ("min_move_m", self.min_move_m),
+            ("min_turn_rad", self.min_turn_rad),
+        ] {
+            if x.is_nan() || x < 0.0 {
+                return bad(key, format!("must be >= 0, got {x}"));
+            }
         }
         if self.latency_s.is_nan() || self.latency_s <= 0.0 {
-            return Err(format!("dagger latency_s {} must be > 0", self.latency_s));
+            return bad("latency_s", format!("must be > 0, got {}", self.latency_s));
         }
         Ok(())
     }
@@ -165,7 +180,7 @@ pub fn collect(
     progress: Progress<'_>,
 ) -> Result<(Dataset, RoundStats), EnvError> {
     use rayon::prelude::*;
-    config.validate().map_err(EnvError::Config)?;
+    config.validate()?;
     let counter = JobCounter::new(scenes.len(), progress);
     let parts: Vec<(Dataset, RoundStats)> = scenes
         .par_iter()
@@ -370,7 +385,7 @@ mod tests {
         assert_ne!(alone, data);
         let mut wider = config.clone();
         wider.scored = 9;
-        assert!(wider.validate().unwrap_err().contains("scored"));
+        assert_eq!(wider.validate().unwrap_err().key, "candidates");
     }
 
     /// The nearest valid depth reading of sample `i` (m).

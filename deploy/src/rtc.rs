@@ -7,7 +7,7 @@ use std::collections::VecDeque;
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 use xnavdp_env::frame::Frame;
-use xnavdp_policy::config::PolicyError;
+use xnavdp_policy::config::{ConfigError, PolicyError};
 use xnavdp_policy::guidance::{Guidance, prefix_weights};
 use xnavdp_policy::perturb::network_units;
 
@@ -42,29 +42,30 @@ impl Default for RtcConfig {
 }
 
 impl RtcConfig {
-    pub fn validate(&self) -> Result<(), String> {
-        let finite = [self.eta, self.eta_low]
-            .iter()
-            .all(|e| e.is_finite() && *e >= 0.0);
-        if !finite {
-            return Err(format!(
-                "rtc eta must be finite and ≥ 0, got {} / {}",
-                self.eta, self.eta_low
-            ));
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let bad = |key: &str, rule: String| Err(ConfigError::new(format!("rtc.{key}"), rule));
+        for (key, eta) in [("eta", self.eta), ("eta_low", self.eta_low)] {
+            if !(eta.is_finite() && eta >= 0.0) {
+                return bad(key, format!("must be finite and >= 0, got {eta}"));
+            }
         }
         if !(0.0..=1.0).contains(&self.low_share) {
-            return Err(format!(
-                "rtc low_share must be in [0, 1], got {}",
-                self.low_share
-            ));
+            return bad(
+                "low_share",
+                format!("must lie in [0, 1], got {}", self.low_share),
+            );
         }
-        if self.stuck_decisions < 2
-            || !(self.stuck_distance_m.is_finite() && self.stuck_distance_m >= 0.0)
-        {
-            return Err(format!(
-                "rtc stuck test needs ≥ 2 decisions and a distance ≥ 0, got {} / {}",
-                self.stuck_decisions, self.stuck_distance_m
-            ));
+        if self.stuck_decisions < 2 {
+            return bad(
+                "stuck_decisions",
+                format!("must be at least 2, got {}", self.stuck_decisions),
+            );
+        }
+        if !(self.stuck_distance_m.is_finite() && self.stuck_distance_m >= 0.0) {
+            return bad(
+                "stuck_distance_m",
+                format!("must be finite and >= 0, got {}", self.stuck_distance_m),
+            );
         }
         Ok(())
     }
@@ -315,11 +316,11 @@ mod tests {
             eta: f32::NAN,
             ..RtcConfig::default()
         };
-        assert!(bad.validate().is_err());
+        assert_eq!(bad.validate().unwrap_err().key, "rtc.eta");
         let bad = RtcConfig {
             stuck_decisions: 1,
             ..RtcConfig::default()
         };
-        assert!(bad.validate().is_err());
+        assert_eq!(bad.validate().unwrap_err().key, "rtc.stuck_decisions");
     }
 }

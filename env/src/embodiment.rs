@@ -4,6 +4,7 @@
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
+use xnavdp_policy::config::ConfigError;
 use xnavdp_scenes::camera::Intrinsics;
 use xnavdp_scenes::{RobotBody, RobotId};
 
@@ -21,6 +22,8 @@ pub enum EmbodimentError {
     Toml(#[from] toml::de::Error),
     #[error("invalid embodiment `{id}`: {reason}")]
     Invalid { id: RobotId, reason: String },
+    #[error("invalid embodiment `{id}`: {source}")]
+    Locomotion { id: RobotId, source: ConfigError },
 }
 
 /// The depth camera of a robot; its mount comes from the body.
@@ -180,6 +183,11 @@ impl Embodiment {
         if self.camera.width * self.camera.height > 1 << 22 {
             return Err(bad("camera has more than 4 M pixels".into()));
         }
-        self.locomotion.validate().map_err(bad)
+        self.locomotion
+            .validate()
+            .map_err(|source| EmbodimentError::Locomotion {
+                id: self.id,
+                source,
+            })
     }
 }

@@ -8,6 +8,7 @@ use std::f64::consts::TAU;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
+use xnavdp_policy::config::ConfigError;
 
 /// Parameters of a locomotion model (one `[locomotion]` table of an embodiment file).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -55,7 +56,7 @@ pub struct FallParams {
 }
 
 impl LocomotionParams {
-    pub(crate) fn validate(&self) -> Result<(), String> {
+    pub(crate) fn validate(&self) -> Result<(), ConfigError> {
         let non_negative = [
             ("lag", self.lag),
             ("sway_lateral", self.sway_lateral),
@@ -75,12 +76,18 @@ impl LocomotionParams {
         ];
         for (name, v) in non_negative {
             if !(v.is_finite() && v >= 0.0) {
-                return Err(format!("locomotion.{name} must be >= 0, got {v}"));
+                return Err(ConfigError::new(
+                    format!("locomotion.{name}"),
+                    format!("must be >= 0, got {v}"),
+                ));
             }
         }
         for (name, v) in positive {
             if !(v.is_finite() && v > 0.0) {
-                return Err(format!("locomotion.{name} must be positive, got {v}"));
+                return Err(ConfigError::new(
+                    format!("locomotion.{name}"),
+                    format!("must be positive, got {v}"),
+                ));
             }
         }
         if let Some(f) = &self.fall {
@@ -90,8 +97,9 @@ impl LocomotionParams {
                 && f.fallen_height.is_finite()
                 && f.fallen_height < f.standing_height;
             if !ok {
-                return Err(format!(
-                    "locomotion.fall {f:?} must have positive values and fallen < standing height"
+                return Err(ConfigError::new(
+                    "locomotion.fall",
+                    format!("{f:?} must have positive values and fallen < standing height"),
                 ));
             }
         }

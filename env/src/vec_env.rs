@@ -93,6 +93,9 @@ pub enum EnvError {
     Mpc { env: usize, source: MpcError },
     #[error("{0}")]
     Config(String),
+    /// A config struct refused its values.
+    #[error(transparent)]
+    Invalid(#[from] xnavdp_policy::config::ConfigError),
     /// A network the env's planner runs (the policy, a critic) failed.
     #[error("policy: {0}")]
     Policy(#[from] xnavdp_policy::config::PolicyError),

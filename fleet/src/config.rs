@@ -8,6 +8,7 @@ use xnavdp_env::vec_env::EnvConfig;
 use xnavdp_learner::critic_update::CriticConfig;
 use xnavdp_learner::gqrm::{ActorScore, GqrmConfig};
 use xnavdp_learner::process::LearnerConfig;
+use xnavdp_policy::config::ConfigError;
 use xnavdp_scenes::split::{self, Split};
 
 use crate::error::FleetError;
@@ -146,15 +147,13 @@ impl TrainConfig {
     /// Every value a process would fail on, refused before any process starts.
     pub fn validate(&self) -> Result<(), FleetError> {
         if self.actors == 0 {
-            return Err(FleetError::Invalid("--actors must be at least 1".into()));
+            return Err(ConfigError::new("--actors", "must be at least 1").into());
         }
         if let Some(m) = self.max_minutes.filter(|m| !(m.is_finite() && *m > 0.0)) {
-            return Err(FleetError::Invalid(format!(
-                "--minutes must be positive, got {m}"
-            )));
+            return Err(ConfigError::new("--minutes", format!("must be positive, got {m}")).into());
         }
-        self.learner.validate().map_err(FleetError::Invalid)?;
-        self.actor.validate().map_err(FleetError::Invalid)
+        self.learner.validate()?;
+        Ok(self.actor.validate()?)
     }
 
     /// The train scene actor `a` owns ([`SceneOrder`]).
@@ -232,24 +231,18 @@ mod tests {
             actors: 0,
             ..quick.clone()
         };
-        assert!(
-            no_actors
-                .validate()
-                .unwrap_err()
-                .to_string()
-                .contains("--actors")
-        );
+        assert!(matches!(
+            no_actors.validate(),
+            Err(FleetError::Invalid(e)) if e.key == "--actors"
+        ));
         let minutes = TrainConfig {
             max_minutes: Some(f64::NAN),
             ..quick
         };
-        assert!(
-            minutes
-                .validate()
-                .unwrap_err()
-                .to_string()
-                .contains("--minutes")
-        );
+        assert!(matches!(
+            minutes.validate(),
+            Err(FleetError::Invalid(e)) if e.key == "--minutes"
+        ));
     }
 
     #[test]

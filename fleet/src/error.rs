@@ -5,6 +5,7 @@ use std::process::ExitStatus;
 
 use xnavdp_actor::process::ActorError;
 use xnavdp_learner::process::LearnerError;
+use xnavdp_policy::config::ConfigError;
 use xnavdp_policy::load::LoadError;
 use xnavdp_scenes::files::FileError;
 
@@ -25,8 +26,8 @@ pub enum FleetError {
         source: serde_json::Error,
     },
     /// A value no process could run with, refused before any starts.
-    #[error("{0}")]
-    Invalid(String),
+    #[error(transparent)]
+    Invalid(#[from] ConfigError),
     #[error("unknown preset `{0}` (expected quick or paper)")]
     UnknownPreset(String),
     #[error("{d} already holds a run: continue it with --resume {d} or choose another --out", d = .0.display())]

@@ -29,9 +29,10 @@ pub fn actor(
         });
     }
     let entry = config.scene_of(actor_id);
-    eprintln!(
+    tracing::info!(
         "actor {actor_id} (incarnation {incarnation}): scene {}, {} envs",
-        entry.id, config.actor.env.envs
+        entry.id,
+        config.actor.env.envs
     );
     // The pid lets operators (and the crash test) find this incarnation.
     let actors_dir = run_dir.join("actors");
@@ -61,9 +62,11 @@ pub fn actor(
         .open(&path)
         .and_then(|mut file| writeln!(file, "{line}"))
         .map_err(FileError::on("append to", &path))?;
-    eprintln!(
+    tracing::info!(
         "actor {actor_id}: {} steps, {} transitions sent, stopped ({})",
-        summary.steps, summary.sent, summary.stop
+        summary.steps,
+        summary.sent,
+        summary.stop
     );
     // The actor gave up on a learner that may only be slow (a loaded machine): a failed
     // exit, so the launcher restarts it while the learner lives instead of leaving the
@@ -107,9 +110,11 @@ pub fn learner(run_dir: &Path, resume: bool) -> Result<(), FleetError> {
     let text = serde_json::to_string_pretty(&summary)
         .map_err(|e| FleetError::Encode("learner summary", e.into()))?;
     write_file(&run_dir.join("learner.json"), &text)?;
-    eprintln!(
+    tracing::info!(
         "learner: {} rounds, {} updates, stopped ({})",
-        summary.rounds, summary.updates, summary.stop
+        summary.rounds,
+        summary.updates,
+        summary.stop
     );
     Ok(())
 }

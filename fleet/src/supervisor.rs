@@ -42,7 +42,7 @@ pub fn supervise(run: &RunFolder, exe: &Path) -> Result<Finished, FleetError> {
     clean_stale(&node);
     let logs = dir.join("logs");
     std::fs::create_dir_all(&logs).map_err(FileError::on("create", &logs))?;
-    eprintln!(
+    tracing::info!(
         "run {:016x} in {}: {} actors x {} envs, preset {}, {}",
         run.run_id,
         dir.display(),
@@ -84,7 +84,8 @@ pub fn supervise(run: &RunFolder, exe: &Path) -> Result<Finished, FleetError> {
     let learner_status = loop {
         if services::stop_requested(&node, Duration::from_millis(200)) && !interrupted {
             interrupted = true;
-            eprintln!("\nstopping: asking the learner and actors to finish…");
+            leave_status_line(tty);
+            tracing::info!("stopping: asking the learner and actors to finish…");
             terminate(&learner.child);
             for p in actors.iter().flatten() {
                 terminate(&p.child);
@@ -116,8 +117,9 @@ pub fn supervise(run: &RunFolder, exe: &Path) -> Result<Finished, FleetError> {
                 });
             }
             incarnation[i] += 1;
-            eprintln!(
-                "\nactor {i} died ({status}); restarting it (restart {})",
+            leave_status_line(tty);
+            tracing::warn!(
+                "actor {i} died ({status}); restarting it (restart {})",
                 restarts[i]
             );
             let args = actor_args(i as u32, incarnation[i]);
@@ -236,9 +238,10 @@ fn terminate(child: &Child) {
 fn clean_stale(node: &Node<Ipc>) {
     let state = node.try_cleanup_dead_nodes();
     if state.cleanups > 0 || state.failed_cleanups > 0 {
-        eprintln!(
+        tracing::info!(
             "cleaned the iceoryx2 resources of {} dead processes ({} failed)",
-            state.cleanups, state.failed_cleanups
+            state.cleanups,
+            state.failed_cleanups
         );
     }
 }
@@ -266,10 +269,20 @@ fn new_lines(path: &Path, offset: &mut u64) -> Vec<String> {
 /// The learner's warnings (a damaged replay dump on resume) reach the user on the
 /// launcher's stderr, not only in its log.
 fn forward_warnings(log: &Path, offset: &mut u64, tty: bool) {
-    for line in new_lines(log, offset) {
-        if line.contains("warning:") {
-            eprint!("{}{line}", if tty { "\r\x1b[K" } else { "" });
-        }
+    let warnings: Vec<String> = new_lines(log, offset)
+        .into_iter()
+        .filter(|l| l.contains(" WARN ") || l.contains(" ERROR "))
+        .collect();
+    if !warnings.is_empty() {
+        leave_status_line(tty);
+        warnings.iter().for_each(|l| eprint!("{l}"));
+    }
+}
+
+/// On a terminal the status line has no newline: the next line starts below it.
+fn leave_status_line(tty: bool) {
+    if tty {
+        eprintln!();
     }
 }
 

@@ -27,7 +27,7 @@ use rand::seq::index;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use xnavdp_policy::config::PolicyError;
+use xnavdp_policy::config::{ConfigError, PolicyError};
 use xnavdp_policy::cost_to_go;
 use xnavdp_policy::critic::TwinCritic;
 use xnavdp_policy::diffusion::standard_normal;
@@ -198,31 +198,59 @@ impl GqrmConfig {
             && (update - self.critic_only_updates).is_multiple_of(self.actor_every.max(1))
     }
 
-    pub fn validate(&self) -> Result<(), String> {
-        let [lo, hi] = self.temperature_range;
-        if self.candidates == 0 || self.samples == 0 || self.states == 0 || self.top_k == 0 {
-            return Err("gqrm: candidates, samples, states and top_k must be positive".into());
+    /// Whether the sizes are positive and the ranges ordered (keys as in config.toml).
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let bad =
+            |key: &str, rule: String| Err(ConfigError::new(format!("learner.actor.{key}"), rule));
+        for (key, n) in [
+            ("candidates", self.candidates),
+            ("samples", self.samples),
+            ("states", self.states),
+            ("top_k", self.top_k),
+        ] {
+            if n == 0 {
+                return bad(key, "must be at least 1".into());
+            }
         }
         if self.top_k > self.candidates {
-            return Err(format!(
-                "gqrm: top_k {} exceeds the {} candidates per state",
-                self.top_k, self.candidates
-            ));
+            return bad(
+                "top_k",
+                format!(
+                    "{} exceeds the {} candidates per state",
+                    self.top_k, self.candidates
+                ),
+            );
         }
-        if !(lo > 0.0 && lo <= hi && (lo..=hi).contains(&self.temperature)) {
-            return Err(format!(
-                "gqrm: temperature {} must lie in temperature_range {lo}..{hi} (positive)",
-                self.temperature
-            ));
+        let [lo, hi] = self.temperature_range;
+        if !(lo > 0.0 && lo <= hi) {
+            return bad(
+                "temperature_range",
+                format!("must be positive and ordered, got {lo}..{hi}"),
+            );
         }
-        if !(self.score_scale > 0.0 && self.score_clip > 0.0 && self.score_eps > 0.0) {
-            return Err("gqrm: score_scale, score_clip and score_eps must be positive".into());
+        if !(lo..=hi).contains(&self.temperature) {
+            return bad(
+                "temperature",
+                format!(
+                    "{} must lie in temperature_range {lo}..{hi}",
+                    self.temperature
+                ),
+            );
+        }
+        for (key, v) in [
+            ("score_scale", self.score_scale),
+            ("score_clip", self.score_clip),
+            ("score_eps", self.score_eps),
+        ] {
+            if v.is_nan() || v <= 0.0 {
+                return bad(key, format!("must be positive, got {v}"));
+            }
         }
         if !(self.anchor >= 0.0 && self.anchor.is_finite()) {
-            return Err(format!(
-                "gqrm: anchor {} must be a finite weight >= 0",
-                self.anchor
-            ));
+            return bad(
+                "anchor",
+                format!("must be a finite weight >= 0, got {}", self.anchor),
+            );
         }
         Ok(())
     }
@@ -651,8 +679,8 @@ impl ActorUpdate {
         config: GqrmConfig,
         perturb: PerturbConfig,
     ) -> Result<ActorUpdate, PolicyError> {
-        config.validate().map_err(PolicyError::InvalidRequest)?;
-        perturb.validate().map_err(PolicyError::InvalidRequest)?;
+        config.validate()?;
+        perturb.validate()?;
         let perturb = match config.targets {
             Targets::Explore => perturb,
             // Every candidate is its goal sample as drawn.

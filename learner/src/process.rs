@@ -17,7 +17,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use xnavdp_policy::checkpoint::{self, CheckpointError};
-use xnavdp_policy::config::PolicyError;
+use xnavdp_policy::config::{ConfigError, PolicyError};
 use xnavdp_policy::critic::{CriticSpec, TwinCritic};
 use xnavdp_policy::load::{EMBODIMENT_TOKEN_KEY, LoadError, load_policy};
 use xnavdp_policy::model::{Part, Policy};
@@ -59,7 +59,7 @@ pub struct LearnerConfig {
 
 impl LearnerConfig {
     /// A clear message for a value the learner cannot run with (checked before it starts).
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), ConfigError> {
         let counts = [
             ("learner.replay_capacity", self.replay_capacity as u64),
             ("learner.updates_per_round", self.updates_per_round as u64),
@@ -69,27 +69,45 @@ impl LearnerConfig {
             ("learner.critic.polyak_every", self.critic.polyak_every),
             ("learner.critic.n_step", self.critic.n_step as u64),
         ];
-        if let Some((name, _)) = counts.iter().find(|(_, v)| *v == 0) {
-            return Err(format!("{name} must be at least 1"));
-        }
-        if !(self.stale_actor_s.is_finite() && self.stale_actor_s > 0.0) {
-            return Err(format!(
-                "learner.stale_actor_s must be a positive number of seconds, got {}",
-                self.stale_actor_s
-            ));
+        if let Some((key, _)) = counts.iter().find(|(_, v)| *v == 0) {
+            return Err(ConfigError::new(*key, "must be at least 1"));
         }
         let c = &self.critic;
-        if !((0.0..1.0).contains(&c.gamma) && c.tau > 0.0 && c.tau <= 1.0) {
-            return Err(format!(
-                "learner.critic: gamma {} must lie in [0, 1) and tau {} in (0, 1]",
-                c.gamma, c.tau
-            ));
-        }
-        if !(c.lr >= 0.0 && c.lr_final >= 0.0 && c.grad_clip > 0.0) {
-            return Err(format!(
-                "learner.critic: lr {} and lr_final {} must be ≥ 0, grad_clip {} > 0",
-                c.lr, c.lr_final, c.grad_clip
-            ));
+        let rules = [
+            (
+                "learner.stale_actor_s",
+                self.stale_actor_s.is_finite() && self.stale_actor_s > 0.0,
+                "a positive number of seconds",
+                self.stale_actor_s,
+            ),
+            (
+                "learner.critic.gamma",
+                (0.0..1.0).contains(&c.gamma),
+                "in [0, 1)",
+                c.gamma,
+            ),
+            (
+                "learner.critic.tau",
+                c.tau > 0.0 && c.tau <= 1.0,
+                "in (0, 1]",
+                c.tau,
+            ),
+            ("learner.critic.lr", c.lr >= 0.0, ">= 0", c.lr),
+            (
+                "learner.critic.lr_final",
+                c.lr_final >= 0.0,
+                ">= 0",
+                c.lr_final,
+            ),
+            (
+                "learner.critic.grad_clip",
+                c.grad_clip > 0.0,
+                "> 0",
+                c.grad_clip,
+            ),
+        ];
+        if let Some((key, _, rule, v)) = rules.iter().find(|(_, ok, _, _)| !ok) {
+            return Err(ConfigError::new(*key, format!("must be {rule}, got {v}")));
         }
         self.actor.validate()
     }
@@ -449,7 +467,7 @@ fn receive(
             Err(e) => {
                 *rejected += 1;
                 if *rejected <= 10 {
-                    eprintln!("learner: rejected a transition: {e}");
+                    tracing::warn!("learner: rejected a transition: {e}");
                 }
             }
         }
@@ -530,7 +548,7 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
     let latest = ckpt_dir.join("latest.safetensors");
     if run.resume {
         resume_state(&latest, run.run_id, &mut state)?;
-        eprintln!(
+        tracing::info!(
             "learner: resumed from {} at round {}, version {}",
             latest.display(),
             state.counters.rounds,
@@ -580,8 +598,8 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
                 }
             }
             if !recovered.is_whole() || foreign > 0 {
-                eprintln!(
-                    "learner: warning: {} is damaged ({}): kept its {} whole records, skipped {} \
+                tracing::warn!(
+                    "learner: {} is damaged ({}): kept its {} whole records, skipped {} \
                      that failed their checksum and {} of another run or actor (or an older \
                      protocol), lost {} in \
                      unreadable chunks. The run goes on; the next dump rewrites the file whole.",
@@ -597,7 +615,7 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
                 );
             }
         }
-        eprintln!(
+        tracing::info!(
             "learner: refilled {} transitions from the replay dumps",
             refilled.iter().sum::<u64>()
         );

@@ -5,6 +5,35 @@
 
 use serde::{Deserialize, Serialize};
 
+/// A config value no run can use: its dotted key and the rule it breaks. Every crate's
+/// `validate()` returns this, so a caller can tell which value was refused without parsing
+/// a message.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{key}: {rule}")]
+pub struct ConfigError {
+    /// Where the value lives, e.g. `learner.critic.gamma` or `--actors`.
+    pub key: String,
+    /// What the value must satisfy, with the value given.
+    pub rule: String,
+}
+
+impl ConfigError {
+    pub fn new(key: impl Into<String>, rule: impl Into<String>) -> ConfigError {
+        ConfigError {
+            key: key.into(),
+            rule: rule.into(),
+        }
+    }
+
+    /// The same error for a struct that lives under `prefix` in a larger config.
+    pub fn within(self, prefix: &str) -> ConfigError {
+        ConfigError {
+            key: format!("{prefix}.{}", self.key),
+            ..self
+        }
+    }
+}
+
 /// Everything that can go wrong in the policy crate.
 #[derive(Debug, thiserror::Error)]
 pub enum PolicyError {
@@ -46,6 +75,9 @@ pub enum PolicyError {
     /// A sampling or benchmark request asks for nothing or for a nonsensical amount.
     #[error("invalid request: {0}")]
     InvalidRequest(String),
+    /// A config struct of an update or a perturbation refused its values.
+    #[error(transparent)]
+    Config(#[from] ConfigError),
     /// An error from candle.
     #[error("candle: {0}")]
     Candle(#[from] candle_core::Error),

@@ -10,6 +10,7 @@
 //! extras, which the paper does not mention, are options that default to off
 //! ([`PerturbConfig::reference`] turns them all on).
 
+use crate::config::ConfigError;
 use candle_core::Tensor;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -109,7 +110,7 @@ impl PerturbConfig {
     ];
 
     /// Whether every probability lies in [0, 1] and the ranges are ordered.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), ConfigError> {
         for (name, p) in [
             ("flip_prob", self.flip_prob),
             ("keep_prob", self.keep_prob),
@@ -117,19 +118,29 @@ impl PerturbConfig {
             ("straight_prob", self.straight_prob),
         ] {
             if !(0.0..=1.0).contains(&p) {
-                return Err(format!("perturb.{name} = {p} is not a probability"));
+                return Err(ConfigError::new(
+                    format!("perturb.{name}"),
+                    format!("must be a probability, got {p}"),
+                ));
             }
         }
+        if self.lambda_max.is_nan() || self.lambda_max < 0.0 {
+            return Err(ConfigError::new(
+                "perturb.lambda_max",
+                format!("must be >= 0, got {}", self.lambda_max),
+            ));
+        }
         let [lo, hi] = self.straight_length_m;
-        if !(self.lambda_max >= 0.0
-            && lo > 0.0
-            && lo <= hi
-            && (0.0..1.0).contains(&self.axis_scale))
-        {
-            return Err(format!(
-                "perturb: lambda_max {} must be >= 0, straight_length_m {lo}..{hi} ordered and \
-                 positive, axis_scale {} in [0, 1)",
-                self.lambda_max, self.axis_scale
+        if !(lo > 0.0 && lo <= hi) {
+            return Err(ConfigError::new(
+                "perturb.straight_length_m",
+                format!("must be positive and ordered, got {lo}..{hi}"),
+            ));
+        }
+        if !(0.0..1.0).contains(&self.axis_scale) {
+            return Err(ConfigError::new(
+                "perturb.axis_scale",
+                format!("must lie in [0, 1), got {}", self.axis_scale),
             ));
         }
         Ok(())
@@ -359,7 +370,10 @@ mod tests {
             PerturbConfig::named(name).unwrap().validate().unwrap();
         }
         assert!(PerturbConfig::named("bogus").is_none());
-        assert!(only(|c| c.keep_prob = 1.5).validate().is_err());
+        let refused = only(|c| c.keep_prob = 1.5).validate().unwrap_err();
+        assert_eq!(refused.key, "perturb.keep_prob");
+        let refused = only(|c| c.straight_length_m = [2.0, 1.0]).validate();
+        assert_eq!(refused.unwrap_err().key, "perturb.straight_length_m");
         let cands = perturbed_candidates(
             &[vec![g.clone()]],
             &[vec![n.clone(), g.clone()]],

@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 use xnavdp_deploy::dagger::DaggerConfig;
 use xnavdp_env::dataset::DatasetConfig;
 use xnavdp_learner::pretrain::PretrainConfig;
-use xnavdp_policy::config::PolicyConfig;
+use xnavdp_policy::config::{ConfigError, PolicyConfig};
 
 use crate::error::RunError;
 
@@ -92,18 +92,19 @@ impl RunConfig {
     pub fn validate(&self) -> Result<(), RunError> {
         self.policy.validate()?;
         self.data.validate()?;
-        if self.train.batch == 0 || self.train.steps == 0 {
-            return Err(RunError::Invalid(
-                "pretraining needs train.batch and train.steps of at least 1".into(),
-            ));
+        for (key, n) in [
+            ("train.batch", self.train.batch),
+            ("train.steps", self.train.steps),
+        ] {
+            if n == 0 {
+                return Err(ConfigError::new(key, "must be at least 1").into());
+            }
         }
         if self.dagger.rounds > 0 {
-            self.dagger.validate().map_err(RunError::Invalid)?;
+            self.dagger.validate().map_err(|e| e.within("dagger"))?;
         }
         if self.checkpoint_every == Some(0) {
-            return Err(RunError::Invalid(
-                "--checkpoint-every needs at least 1 step".into(),
-            ));
+            return Err(ConfigError::new("--checkpoint-every", "must be at least 1 step").into());
         }
         Ok(())
     }
@@ -126,24 +127,17 @@ mod tests {
         let quick = RunConfig::preset("quick").unwrap();
         let mut c = quick.clone();
         c.train.batch = 0;
-        assert!(
-            c.validate()
-                .unwrap_err()
-                .to_string()
-                .contains("train.batch")
-        );
+        assert!(matches!(c.validate(), Err(RunError::Invalid(e)) if e.key == "train.batch"));
         let mut c = quick.clone();
         c.checkpoint_every = Some(0);
-        assert!(
-            c.validate()
-                .unwrap_err()
-                .to_string()
-                .contains("--checkpoint-every")
-        );
+        assert!(matches!(
+            c.validate(),
+            Err(RunError::Invalid(e)) if e.key == "--checkpoint-every"
+        ));
         let mut c = quick;
         c.dagger.rounds = 1;
         c.dagger.beta = 2.0;
-        assert!(matches!(c.validate(), Err(RunError::Invalid(_))));
+        assert!(matches!(c.validate(), Err(RunError::Invalid(e)) if e.key == "dagger.beta"));
     }
 
     #[test]

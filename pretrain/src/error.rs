@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use xnavdp_env::vec_env::EnvError;
 use xnavdp_policy::checkpoint::CheckpointError;
-use xnavdp_policy::config::PolicyError;
+use xnavdp_policy::config::{ConfigError, PolicyError};
 use xnavdp_policy::load::LoadError;
 use xnavdp_scenes::files::FileError;
 
@@ -13,8 +13,10 @@ pub enum RunError {
     #[error("unknown preset `{0}` (expected quick or paper)")]
     UnknownPreset(String),
     /// A value the run cannot use, refused before anything is written.
-    #[error("{0}")]
-    Invalid(String),
+    #[error(transparent)]
+    Invalid(#[from] ConfigError),
+    #[error("--data {} does not exist", .0.display())]
+    MissingData(PathBuf),
     #[error("nothing to resume for {}: cannot read {}", out.display(), path.display())]
     NothingToResume {
         out: PathBuf,

@@ -17,6 +17,7 @@ use xnavdp_deploy::dagger::{self, DaggerConfig};
 use xnavdp_env::dataset::{DatasetConfig, LabelAt};
 use xnavdp_learner::pretrain::{ScoreFitConfig, fit_score};
 use xnavdp_plots::{Axis, Figure, Series};
+use xnavdp_policy::config::ConfigError;
 use xnavdp_policy::load::{load_policy, read_model_config};
 use xnavdp_policy::{checkpoint, dataset};
 use xnavdp_scenes::RobotId;
@@ -65,23 +66,21 @@ impl Default for ScoreRunConfig {
 
 impl ScoreRunConfig {
     pub fn validate(&self) -> Result<(), RunError> {
-        self.collect.validate().map_err(RunError::Invalid)?;
+        self.collect.validate().map_err(|e| e.within("collect"))?;
+        let bad = |key: &str, rule: String| Err(ConfigError::new(key, rule).into());
         if !(0.0..=1.0).contains(&self.beta) {
-            return Err(RunError::Invalid(format!(
-                "beta {} must lie in [0, 1]",
-                self.beta
-            )));
+            return bad("beta", format!("must lie in [0, 1], got {}", self.beta));
         }
-        if self.fit.steps == 0 || self.fit.batch == 0 {
-            return Err(RunError::Invalid(
-                "fit.steps and fit.batch must be at least 1".into(),
-            ));
+        for (key, n) in [("fit.steps", self.fit.steps), ("fit.batch", self.fit.batch)] {
+            if n == 0 {
+                return bad(key, "must be at least 1".into());
+            }
         }
         if self.fit.temperature.is_nan() || self.fit.temperature <= 0.0 {
-            return Err(RunError::Invalid(format!(
-                "fit.temperature {} must be > 0",
-                self.fit.temperature
-            )));
+            return bad(
+                "fit.temperature",
+                format!("must be > 0, got {}", self.fit.temperature),
+            );
         }
         Ok(())
     }
@@ -122,10 +121,7 @@ pub fn fit(
         );
         data
     } else if run.data.is_some() {
-        return Err(RunError::Invalid(format!(
-            "--data {} does not exist",
-            data_path.display()
-        )));
+        return Err(RunError::MissingData(data_path));
     } else {
         let scenes = DatasetConfig {
             hold_out_every: config.hold_out_every,

@@ -33,6 +33,7 @@ use candle_core::Tensor;
 use serde::Serialize;
 use serde_json::{Value, json};
 use xnavdp_env::embodiment::Embodiment;
+use xnavdp_policy::config::ConfigError;
 use xnavdp_policy::model::Policy;
 use xnavdp_scenes::RobotId;
 use xnavdp_scenes::camera::{DEFAULT_MIN_DEPTH, Intrinsics, remap_depth};
@@ -86,6 +87,8 @@ impl Default for ServerConfig {
 pub enum ServerError {
     #[error("server config: {0}")]
     Config(String),
+    #[error("server config: {0}")]
+    Rtc(#[from] ConfigError),
     #[error(transparent)]
     Io(#[from] std::io::Error),
 }
@@ -157,7 +160,7 @@ impl Server {
             ));
         }
         if let Some(rtc) = &config.rtc {
-            rtc.validate().map_err(ServerError::Config)?;
+            rtc.validate()?;
         }
         let c = policy.config();
         for robot in RobotId::ALL {
@@ -532,7 +535,7 @@ async fn track(State(s): State<Arc<Server>>, request: Request, next: Next) -> Re
         .unwrap_or("other");
     lock(&s.metrics).record(known, status.as_u16(), took);
     if s.config.log_requests {
-        eprintln!(
+        tracing::info!(
             "{method} {path} {} {:.1} ms",
             status.as_u16(),
             took.as_secs_f64() * 1e3

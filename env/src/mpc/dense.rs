@@ -1,8 +1,10 @@
 //! [`MpcSolver::Dense`](super::MpcSolver::Dense): condensed single shooting, the 2N × 2N
 //! Gauss-Newton Hessian JᵀQJ + R and a projected-Newton box QP (Bertsekas 1982), O(N³).
 
+use nalgebra::{Cholesky, DMatrix, DVector, Dyn};
+
 use super::dynamics::{half_cost, rollout, state_error};
-use super::linalg::{Mat32, clamp, diagonal3, dot, mul33, mul332, quadratic_form, symmetrize};
+use super::linalg::{Mat2, Mat3, Mat32, Vec2, Vec3, clamp, dot, quadratic_form, symmetric};
 use super::{ARMIJO, LINE_SEARCH_STEPS, Mpc};
 
 /// Iteration cap of the dense projected-Newton box QP.
@@ -45,50 +47,37 @@ impl Mpc {
         for j in 0..n {
             dense.sensitivity[j * n + j] = self.b[j];
             for k in j + 1..n {
-                dense.sensitivity[k * n + j] =
-                    mul332(&self.a[k], &dense.sensitivity[(k - 1) * n + j]);
+                dense.sensitivity[k * n + j] = self.a[k] * dense.sensitivity[(k - 1) * n + j];
             }
         }
-        let qn = config.state_weights(n);
-        let e = state_error(self.states[n], self.reference[n - 1]);
-        let mut p = diagonal3(qn);
-        let mut lambda: [f64; 3] = std::array::from_fn(|i| qn[i] * e[i]);
+        let r = Mat2::from_diagonal(&Vec2::from(config.r));
+        let qn = Vec3::from(config.state_weights(n));
+        let e = Vec3::from(state_error(self.states[n], self.reference[n - 1]));
+        let mut p = Mat3::from_diagonal(&qn);
+        let mut lambda = qn.component_mul(&e);
         for j in (0..n).rev() {
             // Here p = P_{j+1}, lambda = λ_{j+1}.
             let b = &self.b[j];
-            let pb = mul332(&p, b);
+            let pb = p * b;
             for i in 0..=j {
-                let s = &dense.sensitivity[j * n + i];
-                for (r, c) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
-                    let value: f64 = (0..3).map(|m| s[m][r] * pb[m][c]).sum();
-                    let value = if i == j && r == c {
-                        value + config.r[r]
-                    } else {
-                        value
-                    };
-                    dense.hessian[(2 * i + r) * dim + 2 * j + c] = value;
-                    dense.hessian[(2 * j + c) * dim + 2 * i + r] = value;
+                let mut block = dense.sensitivity[j * n + i].tr_mul(&pb);
+                if i == j {
+                    block += r;
+                }
+                for (row, col) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
+                    let value = block[(row, col)];
+                    dense.hessian[(2 * i + row) * dim + 2 * j + col] = value;
+                    dense.hessian[(2 * j + col) * dim + 2 * i + row] = value;
                 }
             }
-            let gradient: [f64; 2] = std::array::from_fn(|r| {
-                config.r[r] * self.controls[j][r] + (0..3).map(|m| b[m][r] * lambda[m]).sum::<f64>()
-            });
-            dense.gradient[2 * j..2 * j + 2].copy_from_slice(&gradient);
+            let gradient = r * Vec2::from(self.controls[j]) + b.tr_mul(&lambda);
+            dense.gradient[2 * j..2 * j + 2].copy_from_slice(gradient.as_slice());
             if j >= 1 {
                 let a = &self.a[j];
-                let q = config.state_weights(j);
-                let e = state_error(self.states[j], self.reference[j - 1]);
-                let pa = mul33(&p, a);
-                p = std::array::from_fn(|r| {
-                    std::array::from_fn(|c| {
-                        let diagonal = if r == c { q[r] } else { 0.0 };
-                        diagonal + (0..3).map(|m| a[m][r] * pa[m][c]).sum::<f64>()
-                    })
-                });
-                symmetrize(&mut p);
-                lambda = std::array::from_fn(|r| {
-                    q[r] * e[r] + (0..3).map(|m| a[m][r] * lambda[m]).sum::<f64>()
-                });
+                let q = Vec3::from(config.state_weights(j));
+                let e = Vec3::from(state_error(self.states[j], self.reference[j - 1]));
+                p = symmetric(Mat3::from_diagonal(&q) + a.tr_mul(&(p * a)));
+                lambda = q.component_mul(&e) + a.tr_mul(&lambda);
             }
         }
     }
@@ -138,15 +127,15 @@ pub(super) struct DenseScratch {
     free: Vec<usize>,
     /// The free set `factor` belongs to (refactored only when the free set changes).
     factored: Vec<usize>,
-    factor: Vec<f64>,
-    newton: Vec<f64>,
+    /// Cholesky factor of H restricted to the free set.
+    factor: Option<Cholesky<f64, Dyn>>,
 }
 
 impl DenseScratch {
     pub(super) fn new(n: usize) -> Self {
         let dim = 2 * n;
         DenseScratch {
-            sensitivity: vec![[[0.0; 2]; 3]; n * n],
+            sensitivity: vec![Mat32::zeros(); n * n],
             hessian: vec![0.0; dim * dim],
             gradient: vec![0.0; dim],
             lower: vec![0.0; dim],
@@ -157,8 +146,7 @@ impl DenseScratch {
             qp_direction: vec![0.0; dim],
             free: Vec::with_capacity(dim),
             factored: Vec::with_capacity(dim),
-            factor: vec![0.0; dim * dim],
-            newton: vec![0.0; dim],
+            factor: None,
         }
     }
 
@@ -172,7 +160,8 @@ impl DenseScratch {
         self.step.fill(0.0);
         let scale = 1.0 + self.gradient.iter().fold(0.0_f64, |m, g| m.max(g.abs()));
         let mut value = 0.0;
-        let mut have_factor = false;
+        // H changed since the last call: no factor carries over.
+        self.factor = None;
         for _ in 0..QP_MAX_ITERATIONS {
             for i in 0..dim {
                 let row = &self.hessian[i * dim..(i + 1) * dim];
@@ -192,20 +181,22 @@ impl DenseScratch {
             if largest <= 1e-12 * scale {
                 break;
             }
-            if !have_factor || self.factored != self.free {
-                if !cholesky(&self.hessian, dim, &self.free, &mut self.factor) {
-                    break;
-                }
-                self.factored.clone_from(&self.free);
-                have_factor = true;
-            }
             let nf = self.free.len();
-            for (r, &i) in self.free.iter().enumerate() {
-                self.newton[r] = -self.qp_gradient[i];
+            if self.factor.is_none() || self.factored != self.free {
+                let free = &self.free;
+                let block = DMatrix::from_fn(nf, nf, |r, c| self.hessian[free[r] * dim + free[c]]);
+                // Not positive definite cannot happen with R > 0 unless numbers overflow.
+                self.factor = Cholesky::new(block);
+                self.factored.clone_from(&self.free);
             }
-            cholesky_solve(&self.factor, nf, &mut self.newton[..nf]);
+            let Some(factor) = &self.factor else {
+                break;
+            };
+            let mut newton =
+                DVector::from_iterator(nf, self.free.iter().map(|&i| -self.qp_gradient[i]));
+            factor.solve_mut(&mut newton);
             self.qp_direction.fill(0.0);
-            for (&i, d) in self.free.iter().zip(&self.newton) {
+            for (&i, d) in self.free.iter().zip(newton.iter()) {
                 self.qp_direction[i] = *d;
             }
             let mut beta = 1.0;
@@ -235,40 +226,5 @@ impl DenseScratch {
                 break;
             }
         }
-    }
-}
-
-/// Cholesky factor L (row-major, |free| × |free|) of H restricted to `free`; false if that
-/// block is not positive definite (cannot happen with R > 0 unless numbers overflow).
-fn cholesky(h: &[f64], dim: usize, free: &[usize], factor: &mut [f64]) -> bool {
-    let nf = free.len();
-    for r in 0..nf {
-        for c in 0..=r {
-            let mut sum = h[free[r] * dim + free[c]];
-            for m in 0..c {
-                sum -= factor[r * nf + m] * factor[c * nf + m];
-            }
-            if r == c {
-                if sum.is_nan() || sum <= 0.0 {
-                    return false;
-                }
-                factor[r * nf + r] = sum.sqrt();
-            } else {
-                factor[r * nf + c] = sum / factor[c * nf + c];
-            }
-        }
-    }
-    true
-}
-
-/// Solves L Lᵀ x = b in place with the factor of [`cholesky`].
-fn cholesky_solve(factor: &[f64], nf: usize, b: &mut [f64]) {
-    for r in 0..nf {
-        let sum: f64 = (0..r).map(|m| factor[r * nf + m] * b[m]).sum();
-        b[r] = (b[r] - sum) / factor[r * nf + r];
-    }
-    for r in (0..nf).rev() {
-        let sum: f64 = (r + 1..nf).map(|m| factor[m * nf + r] * b[m]).sum();
-        b[r] = (b[r] - sum) / factor[r * nf + r];
     }
 }

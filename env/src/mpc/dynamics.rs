@@ -30,12 +30,18 @@ pub(super) fn rk4_jacobians(x: State, u: Control, dt: f64) -> (Mat3, Mat32) {
         ds_dw += weight * cos * fraction * dt;
     }
     let g = dt / 6.0;
-    let a = [
-        [1.0, 0.0, -g * v * s],
-        [0.0, 1.0, g * v * c],
-        [0.0, 0.0, 1.0],
-    ];
-    let b = [[g * c, g * v * dc_dw], [g * s, g * v * ds_dw], [0.0, dt]];
+    #[rustfmt::skip]
+    let a = Mat3::new(
+        1.0, 0.0, -g * v * s,
+        0.0, 1.0, g * v * c,
+        0.0, 0.0, 1.0,
+    );
+    #[rustfmt::skip]
+    let b = Mat32::new(
+        g * c, g * v * dc_dw,
+        g * s, g * v * ds_dw,
+        0.0, dt,
+    );
     (a, b)
 }
 
@@ -96,7 +102,7 @@ mod tests {
             let (fp, fm) = (rk4(plus, u, dt), rk4(minus, u, dt));
             for i in 0..3 {
                 assert!(
-                    ((fp[i] - fm[i]) / (2.0 * eps) - a[i][j]).abs() < 1e-8,
+                    ((fp[i] - fm[i]) / (2.0 * eps) - a[(i, j)]).abs() < 1e-8,
                     "A[{i}][{j}]"
                 );
             }
@@ -108,7 +114,7 @@ mod tests {
             let (fp, fm) = (rk4(x, plus, dt), rk4(x, minus, dt));
             for i in 0..3 {
                 assert!(
-                    ((fp[i] - fm[i]) / (2.0 * eps) - b[i][j]).abs() < 1e-8,
+                    ((fp[i] - fm[i]) / (2.0 * eps) - b[(i, j)]).abs() < 1e-8,
                     "B[{i}][{j}]"
                 );
             }

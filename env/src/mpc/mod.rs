@@ -23,7 +23,7 @@ use serde::{Deserialize, Serialize};
 use crate::chunk::{ProcessedChunk, reference_points};
 use dense::DenseScratch;
 use dynamics::{half_cost, rk4_jacobians, rollout, wrap};
-use linalg::{Mat3, Mat32, clamp};
+use linalg::{Mat3, Mat23, Mat32, clamp};
 use riccati::DdpScratch;
 
 pub use bench::solves_per_second;
@@ -222,11 +222,11 @@ impl Mpc {
             states: vec![[0.0; 3]; n + 1],
             trial_controls: vec![[0.0; 2]; n],
             trial_states: vec![[0.0; 3]; n + 1],
-            a: vec![[[0.0; 3]; 3]; n],
-            b: vec![[[0.0; 2]; 3]; n],
+            a: vec![Mat3::zeros(); n],
+            b: vec![Mat32::zeros(); n],
             ddp: DdpScratch {
                 steps: vec![[0.0; 2]; n],
-                gains: vec![[[0.0; 3]; 2]; n],
+                gains: vec![Mat23::zeros(); n],
             },
             dense,
             config,
