@@ -211,21 +211,24 @@ fn smooth(values: &[f32]) -> Vec<f64> {
 }
 
 fn write_rgb_png(path: &Path, rgb: &[u8]) -> Result<(), PlotError> {
-    let io = |source| PlotError::Write {
+    write_rgb(path, WIDTH, HEIGHT, rgb).map_err(|source| PlotError::Write {
         path: path.to_path_buf(),
         source,
-    };
-    let file = std::fs::File::create(path).map_err(io)?;
-    let mut encoder = png::Encoder::new(BufWriter::new(file), WIDTH, HEIGHT);
+    })
+}
+
+/// Writes an 8-bit RGB raster (`width × height × 3` bytes, rows top first) as a PNG: the
+/// one PNG writer of the project, for figures and the scenes' top-down pictures alike.
+pub fn write_rgb(path: &Path, width: u32, height: u32, rgb: &[u8]) -> std::io::Result<()> {
+    let file = std::fs::File::create(path)?;
+    let mut encoder = png::Encoder::new(BufWriter::new(file), width, height);
     encoder.set_color(png::ColorType::Rgb);
     encoder.set_depth(png::BitDepth::Eight);
-    let mut writer = encoder
-        .write_header()
-        .map_err(|e| io(std::io::Error::other(e)))?;
+    let mut writer = encoder.write_header().map_err(std::io::Error::other)?;
     writer
         .write_image_data(rgb)
-        .map_err(|e| io(std::io::Error::other(e)))?;
-    writer.finish().map_err(|e| io(std::io::Error::other(e)))
+        .map_err(std::io::Error::other)?;
+    writer.finish().map_err(std::io::Error::other)
 }
 
 #[cfg(test)]

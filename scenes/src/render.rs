@@ -1,6 +1,5 @@
 //! Top-down pictures of a scene: obstacles by class, a robot's free space, an A* path.
 
-use std::io::BufWriter;
 use std::path::Path;
 
 use crate::SceneError;
@@ -163,20 +162,11 @@ impl TopDownImage {
     }
 
     pub fn write_png(&self, path: &Path) -> Result<(), SceneError> {
-        let io = |source| SceneError::Write {
-            path: path.to_path_buf(),
-            source,
-        };
-        let file = std::fs::File::create(path).map_err(io)?;
-        let mut encoder = png::Encoder::new(BufWriter::new(file), self.width, self.height);
-        encoder.set_color(png::ColorType::Rgb);
-        encoder.set_depth(png::BitDepth::Eight);
-        let mut writer = encoder
-            .write_header()
-            .map_err(|e| io(std::io::Error::other(e)))?;
-        writer
-            .write_image_data(&self.rgb)
-            .map_err(|e| io(std::io::Error::other(e)))?;
-        writer.finish().map_err(|e| io(std::io::Error::other(e)))
+        xnavdp_plots::write_rgb(path, self.width, self.height, &self.rgb).map_err(|source| {
+            SceneError::Write {
+                path: path.to_path_buf(),
+                source,
+            }
+        })
     }
 }
