@@ -130,7 +130,7 @@ fn main() -> Result<()> {
                 .into_iter()
                 .map(|s| s.transition)
                 .collect();
-            let groups = draw_groups(&policy, &states, &config, &none, rng.random())?;
+            let groups = draw_groups(&policy, &policy, &states, &config, &none, rng.random())?;
             let q = goal_gain(&groups, &states, scale)?;
             let z = normalised_scores(&q, &config);
             let w = candidate_weights(&q, &z, config.temperature, &config, &mut rng);
@@ -145,7 +145,7 @@ fn main() -> Result<()> {
             }
         }
         if u % 25 == 0 {
-            let groups = draw_groups(&policy, &probe, &config, &none, 7)?;
+            let groups = draw_groups(&policy, &policy, &probe, &config, &none, 7)?;
             let shapes = groups.shapes(scale)?;
             let n = shapes.iter().flatten().count() as f64;
             let mean = |f: fn(&xnavdp_learner::gqrm::Shape) -> f64| {

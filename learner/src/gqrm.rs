@@ -98,6 +98,10 @@ pub enum Targets {
     /// actors still explore with the perturbation, the update reweights only the policy's
     /// samples).
     Unperturbed,
+    /// The goal samples of the frozen policy the update started from, unperturbed: the
+    /// score chooses among chunks as varied as the base's however the policy has narrowed
+    /// (docs/METHOD.md §4, "Targets").
+    Base,
 }
 
 /// What scores the candidates the update reweights.
@@ -461,10 +465,12 @@ pub struct Groups {
     pub candidates: usize,
 }
 
-/// N perturbed candidates of the current policy for each state of `states`, perturbed as
-/// the actors explore.
+/// N candidates for each state of `states`: samples of `sampler` (the current policy, or
+/// the frozen start under [`Targets::Base`]) perturbed by `perturb`, with the states
+/// encoded by `policy`, the one the loss trains.
 pub fn draw_groups(
     policy: &Policy,
+    sampler: &Policy,
     states: &[&Transition],
     c: &GqrmConfig,
     perturb: &PerturbConfig,
@@ -474,7 +480,7 @@ pub fn draw_groups(
     let (depth, goal) = observation(states, device)?;
     let embodiments: Vec<u32> = states.iter().map(|t| t.header.embodiment).collect();
     let s = sample(
-        policy,
+        sampler,
         &depth,
         &goal,
         &embodiments,
@@ -649,7 +655,8 @@ pub struct ActorUpdate {
     pub log_temperature: f64,
     pub config: GqrmConfig,
     pub perturb: PerturbConfig,
-    /// A frozen copy of the policy the update started from, when `config.anchor` > 0.
+    /// A frozen copy of the policy the update started from, when `config.anchor` > 0 or
+    /// the candidates are drawn from it.
     start: Option<Policy>,
 }
 
@@ -684,12 +691,12 @@ impl ActorUpdate {
         let perturb = match config.targets {
             Targets::Explore => perturb,
             // Every candidate is its goal sample as drawn.
-            Targets::Unperturbed => PerturbConfig {
+            Targets::Unperturbed | Targets::Base => PerturbConfig {
                 keep_prob: 1.0,
                 ..perturb
             },
         };
-        let start = if config.anchor > 0.0 {
+        let start = if config.anchor > 0.0 || config.targets == Targets::Base {
             Some(policy.deep_copy()?)
         } else {
             None
@@ -705,6 +712,15 @@ impl ActorUpdate {
 
     pub fn temperature(&self) -> f64 {
         self.log_temperature.exp()
+    }
+
+    /// The policy whose samples become the candidates: the frozen start under
+    /// [`Targets::Base`], `policy` otherwise.
+    pub fn sampler<'a>(&'a self, policy: &'a Policy) -> &'a Policy {
+        match (&self.start, self.config.targets) {
+            (Some(start), Targets::Base) => start,
+            _ => policy,
+        }
     }
 
     /// One actor update over `shards`, returning its statistics.
@@ -734,7 +750,14 @@ impl ActorUpdate {
             .par_iter()
             .filter(|(states, _)| !states.is_empty())
             .map(|(states, seed)| {
-                let groups = draw_groups(policy, states, c, &self.perturb, *seed)?;
+                let groups = draw_groups(
+                    policy,
+                    self.sampler(policy),
+                    states,
+                    c,
+                    &self.perturb,
+                    *seed,
+                )?;
                 let q = match c.score {
                     ActorScore::Critic => groups.q_values(critic)?,
                     ActorScore::CostToGo => {
@@ -763,10 +786,14 @@ impl ActorUpdate {
             s.weights = candidate_weights(&s.q, &s.z, temperature, c, rng);
             s.seed = rng.random();
         }
-        let anchor = self.start.as_ref().map(|start| Anchor {
-            start,
-            weight: c.anchor,
-        });
+        let anchor = self
+            .start
+            .as_ref()
+            .filter(|_| c.anchor > 0.0)
+            .map(|start| Anchor {
+                start,
+                weight: c.anchor,
+            });
         let parts: Vec<ShardPart> = scored
             .into_par_iter()
             .map(|s| {
@@ -1197,6 +1224,52 @@ mod tests {
         assert!(changed_ft > 0, "no ft parameter moved");
     }
 
+    /// Under `targets = "base"` the candidates stay the start's samples after the policy
+    /// has moved, without an anchor; under the others they are the current policy's.
+    #[test]
+    fn base_targets_are_drawn_from_the_frozen_start() {
+        let config = PolicyConfig::tiny();
+        let critic = TwinCritic::new(&config, 3, &Device::Cpu).unwrap();
+        let shard = ten_state_shard();
+        let policy = Policy::new(config.clone(), &Device::Cpu).unwrap();
+        let start = policy.deep_copy().unwrap();
+        let gqrm = GqrmConfig {
+            method: Method::Sft,
+            candidates: 8,
+            samples: 8,
+            states: 4,
+            top_k: 3,
+            lr: 1e-3,
+            lr_final: 1e-3,
+            targets: Targets::Base,
+            ..GqrmConfig::default()
+        };
+        let none = PerturbConfig::named("none").unwrap();
+        let mut update = ActorUpdate::new(&policy, gqrm.clone(), none.clone()).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        for _ in 0..5 {
+            let stats = update.step(&policy, &critic, &[&shard], &mut rng).unwrap();
+            assert_eq!(stats.anchor, 0.0);
+        }
+        let states: Vec<&Transition> = shard
+            .sample(4, &mut ChaCha8Rng::seed_from_u64(9))
+            .into_iter()
+            .map(|x| x.transition)
+            .collect();
+        let drawn = |p: &Policy, sampler: &Policy| {
+            draw_groups(p, sampler, &states, &gqrm, &none, 7)
+                .unwrap()
+                .x0
+                .to_vec3::<f32>()
+                .unwrap()
+        };
+        let of_start = drawn(&start, &start);
+        assert_eq!(drawn(&policy, update.sampler(&policy)), of_start);
+        assert_ne!(drawn(&policy, &policy), of_start, "the policy did not move");
+        let current = ActorUpdate::new(&policy, GqrmConfig::default(), none).unwrap();
+        assert!(std::ptr::eq(current.sampler(&policy), &policy));
+    }
+
     /// The anchor's term is zero while the policy is its start (so the first update is the
     /// unanchored one), then holds the fine-tuned decoder near the start where SFT on the
     /// policy's own samples walks away from it.
@@ -1331,7 +1404,7 @@ mod tests {
             q.chunks(g.candidates).map(<[f32]>::to_vec).collect()
         };
         let right_share = |seed: u64| {
-            let g = draw_groups(&policy, &states, &no_perturbation, &none, seed).unwrap();
+            let g = draw_groups(&policy, &policy, &states, &no_perturbation, &none, seed).unwrap();
             let q = endpoint_q(&g);
             let n = q.iter().flatten().count() as f64;
             q.iter().flatten().filter(|&&v| v > 0.0).count() as f64 / n
@@ -1342,7 +1415,7 @@ mod tests {
         let mut opt = Adam::new(vars.clone(), Default::default()).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         for step in 0..25u64 {
-            let g = draw_groups(&policy, &states, &no_perturbation, &none, step).unwrap();
+            let g = draw_groups(&policy, &policy, &states, &no_perturbation, &none, step).unwrap();
             let q = endpoint_q(&g);
             let z = normalised_scores(&q, &no_perturbation);
             let w = candidate_weights(&q, &z, 1.0, &no_perturbation, &mut rng);
