@@ -150,6 +150,11 @@ pub struct GqrmConfig {
     pub critic_only_updates: u64,
     pub actor_every: u64,
     pub targets: Targets,
+    /// Under `targets = "base"`: every this many actor updates the frozen start becomes a
+    /// copy of the policy, so the next candidates are the distilled policy's (expert
+    /// iteration; 0 = never, the start stays the run's pretrained policy). An anchor, if on,
+    /// follows the start.
+    pub base_refresh: u64,
     pub score: ActorScore,
     /// β_anchor: weight of the trust region toward the frozen starting policy, β ‖ε_ft(x_k)
     /// − ε_start(x_k)‖² on the same noised candidates as the loss (0 = off, the paper).
@@ -181,6 +186,7 @@ impl Default for GqrmConfig {
             actor_every: 2,
             anchor: 0.0,
             targets: Targets::Explore,
+            base_refresh: 0,
             score: ActorScore::Critic,
         }
     }
@@ -255,6 +261,9 @@ impl GqrmConfig {
                 "anchor",
                 format!("must be a finite weight >= 0, got {}", self.anchor),
             );
+        }
+        if self.base_refresh > 0 && self.targets != Targets::Base {
+            return bad("base_refresh", "needs targets = \"base\"".into());
         }
         Ok(())
     }
@@ -658,6 +667,9 @@ pub struct ActorUpdate {
     /// A frozen copy of the policy the update started from, when `config.anchor` > 0 or
     /// the candidates are drawn from it.
     start: Option<Policy>,
+    /// Under `base_refresh`, the actor update count at which `start` was last copied from the
+    /// policy; `None` after a resume, when the next update copies it.
+    refreshed_at: Option<u64>,
 }
 
 /// One shard's groups with their scores, then their weights and loss noise seed.
@@ -707,6 +719,7 @@ impl ActorUpdate {
             config,
             perturb,
             start,
+            refreshed_at: Some(0),
         })
     }
 
@@ -723,6 +736,14 @@ impl ActorUpdate {
         }
     }
 
+    /// After a resume: the start the update was built with is the run's pretrained policy,
+    /// so under `base_refresh` the next update copies the resumed policy instead.
+    pub fn resumed(&mut self) {
+        if self.config.base_refresh > 0 {
+            self.refreshed_at = None;
+        }
+    }
+
     /// One actor update over `shards`, returning its statistics.
     pub fn step(
         &mut self,
@@ -731,6 +752,12 @@ impl ActorUpdate {
         shards: &[&Shard],
         rng: &mut ChaCha8Rng,
     ) -> Result<ActorStats, PolicyError> {
+        let (steps, every) = (self.opt.steps(), self.config.base_refresh);
+        let due = every > 0 && steps > 0 && steps.is_multiple_of(every);
+        if self.refreshed_at.is_none() || (due && self.refreshed_at != Some(steps)) {
+            self.start = Some(policy.deep_copy()?);
+            self.refreshed_at = Some(steps);
+        }
         let c = &self.config;
         let vars: Vec<Var> = policy.trainable_vars(Mode::Rl)?;
         let draws: Vec<(Vec<&Transition>, u64)> = shards
@@ -1268,6 +1295,73 @@ mod tests {
         assert_ne!(drawn(&policy, &policy), of_start, "the policy did not move");
         let current = ActorUpdate::new(&policy, GqrmConfig::default(), none).unwrap();
         assert!(std::ptr::eq(current.sampler(&policy), &policy));
+    }
+
+    /// `base_refresh = 3`: the start stays the first policy for three updates, is the
+    /// policy after the third for the next three, and after a resume is the resumed policy.
+    #[test]
+    fn base_refresh_copies_the_policy_every_n_updates_and_after_a_resume() {
+        let config = PolicyConfig::tiny();
+        let critic = TwinCritic::new(&config, 3, &Device::Cpu).unwrap();
+        let shard = ten_state_shard();
+        let policy = Policy::new(config.clone(), &Device::Cpu).unwrap();
+        let gqrm = GqrmConfig {
+            method: Method::Sft,
+            candidates: 8,
+            samples: 8,
+            states: 4,
+            top_k: 3,
+            lr: 1e-3,
+            lr_final: 1e-3,
+            targets: Targets::Base,
+            base_refresh: 3,
+            ..GqrmConfig::default()
+        };
+        gqrm.validate().unwrap();
+        let none = PerturbConfig::named("none").unwrap();
+        let states: Vec<&Transition> = shard
+            .sample(4, &mut ChaCha8Rng::seed_from_u64(9))
+            .into_iter()
+            .map(|x| x.transition)
+            .collect();
+        let drawn = |sampler: &Policy| {
+            draw_groups(&policy, sampler, &states, &gqrm, &none, 7)
+                .unwrap()
+                .x0
+                .to_vec3::<f32>()
+                .unwrap()
+        };
+        let mut update = ActorUpdate::new(&policy, gqrm.clone(), none.clone()).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let first = drawn(&policy);
+        let mut step = |update: &mut ActorUpdate| {
+            update.step(&policy, &critic, &[&shard], &mut rng).unwrap();
+        };
+        for _ in 0..3 {
+            step(&mut update);
+            assert_eq!(drawn(update.sampler(&policy)), first);
+        }
+        let third = drawn(&policy);
+        assert_ne!(third, first, "the policy did not move");
+        for _ in 0..3 {
+            step(&mut update);
+            assert_eq!(drawn(update.sampler(&policy)), third);
+        }
+        let sixth = drawn(&policy);
+        step(&mut update);
+        assert_eq!(drawn(update.sampler(&policy)), sixth);
+        let seventh = drawn(&policy);
+        update.resumed();
+        step(&mut update);
+        assert_eq!(drawn(update.sampler(&policy)), seventh);
+        let other = GqrmConfig {
+            base_refresh: 3,
+            ..GqrmConfig::default()
+        };
+        assert!(matches!(
+            other.validate(),
+            Err(e) if e.key == "learner.actor.base_refresh"
+        ));
     }
 
     /// The anchor's term is zero while the policy is its start (so the first update is the

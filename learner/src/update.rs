@@ -172,6 +172,7 @@ impl UpdateRule for Gqrm {
             return Err(format!("optimiser state {prefix}log_temperature = {log_t}"));
         }
         self.actor.log_temperature = log_t;
+        self.actor.resumed();
         Ok(())
     }
 }
