@@ -1251,15 +1251,11 @@ mod tests {
         assert!(changed_ft > 0, "no ft parameter moved");
     }
 
-    /// Under `targets = "base"` the candidates stay the start's samples after the policy
-    /// has moved, without an anchor; under the others they are the current policy's.
-    #[test]
-    fn base_targets_are_drawn_from_the_frozen_start() {
+    /// A tiny policy, critic and shard, and SFT with candidates from the frozen base.
+    fn base_targets_setup(base_refresh: u64) -> (Policy, TwinCritic, Shard, GqrmConfig) {
         let config = PolicyConfig::tiny();
         let critic = TwinCritic::new(&config, 3, &Device::Cpu).unwrap();
-        let shard = ten_state_shard();
-        let policy = Policy::new(config.clone(), &Device::Cpu).unwrap();
-        let start = policy.deep_copy().unwrap();
+        let policy = Policy::new(config, &Device::Cpu).unwrap();
         let gqrm = GqrmConfig {
             method: Method::Sft,
             candidates: 8,
@@ -1269,8 +1265,39 @@ mod tests {
             lr: 1e-3,
             lr_final: 1e-3,
             targets: Targets::Base,
+            base_refresh,
             ..GqrmConfig::default()
         };
+        gqrm.validate().unwrap();
+        (policy, critic, ten_state_shard(), gqrm)
+    }
+
+    /// The candidates `sampler` draws for four fixed states of `shard`, encoded by `policy`.
+    fn drawn(
+        policy: &Policy,
+        sampler: &Policy,
+        shard: &Shard,
+        c: &GqrmConfig,
+    ) -> Vec<Vec<Vec<f32>>> {
+        let states: Vec<&Transition> = shard
+            .sample(4, &mut ChaCha8Rng::seed_from_u64(9))
+            .into_iter()
+            .map(|x| x.transition)
+            .collect();
+        let none = PerturbConfig::named("none").unwrap();
+        draw_groups(policy, sampler, &states, c, &none, 7)
+            .unwrap()
+            .x0
+            .to_vec3::<f32>()
+            .unwrap()
+    }
+
+    /// Under `targets = "base"` the candidates stay the start's samples after the policy
+    /// has moved, without an anchor; under the others they are the current policy's.
+    #[test]
+    fn base_targets_are_drawn_from_the_frozen_start() {
+        let (policy, critic, shard, gqrm) = base_targets_setup(0);
+        let start = policy.deep_copy().unwrap();
         let none = PerturbConfig::named("none").unwrap();
         let mut update = ActorUpdate::new(&policy, gqrm.clone(), none.clone()).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(4);
@@ -1278,21 +1305,13 @@ mod tests {
             let stats = update.step(&policy, &critic, &[&shard], &mut rng).unwrap();
             assert_eq!(stats.anchor, 0.0);
         }
-        let states: Vec<&Transition> = shard
-            .sample(4, &mut ChaCha8Rng::seed_from_u64(9))
-            .into_iter()
-            .map(|x| x.transition)
-            .collect();
-        let drawn = |p: &Policy, sampler: &Policy| {
-            draw_groups(p, sampler, &states, &gqrm, &none, 7)
-                .unwrap()
-                .x0
-                .to_vec3::<f32>()
-                .unwrap()
-        };
-        let of_start = drawn(&start, &start);
-        assert_eq!(drawn(&policy, update.sampler(&policy)), of_start);
-        assert_ne!(drawn(&policy, &policy), of_start, "the policy did not move");
+        let of_start = drawn(&start, &start, &shard, &gqrm);
+        assert_eq!(
+            drawn(&policy, update.sampler(&policy), &shard, &gqrm),
+            of_start
+        );
+        let of_policy = drawn(&policy, &policy, &shard, &gqrm);
+        assert_ne!(of_policy, of_start, "the policy did not move");
         let current = ActorUpdate::new(&policy, GqrmConfig::default(), none).unwrap();
         assert!(std::ptr::eq(current.sampler(&policy), &policy));
     }
@@ -1301,59 +1320,33 @@ mod tests {
     /// policy after the third for the next three, and after a resume is the resumed policy.
     #[test]
     fn base_refresh_copies_the_policy_every_n_updates_and_after_a_resume() {
-        let config = PolicyConfig::tiny();
-        let critic = TwinCritic::new(&config, 3, &Device::Cpu).unwrap();
-        let shard = ten_state_shard();
-        let policy = Policy::new(config.clone(), &Device::Cpu).unwrap();
-        let gqrm = GqrmConfig {
-            method: Method::Sft,
-            candidates: 8,
-            samples: 8,
-            states: 4,
-            top_k: 3,
-            lr: 1e-3,
-            lr_final: 1e-3,
-            targets: Targets::Base,
-            base_refresh: 3,
-            ..GqrmConfig::default()
-        };
-        gqrm.validate().unwrap();
+        let (policy, critic, shard, gqrm) = base_targets_setup(3);
         let none = PerturbConfig::named("none").unwrap();
-        let states: Vec<&Transition> = shard
-            .sample(4, &mut ChaCha8Rng::seed_from_u64(9))
-            .into_iter()
-            .map(|x| x.transition)
-            .collect();
-        let drawn = |sampler: &Policy| {
-            draw_groups(&policy, sampler, &states, &gqrm, &none, 7)
-                .unwrap()
-                .x0
-                .to_vec3::<f32>()
-                .unwrap()
-        };
-        let mut update = ActorUpdate::new(&policy, gqrm.clone(), none.clone()).unwrap();
+        let mut update = ActorUpdate::new(&policy, gqrm.clone(), none).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(4);
-        let first = drawn(&policy);
+        let now = |update: &ActorUpdate| drawn(&policy, update.sampler(&policy), &shard, &gqrm);
+        let of_policy = || drawn(&policy, &policy, &shard, &gqrm);
+        let first = of_policy();
         let mut step = |update: &mut ActorUpdate| {
             update.step(&policy, &critic, &[&shard], &mut rng).unwrap();
         };
         for _ in 0..3 {
             step(&mut update);
-            assert_eq!(drawn(update.sampler(&policy)), first);
+            assert_eq!(now(&update), first);
         }
-        let third = drawn(&policy);
+        let third = of_policy();
         assert_ne!(third, first, "the policy did not move");
         for _ in 0..3 {
             step(&mut update);
-            assert_eq!(drawn(update.sampler(&policy)), third);
+            assert_eq!(now(&update), third);
         }
-        let sixth = drawn(&policy);
+        let sixth = of_policy();
         step(&mut update);
-        assert_eq!(drawn(update.sampler(&policy)), sixth);
-        let seventh = drawn(&policy);
+        assert_eq!(now(&update), sixth);
+        let seventh = of_policy();
         update.resumed();
         step(&mut update);
-        assert_eq!(drawn(update.sampler(&policy)), seventh);
+        assert_eq!(now(&update), seventh);
         let other = GqrmConfig {
             base_refresh: 3,
             ..GqrmConfig::default()
