@@ -1312,7 +1312,13 @@ mod tests {
         );
         let of_policy = drawn(&policy, &policy, &shard, &gqrm);
         assert_ne!(of_policy, of_start, "the policy did not move");
-        let current = ActorUpdate::new(&policy, GqrmConfig::default(), none).unwrap();
+        // An anchored update keeps a start too, yet samples the current policy.
+        let anchored = GqrmConfig {
+            anchor: 1.0,
+            ..GqrmConfig::default()
+        };
+        let current = ActorUpdate::new(&policy, anchored, none).unwrap();
+        assert!(current.start.is_some());
         assert!(std::ptr::eq(current.sampler(&policy), &policy));
     }
 

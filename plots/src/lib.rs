@@ -68,7 +68,10 @@ impl Figure<'_> {
             figure: self.title.to_string(),
             message,
         })?;
-        write_rgb_png(path, &rgb)
+        write_rgb(path, WIDTH, HEIGHT, &rgb).map_err(|source| PlotError::Write {
+            path: path.to_path_buf(),
+            source,
+        })
     }
 
     fn draw(&self, rgb: &mut [u8]) -> Result<(), String> {
@@ -208,13 +211,6 @@ fn smooth(values: &[f32]) -> Vec<f64> {
             }
         })
         .collect()
-}
-
-fn write_rgb_png(path: &Path, rgb: &[u8]) -> Result<(), PlotError> {
-    write_rgb(path, WIDTH, HEIGHT, rgb).map_err(|source| PlotError::Write {
-        path: path.to_path_buf(),
-        source,
-    })
 }
 
 /// Writes an 8-bit RGB raster (`width × height × 3` bytes, rows top first) as a PNG: the
