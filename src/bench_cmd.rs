@@ -10,7 +10,8 @@ use xnavdp_scenes::files::write_file;
 #[derive(Args)]
 pub struct BenchArgs {
     /// `ipc`: only the transport figures (iceoryx2 against memcpy and a Unix socket);
-    /// `serve`: only the inference server's (HTTP against the same decision in-process).
+    /// `serve`: only the inference server's (HTTP against the same decision in-process);
+    /// `network`: only the networks' (sampling and training against a matmul).
     what: Option<String>,
     /// The checkpoint the `serve` figures load.
     #[arg(long, default_value = "checkpoints/navdp-tiny.safetensors")]
@@ -33,16 +34,17 @@ pub fn bench(args: BenchArgs) -> Result<()> {
         }
         Some("serve") => xnavdp_deploy::server::bench::figures(&args.checkpoint, args.seconds)
             .map_err(anyhow::Error::msg)?,
-        Some(what) => {
-            bail!("unknown benchmark `{what}` (expected ipc, serve, or nothing for all figures)")
-        }
+        Some("network") => single_thread(|| xnavdp_learner::bench::network_figures(args.seconds))?,
+        Some(what) => bail!(
+            "unknown benchmark `{what}` (expected ipc, serve, network, or nothing for all figures)"
+        ),
         None => {
             eprintln!("measuring, about {:.0} s per figure…", args.seconds);
             let mut figures = xnavdp_scenes::bench::run(args.seconds);
             figures.extend(xnavdp_env::bench::run(args.seconds));
-            // One thread, as the other figures: the actors run one env loop per core.
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
-            figures.extend(pool.install(|| xnavdp_learner::bench::network_figures(args.seconds))?);
+            figures.extend(single_thread(|| {
+                xnavdp_learner::bench::network_figures(args.seconds)
+            })?);
             figures
         }
     };
@@ -52,4 +54,15 @@ pub fn bench(args: BenchArgs) -> Result<()> {
         println!("wrote {}", path.display());
     }
     Ok(())
+}
+
+/// Runs `f` on a one-thread pool, as the other figures: the actors run one env loop per core.
+fn single_thread<T>(
+    f: impl FnOnce() -> Result<T, xnavdp_learner::pretrain::PretrainError> + Send,
+) -> Result<T>
+where
+    T: Send,
+{
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
+    Ok(pool.install(f)?)
 }

@@ -26,6 +26,7 @@ use serde::{Deserialize, Serialize};
 use xnavdp_policy::config::{ConfigError, PolicyError};
 use xnavdp_policy::critic::{CriticSpec, TwinCritic};
 use xnavdp_policy::load::{LoadError, load_policy};
+use xnavdp_policy::memory::Memory;
 use xnavdp_policy::model::Policy;
 use xnavdp_policy::perturb::{
     Chunk, PerturbConfig, argmax, chunks_of, network_units, perturbed_candidates,
@@ -72,6 +73,10 @@ pub struct ActorConfig {
     pub perturb: PerturbConfig,
     /// Which chunk a transition records as its action.
     pub record_chunk: RecordedChunk,
+    /// Threads of each actor process (1: an actor is one env loop, the fleet runs one per
+    /// core; 0 = one per core); `xnavdp train` starts it with `RAYON_NUM_THREADS` set to
+    /// this (docs/BENCHMARKS.md, "Threads of the fleet").
+    pub threads: usize,
 }
 
 /// The action a transition carries, which the critics learn Q of.
@@ -102,6 +107,7 @@ impl Default for ActorConfig {
             heartbeat_every_s: 1.0,
             perturb: PerturbConfig::default(),
             record_chunk: RecordedChunk::Executed,
+            threads: 1,
         }
     }
 }
@@ -305,17 +311,16 @@ impl Brain {
     }
 }
 
-/// min(Q1, Q2) of `chunks` (network units, grouped per state) for the states' memory
-/// (with their privileged patches when the critic reads them).
+/// min(Q1, Q2) of `chunks` (network units, grouped per state) for the states' memory (the
+/// encoding the sampling made; with their privileged patches when the critic reads them).
 fn q_values(
     brain: &Brain,
-    depth: &Tensor,
-    goals: &Tensor,
+    memory: &Memory,
     patches: Option<&Tensor>,
     chunks: &[Vec<[[f32; 2]; CHUNK_LEN]>],
 ) -> Result<Vec<Vec<f32>>, ActorError> {
     let n = chunks.first().map_or(0, Vec::len);
-    let mut memory = brain.policy.encode_observation(depth, Some(goals))?;
+    let mut memory = memory.clone();
     if let Some(p) = patches {
         memory = memory.with_cost_to_go(p.clone())?;
     }
@@ -682,8 +687,9 @@ fn decide(
     } else {
         None
     };
-    let q_goal = q_values(brain, &depth, &goals, patches.as_ref(), &units(&goal))?;
-    let q_pert = q_values(brain, &depth, &goals, patches.as_ref(), &units(&perturbed))?;
+    let memory = &samples.memory;
+    let q_goal = q_values(brain, memory, patches.as_ref(), &units(&goal))?;
+    let q_pert = q_values(brain, memory, patches.as_ref(), &units(&perturbed))?;
     Ok((0..b)
         .map(|i| {
             let eval = c.eval_every > 0 && episode_index[i] % c.eval_every == c.eval_every - 1;

@@ -58,7 +58,7 @@ pub fn supervise(run: &RunFolder, exe: &Path) -> Result<Finished, FleetError> {
     }
     let learner_log = logs.join("learner.log");
     let mut log_offset = std::fs::metadata(&learner_log).map_or(0, |m| m.len());
-    let mut learner = spawn(exe, learner_args, learner_log)?;
+    let mut learner = spawn(exe, learner_args, learner_log, config.learner.threads)?;
     let actor_args = |i: u32, incarnation: u64| {
         vec![
             "actor".to_string(),
@@ -73,7 +73,10 @@ pub fn supervise(run: &RunFolder, exe: &Path) -> Result<Finished, FleetError> {
     let mut incarnation: Vec<u64> = vec![0; config.actors as usize];
     let mut restarts = vec![0u32; config.actors as usize];
     let mut actors: Vec<Option<Proc>> = (0..config.actors)
-        .map(|i| spawn(exe, actor_args(i, 0), logs.join(format!("actor-{i}.log"))).map(Some))
+        .map(|i| {
+            let log = logs.join(format!("actor-{i}.log"));
+            spawn(exe, actor_args(i, 0), log, config.actor.threads).map(Some)
+        })
         .collect::<Result<_, _>>()?;
 
     let tty = std::io::stderr().is_terminal();
@@ -124,7 +127,7 @@ pub fn supervise(run: &RunFolder, exe: &Path) -> Result<Finished, FleetError> {
             );
             let args = actor_args(i as u32, incarnation[i]);
             let log = p.log.clone();
-            actors[i] = Some(spawn(exe, args, log)?);
+            actors[i] = Some(spawn(exe, args, log, config.actor.threads)?);
         }
         forward_warnings(&learner.log, &mut log_offset, tty);
         if let Some(m) = newest_metrics(&metrics, &mut offset) {
@@ -182,7 +185,11 @@ impl Proc {
     }
 }
 
-fn spawn(exe: &Path, args: Vec<String>, log: PathBuf) -> Result<Proc, FleetError> {
+/// Starts a fleet process with `threads` rayon threads (0: rayon's default, one per core)
+/// and candle's element-wise pool at one thread: that pool spin-waits for work, and beside
+/// other processes on the same cores its spinning took most of a core from the learner
+/// (docs/BENCHMARKS.md, "Threads of the fleet").
+fn spawn(exe: &Path, args: Vec<String>, log: PathBuf, threads: usize) -> Result<Proc, FleetError> {
     let file = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -190,6 +197,10 @@ fn spawn(exe: &Path, args: Vec<String>, log: PathBuf) -> Result<Proc, FleetError
         .map_err(FileError::on("open", &log))?;
     let stdout = file.try_clone().map_err(FileError::on("open", &log))?;
     let mut command = Command::new(exe);
+    command.env("CANDLE_NUM_THREADS", "1");
+    if threads > 0 {
+        command.env("RAYON_NUM_THREADS", threads.to_string());
+    }
     command
         .args(&args)
         .stdin(Stdio::null())

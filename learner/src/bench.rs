@@ -2,7 +2,7 @@
 
 use std::time::Instant;
 
-use candle_core::Device;
+use candle_core::{Device, Var};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use xnavdp_policy::config::{PolicyConfig, PolicyError};
@@ -14,58 +14,69 @@ use xnavdp_scenes::bench::Figure;
 
 use crate::pretrain::{PretrainConfig, PretrainError, pretrain};
 
-/// Pretraining throughput on the default model: samples per second and achieved FLOP/s.
-#[derive(Clone, Debug, serde::Serialize)]
-pub struct TrainingRate {
-    pub samples_per_second: f64,
-    pub flops: f64,
+/// Pretraining steps on the default model and random data, ready to be timed.
+struct TrainingBench {
+    policy: Policy,
+    data: Dataset,
+    train: PretrainConfig,
 }
 
-/// Runs pretraining steps of `batch` random samples for at least `seconds`.
-pub fn pretrain_rate(batch: usize, seconds: f64) -> Result<TrainingRate, PretrainError> {
-    let config = PolicyConfig::default();
-    let policy = Policy::new(config.clone(), &Device::Cpu)?;
-    let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let pixels = config.depth_width * config.depth_height;
-    let mut data = Dataset::new(config.depth_width as u32, config.depth_height as u32);
-    for _ in 0..64 {
-        data.depth_mm
-            .extend((0..pixels).map(|_| rng.random_range(100..5000u16)));
-        data.goals
-            .push([rng.random_range(-5.0..5.0), rng.random_range(-5.0..5.0)]);
-        let chunk = |rng: &mut ChaCha8Rng| {
-            let mut wp = [[0.0f32; 2]; CHUNK_LEN];
-            for (k, p) in wp.iter_mut().enumerate() {
-                *p = [0.1 * k as f32, rng.random_range(-0.05..0.05) * k as f32];
+impl TrainingBench {
+    /// Batches of `batch` samples, after a few untimed steps.
+    fn new(batch: usize) -> Result<TrainingBench, PretrainError> {
+        let config = PolicyConfig::default();
+        let policy = Policy::new(config.clone(), &Device::Cpu)?;
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let pixels = config.depth_width * config.depth_height;
+        let mut data = Dataset::new(config.depth_width as u32, config.depth_height as u32);
+        for _ in 0..64 {
+            data.depth_mm
+                .extend((0..pixels).map(|_| rng.random_range(100..5000u16)));
+            data.goals
+                .push([rng.random_range(-5.0..5.0), rng.random_range(-5.0..5.0)]);
+            let chunk = |rng: &mut ChaCha8Rng| {
+                let mut wp = [[0.0f32; 2]; CHUNK_LEN];
+                for (k, p) in wp.iter_mut().enumerate() {
+                    *p = [0.1 * k as f32, rng.random_range(-0.05..0.05) * k as f32];
+                }
+                wp
+            };
+            data.waypoints.push(chunk(&mut rng));
+            for _ in 0..SCORE_CANDIDATES {
+                data.candidates.push(chunk(&mut rng));
+                data.scores.push(rng.random_range(-2.0..1.0));
             }
-            wp
-        };
-        data.waypoints.push(chunk(&mut rng));
-        for _ in 0..SCORE_CANDIDATES {
-            data.candidates.push(chunk(&mut rng));
-            data.scores.push(rng.random_range(-2.0..1.0));
         }
+        let train = PretrainConfig {
+            steps: 1,
+            batch,
+            ..PretrainConfig::default()
+        };
+        let bench = TrainingBench {
+            policy,
+            data,
+            train,
+        };
+        bench.samples_per_second(0.0)?;
+        Ok(bench)
     }
-    let train = PretrainConfig {
-        steps: 4,
-        batch,
-        ..PretrainConfig::default()
-    };
-    pretrain(&policy, &data, &train, |_, _| {})?;
-    let start = Instant::now();
-    let mut samples = 0usize;
-    while start.elapsed().as_secs_f64() < seconds || samples == 0 {
-        pretrain(&policy, &data, &train, |_, _| samples += batch)?;
+
+    /// Pretraining samples per second over steps taking at least `seconds`.
+    fn samples_per_second(&self, seconds: f64) -> Result<f64, PretrainError> {
+        let start = Instant::now();
+        let mut samples = 0usize;
+        while start.elapsed().as_secs_f64() < seconds || samples == 0 {
+            pretrain(&self.policy, &self.data, &self.train, |_, _| {
+                samples += self.train.batch
+            })?;
+        }
+        Ok(samples as f64 / start.elapsed().as_secs_f64())
     }
-    let rate = samples as f64 / start.elapsed().as_secs_f64();
-    Ok(TrainingRate {
-        samples_per_second: rate,
-        flops: rate * flops::pretrain_sample(&config, SCORE_CANDIDATES),
-    })
 }
 
 /// Transport figures of `xnavdp bench ipc`: transitions through iceoryx2, a memcpy and a
-/// Unix socket, and one weight blob through iceoryx2 and a memcpy, all in one run.
+/// Unix socket, and one weight blob through the learner's broadcast and a memcpy, all in
+/// one run.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct IpcRates {
     pub record_bytes: usize,
@@ -78,8 +89,9 @@ pub struct IpcRates {
 }
 
 /// Measures [`IpcRates`] with `n` transitions (publisher and subscriber in two threads of
-/// this process: the same shared-memory path two processes take).
-pub fn ipc_rates(n: usize, weight_bytes: usize) -> Result<IpcRates, String> {
+/// this process: the same shared-memory path two processes take) and the blob of `vars`.
+pub fn ipc_rates(n: usize, vars: &[Var]) -> Result<IpcRates, String> {
+    let weight_bytes = weights::byte_len(vars);
     use iceoryx2::prelude::*;
     use std::io::{Read, Write};
     use xnavdp_shm_protocol::{
@@ -164,7 +176,8 @@ pub fn ipc_rates(n: usize, weight_bytes: usize) -> Result<IpcRates, String> {
     }
     let socket = n as f64 / start.elapsed().as_secs_f64();
 
-    // One weight blob through the latest-only weight service, against a memcpy.
+    // The weight blob through the learner's broadcast (written from the variables, its
+    // checksum, the latest-only service), against a memcpy of the same bytes.
     let weights = services::weights(&node, &names, &limits).map_err(|x| e(&x))?;
     let wpub = weights
         .publisher_builder()
@@ -172,27 +185,26 @@ pub fn ipc_rates(n: usize, weight_bytes: usize) -> Result<IpcRates, String> {
         .create()
         .map_err(|x| e(&x))?;
     let wsub = weights.subscriber_builder().create().map_err(|x| e(&x))?;
+    // One broadcast and one memcpy in turn, the fastest of each kept: a shared host's
+    // drift would otherwise land in the ratio.
     let blob = vec![7u8; weight_bytes];
-    let reps = 20;
-    let start = Instant::now();
-    for _ in 0..reps {
-        let sample = wpub.loan_slice_uninit(weight_bytes).map_err(|x| e(&x))?;
-        sample.write_from_slice(&blob).send().map_err(|x| e(&x))?;
+    let mut copy = vec![0u8; weight_bytes];
+    let (mut broadcast, mut memcpy_weight) = (f64::INFINITY, f64::INFINITY);
+    for rep in 0..200 {
+        let start = Instant::now();
+        crate::process::broadcast(&wpub, vars, run_id, rep, (0, 0)).map_err(|x| e(&x))?;
         loop {
             if let Some(s) = wsub.receive().map_err(|x| e(&x))? {
                 std::hint::black_box(s.payload()[weight_bytes / 2]);
                 break;
             }
         }
-    }
-    let broadcast = start.elapsed().as_secs_f64() / f64::from(reps);
-    let mut copy = vec![0u8; weight_bytes];
-    let start = Instant::now();
-    for _ in 0..reps {
+        broadcast = broadcast.min(start.elapsed().as_secs_f64());
+        let start = Instant::now();
         copy.copy_from_slice(std::hint::black_box(&blob));
         std::hint::black_box(&copy);
+        memcpy_weight = memcpy_weight.min(start.elapsed().as_secs_f64());
     }
-    let memcpy_weight = start.elapsed().as_secs_f64() / f64::from(reps);
     Ok(IpcRates {
         record_bytes: bytes,
         iceoryx2_transitions_per_s: ice,
@@ -204,37 +216,52 @@ pub fn ipc_rates(n: usize, weight_bytes: usize) -> Result<IpcRates, String> {
     })
 }
 
+/// Length of one slice of the interleaved network figures.
+const SLICE_S: f64 = 0.25;
+
 /// The network figures on the calling thread's pool: sampling decisions/s and FLOP/s,
-/// pretraining samples/s and FLOP/s, each against its baseline.
+/// pretraining samples/s and FLOP/s, each against its baseline. The four rates are taken in
+/// turn in slices of [`SLICE_S`] for about `seconds` each, and each keeps its best slice:
+/// on a shared host the speed drifts by up to 2× within a minute (docs/BENCHMARKS.md), and
+/// a ratio means something only if both of its figures saw the same machine.
 pub fn network_figures(seconds: f64) -> Result<Vec<Figure>, PretrainError> {
-    let rates = xnavdp_policy::bench::decision_rates(seconds)?;
-    let training = pretrain_rate(32, seconds)?;
-    let matmul = xnavdp_policy::bench::matmul_flops_per_second(512, seconds)?;
+    let config = PolicyConfig::default();
+    let training = TrainingBench::new(32)?;
+    let (mut single, mut batch8, mut samples, mut matmul) = (0f64, 0f64, 0f64, 0f64);
+    for _ in 0..((seconds / SLICE_S).round() as usize).max(3) {
+        let rates = xnavdp_policy::bench::decision_rates(SLICE_S)?;
+        single = single.max(rates.single);
+        batch8 = batch8.max(rates.batch8);
+        samples = samples.max(training.samples_per_second(SLICE_S)?);
+        matmul = matmul.max(xnavdp_policy::bench::matmul_flops_per_second(512, SLICE_S)?);
+    }
+    let batch8_flops = batch8 * flops::decision(&config, 16);
+    let training_flops = samples * flops::pretrain_sample(&config, SCORE_CANDIDATES);
     Ok(vec![
         Figure::new(
             "policy decisions/s per core, 16 candidates x 10 denoising steps, batch of 8 states",
-            rates.batch8,
+            batch8,
             "decisions/s",
             "one state per call",
-            rates.single,
+            single,
         ),
         Figure::new(
             "policy sampling FLOP/s per core (batch of 8 states)",
-            rates.batch8_flops,
+            batch8_flops,
             "FLOP/s",
             "512x512 f32 matmul",
             matmul,
         ),
         Figure::new(
             "pretraining samples/s per core (batch 32, both branches + filtering score)",
-            training.samples_per_second,
+            samples,
             "samples/s",
             "sampling decisions/s, batch of 8",
-            rates.batch8,
+            batch8,
         ),
         Figure::new(
             "pretraining FLOP/s per core (forward + backward)",
-            training.flops,
+            training_flops,
             "FLOP/s",
             "512x512 f32 matmul",
             matmul,
@@ -246,16 +273,14 @@ pub fn network_figures(seconds: f64) -> Result<Vec<Figure>, PretrainError> {
 /// and a Unix socket, and the broadcast of the default model's real weight blob.
 pub fn ipc_figures(seconds: f64) -> Result<Vec<Figure>, String> {
     let config = PolicyConfig::default();
-    let blob = || -> Result<usize, PolicyError> {
+    let vars = || -> Result<Vec<Var>, PolicyError> {
         let policy = Policy::new(config.clone(), &Device::Cpu)?;
         let critic = TwinCritic::new(&config, 0, &Device::Cpu)?;
-        Ok(weights::byte_len(&weights::broadcast_vars(
-            &policy, &critic,
-        )?))
+        weights::broadcast_vars(&policy, &critic)
     };
-    let weight_bytes = blob().map_err(|e| e.to_string())?;
+    let vars = vars().map_err(|e| e.to_string())?;
     let n = (20_000.0 * seconds) as usize;
-    let r = ipc_rates(n.max(1000), weight_bytes)?;
+    let r = ipc_rates(n.max(1000), &vars)?;
     let gb = |rate: f64| rate * r.record_bytes as f64 / 1e9;
     Ok(vec![
         Figure::new(

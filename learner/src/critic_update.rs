@@ -221,14 +221,11 @@ fn td_target(
         return Ok(b.reward.clone());
     };
     let c = policy.config();
-    let a_next = sample(policy, depth, goal, &b.next_embodiment, 1, 0, seed)?
-        .goal
-        .squeeze(1)?;
-    let a_next = waypoints_to_network(&a_next, c.action_scale)?.clamp(-1f32, 1f32)?;
-    let memory = policy
-        .encode_observation(depth, Some(goal))?
-        .detach()
-        .with_cost_to_go(patch.clone())?;
+    let next = sample(policy, depth, goal, &b.next_embodiment, 1, 0, seed)?;
+    let a_next =
+        waypoints_to_network(&next.goal.squeeze(1)?, c.action_scale)?.clamp(-1f32, 1f32)?;
+    // The sampling's own encoding of s': encoding it again would give the same values.
+    let memory = next.memory.detach().with_cost_to_go(patch.clone())?;
     let q_next = critic.target_min(&memory, &a_next)?.to_vec1::<f32>()?;
     let mut bootstrap = vec![0f32; b.reward.dims()[0]];
     for ((&row, q), discount) in b.bootstrap.iter().zip(q_next).zip(&b.discount) {

@@ -513,10 +513,14 @@ pub fn draw_groups(
         .flatten()
         .collect();
     let x0 = Tensor::from_vec(flat, (states.len() * c.candidates, CHUNK_LEN, 2), device)?;
-    let memory = policy
-        .encode_observation(&depth, Some(&goal))?
-        .detach()
-        .with_cost_to_go(patches(states, device)?)?;
+    // The sampler's encoding when it is the policy itself (encoding again would give the
+    // same values); a frozen start's is its own.
+    let memory = if std::ptr::eq(policy, sampler) {
+        s.memory
+    } else {
+        policy.encode_observation(&depth, Some(&goal))?
+    };
+    let memory = memory.detach().with_cost_to_go(patches(states, device)?)?;
     Ok(Groups {
         memory,
         embodiments,
@@ -611,41 +615,46 @@ pub fn weighted_denoising_loss(
     let x0 = groups
         .x0
         .index_select(&Tensor::from_vec(rows, m, device)?, 0)?;
-    let memory = groups
-        .memory
-        .select(&Tensor::from_vec(states, m, device)?)?;
-    let ids = Tensor::from_vec(ids, m, device)?;
-    let w = Tensor::from_vec(w, m, device)?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let eps: Vec<f32> = (0..x0.elem_count())
         .map(|_| standard_normal(&mut rng) as f32)
         .collect();
     let eps = Tensor::from_vec(eps, x0.dims(), device)?;
-    let ddpm = policy.ddpm();
-    let mut loss: Option<Tensor> = None;
-    let mut anchor_sum: Option<Tensor> = None;
-    let add = |acc: Option<Tensor>, term: Tensor| -> Result<Tensor, PolicyError> {
-        Ok(match acc {
-            Some(acc) => (acc + term)?,
-            None => term,
-        })
-    };
-    for k in 0..policy.config().finetuned_steps {
-        let x_k = ddpm.add_noise(&x0, &eps, k)?;
-        let pred = policy.epsilon(&x_k, k, &memory, &ids, true)?;
-        if let Some(a) = anchor {
-            // The encoders are frozen in RL, so the start reads the same memory.
-            let start = a.start.epsilon(&x_k, k, &memory, &ids, true)?.detach();
-            let gap = (&pred - start)?.sqr()?.mean((1, 2))?.sum_all()?;
-            anchor_sum = Some(add(anchor_sum, (gap * a.weight)?)?);
-        }
-        let per = (pred - &eps)?.sqr()?.mean((1, 2))?;
-        loss = Some(add(loss, (per * &w)?.sum_all()?)?);
-    }
-    let slots = slots.max(1) as f64;
-    let Some(loss) = loss else {
+    // Every ft step in one batch: row k·m + i is kept candidate i at step k, so the sum over
+    // k is a sum over rows (one forward and backward instead of one per step).
+    let steps = policy.config().finetuned_steps;
+    if steps == 0 {
         return Ok(None);
+    }
+    let ddpm = policy.ddpm();
+    let x_k = (0..steps)
+        .map(|k| ddpm.add_noise(&x0, &eps, k))
+        .collect::<Result<Vec<_>, _>>()?;
+    let x_k = Tensor::cat(&x_k, 0)?;
+    let ks: Vec<usize> = (0..steps).flat_map(|k| std::iter::repeat_n(k, m)).collect();
+    let repeat = |v: &[u32]| -> Vec<u32> { (0..steps).flat_map(|_| v.iter().copied()).collect() };
+    let memory = groups
+        .memory
+        .select(&Tensor::from_vec(repeat(&states), steps * m, device)?)?;
+    let ids = Tensor::from_vec(repeat(&ids), steps * m, device)?;
+    let w = Tensor::from_vec(w.repeat(steps), steps * m, device)?;
+    let eps = Tensor::cat(&vec![&eps; steps], 0)?;
+    let pred = policy.epsilon_rows(&x_k, &ks, &memory, &ids, true)?;
+    let anchor_sum = match anchor {
+        Some(a) => {
+            // The encoders are frozen in RL, so the start reads the same memory.
+            let start = a
+                .start
+                .epsilon_rows(&x_k, &ks, &memory, &ids, true)?
+                .detach();
+            let gap = (&pred - start)?.sqr()?.mean((1, 2))?.sum_all()?;
+            Some((gap * a.weight)?)
+        }
+        None => None,
     };
+    let per = (pred - &eps)?.sqr()?.mean((1, 2))?;
+    let loss = (per * &w)?.sum_all()?;
+    let slots = slots.max(1) as f64;
     let (total, anchor) = match anchor_sum {
         Some(a) => {
             let a = (a / slots)?;
@@ -1098,6 +1107,85 @@ mod tests {
             shard.push(&t);
         }
         shard
+    }
+
+    /// The loss takes every ft step in one batch; it must equal the sum over the steps, each
+    /// its own forward pass, with the same noise (the per-step loop it replaced).
+    #[test]
+    fn the_batched_loss_is_the_sum_over_the_ft_steps() {
+        let config = PolicyConfig::tiny();
+        let policy = Policy::new(config.clone(), &Device::Cpu).unwrap();
+        let start = Policy::new(PolicyConfig { seed: 9, ..config }, &Device::Cpu).unwrap();
+        let shard = ten_state_shard();
+        let states: Vec<&Transition> = shard.iter().take(3).collect();
+        let c = GqrmConfig {
+            candidates: 4,
+            samples: 4,
+            ..GqrmConfig::default()
+        };
+        let none = PerturbConfig::named("none").unwrap();
+        let groups = draw_groups(&policy, &policy, &states, &c, &none, 3).unwrap();
+        let weights = vec![
+            vec![0.5, 0.0, 1.0, 0.25],
+            vec![0.0; 4],
+            vec![2.0, 0.0, 0.0, 0.1],
+        ];
+        let anchor = Anchor {
+            start: &start,
+            weight: 0.7,
+        };
+        let got = weighted_denoising_loss(&policy, &groups, &weights, 6, 11, Some(anchor))
+            .unwrap()
+            .unwrap();
+        let kept: Vec<(usize, usize, f32)> = (0..3)
+            .flat_map(|i| (0..4).map(move |j| (i, j)))
+            .filter(|&(i, j)| weights[i][j] > 0.0)
+            .map(|(i, j)| (i, j, weights[i][j] as f32))
+            .collect();
+        let dev = Device::Cpu;
+        let rows: Vec<u32> = kept.iter().map(|&(i, j, _)| (i * 4 + j) as u32).collect();
+        let x0 = groups
+            .x0
+            .index_select(&Tensor::new(rows, &dev).unwrap(), 0)
+            .unwrap();
+        let pick: Vec<u32> = kept.iter().map(|&(i, _, _)| i as u32).collect();
+        let memory = groups
+            .memory
+            .select(&Tensor::new(pick, &dev).unwrap())
+            .unwrap();
+        let ids: Vec<u32> = kept
+            .iter()
+            .map(|&(i, _, _)| groups.embodiments[i])
+            .collect();
+        let ids = Tensor::new(ids, &dev).unwrap();
+        let w = Tensor::new(kept.iter().map(|k| k.2).collect::<Vec<_>>(), &dev).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let eps: Vec<f32> = (0..x0.elem_count())
+            .map(|_| standard_normal(&mut rng) as f32)
+            .collect();
+        let eps = Tensor::from_vec(eps, x0.dims(), &dev).unwrap();
+        let (mut loss, mut gap) = (0f32, 0f32);
+        for k in 0..policy.config().finetuned_steps {
+            let x_k = policy.ddpm().add_noise(&x0, &eps, k).unwrap();
+            let pred = policy.epsilon(&x_k, k, &memory, &ids, true).unwrap();
+            let base = start.epsilon(&x_k, k, &memory, &ids, true).unwrap();
+            let per = (&pred - &eps).unwrap().sqr().unwrap().mean((1, 2)).unwrap();
+            loss += (per * &w)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            let d = (pred - base).unwrap().sqr().unwrap().mean((1, 2)).unwrap();
+            gap += d.sum_all().unwrap().to_scalar::<f32>().unwrap();
+        }
+        let want = (loss + 0.7 * gap) / 6.0;
+        let total = got.total.to_scalar::<f32>().unwrap();
+        assert!(
+            (total - want).abs() < 1e-5 * want.abs(),
+            "{total} vs {want}"
+        );
+        assert!((got.anchor as f32 - 0.7 * gap / 6.0).abs() < 1e-5 * gap.abs());
     }
 
     #[test]

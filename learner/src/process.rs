@@ -25,9 +25,9 @@ use xnavdp_policy::perturb::PerturbConfig;
 use xnavdp_policy::weights;
 use xnavdp_shm_protocol::services::{self, IpcError, ipc};
 use xnavdp_shm_protocol::{
-    CONTROL_SHUTDOWN, Control, DEPTH_PIXELS, Expect, Heartbeat, MAGIC, PROTOCOL_VERSION,
-    ServiceLimits, ServiceNames, WeightHeader, checksum, flags, incarnation_of, validate_heartbeat,
-    validate_transition,
+    BlobChecksum, CONTROL_SHUTDOWN, Control, DEPTH_PIXELS, Expect, Heartbeat, MAGIC,
+    PROTOCOL_VERSION, ServiceLimits, ServiceNames, WeightHeader, flags, incarnation_of,
+    validate_heartbeat, validate_transition,
 };
 
 use crate::critic_update::{CriticConfig, TdStats};
@@ -55,6 +55,10 @@ pub struct LearnerConfig {
     pub stale_actor_s: f64,
     /// Every shard is dumped to `replay/shard-I.mcap` every this many rounds and at exit.
     pub dump_every: u64,
+    /// Threads of the learner process's matrix products and per-shard gradients (0 = one
+    /// per core); `xnavdp train` starts it with `RAYON_NUM_THREADS` set to this
+    /// (docs/BENCHMARKS.md, "Threads of the fleet").
+    pub threads: usize,
 }
 
 impl LearnerConfig {
@@ -124,6 +128,7 @@ impl Default for LearnerConfig {
             checkpoint_every: 50,
             stale_actor_s: 10.0,
             dump_every: 50,
+            threads: 0,
         }
     }
 }
@@ -366,7 +371,7 @@ fn resume_state(path: &Path, run_id: u64, state: &mut State) -> Result<(), Learn
 struct Ports {
     node: Node<Ipc>,
     transitions: iceoryx2::port::subscriber::Subscriber<Ipc, xnavdp_shm_protocol::Transition, ()>,
-    weights: iceoryx2::port::publisher::Publisher<Ipc, [u8], WeightHeader>,
+    weights: WeightPublisher,
     control: iceoryx2::port::publisher::Publisher<Ipc, Control, ()>,
     heartbeat: iceoryx2::port::subscriber::Subscriber<Ipc, Heartbeat, ()>,
 }
@@ -410,21 +415,27 @@ fn open_ports(run: &LearnerRun<'_>, blob_len: usize) -> Result<Ports, LearnerErr
     })
 }
 
-fn broadcast(
-    ports: &Ports,
+/// The weight service's publisher.
+pub type WeightPublisher = iceoryx2::port::publisher::Publisher<Ipc, [u8], WeightHeader>;
+
+/// Publishes `vars` as version `version` of the run's weights: the values written once,
+/// straight into the loaned blob, its checksum, the header (docs/ARCHITECTURE.md,
+/// "Processes and data flow").
+pub fn broadcast(
+    publisher: &WeightPublisher,
     vars: &[candle_core::Var],
     run_id: u64,
     version: u64,
     (updates, actor_updates): (u64, u64),
 ) -> Result<(), LearnerError> {
     let len = weights::byte_len(vars);
-    let sample = ports
-        .weights
+    let mut sample = publisher
         .loan_slice_uninit(len)
         .map_err(ipc("loan the weight blob"))?;
-    let mut sample = sample.write_from_fn(|_| 0u8);
-    weights::write(vars, sample.payload_mut())?;
-    let sum = checksum(sample.payload());
+    let mut sum = BlobChecksum::new();
+    weights::write(vars, sample.payload_mut(), |values| sum.f32s(values))?;
+    // SAFETY: `weights::write` returned Ok, so it wrote every byte of the payload.
+    let mut sample = unsafe { sample.assume_init() };
     *sample.user_header_mut() = WeightHeader {
         magic: MAGIC,
         version: PROTOCOL_VERSION,
@@ -432,7 +443,7 @@ fn broadcast(
         policy_version: version,
         updates,
         byte_len: len as u64,
-        checksum: sum,
+        checksum: sum.finish(),
         actor_updates: u32::try_from(actor_updates).unwrap_or(u32::MAX),
         _pad: 0,
     };
@@ -559,7 +570,7 @@ pub fn run_learner(run: LearnerRun<'_>) -> Result<LearnerSummary, LearnerError> 
     let ports = open_ports(&run, weights::byte_len(&vars))?;
     let publish = |state: &State| {
         broadcast(
-            &ports,
+            &ports.weights,
             &vars,
             run.run_id,
             state.counters.version,

@@ -6,26 +6,21 @@ use candle_core::{Device, Tensor};
 use serde::Serialize;
 
 use crate::config::{PolicyConfig, PolicyError};
-use crate::flops;
 use crate::sample::decisions_per_second;
 
 /// Decisions per second (16 candidates × K steps) for one state per call and for a batch
-/// of 8, on the default config, with the FLOP/s they achieve.
+/// of 8, on the default config.
 #[derive(Clone, Debug, Serialize)]
 pub struct DecisionRates {
     pub single: f64,
     pub batch8: f64,
-    /// Achieved FLOP/s of the batch-of-8 rate (analytic count, [`flops::decision`]).
-    pub batch8_flops: f64,
 }
 
 pub fn decision_rates(seconds: f64) -> Result<DecisionRates, PolicyError> {
     let config = PolicyConfig::default();
-    let batch8 = decisions_per_second(&config, 8, 16, seconds)?;
     Ok(DecisionRates {
         single: decisions_per_second(&config, 1, 16, seconds)?,
-        batch8,
-        batch8_flops: batch8 * flops::decision(&config, 16),
+        batch8: decisions_per_second(&config, 8, 16, seconds)?,
     })
 }
 

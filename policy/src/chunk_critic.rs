@@ -7,7 +7,7 @@ use candle_nn::{Init, VarBuilder};
 
 use crate::config::{PolicyConfig, PolicyError};
 use crate::cost_to_go;
-use crate::layers::{DecoderLayer, Kernels, Linear, Norm, add_trailing, linear};
+use crate::layers::{DecoderLayer, Linear, Norm, add_trailing, linear};
 use crate::memory::Memory;
 
 /// Attention layers of every critic.
@@ -28,8 +28,6 @@ pub struct ChunkCritic {
     norm: Norm,
     fc1: Linear,
     fc2: Linear,
-    /// [H, H] zeros: every chunk token sees every other (non-causal).
-    open: Tensor,
     /// [d_model, 1], Q critics with the privileged input only: the embedding of the
     /// cost-to-go patch read at each waypoint (docs/METHOD.md §3, "Privileged input").
     cost_to_go: Option<Tensor>,
@@ -79,7 +77,6 @@ impl ChunkCritic {
             norm: Norm::new(d, vb.pp("norm"))?,
             fc1: linear(d, d, vb.pp("fc1"))?,
             fc2: linear(d, 1, vb.pp("fc2"))?,
-            open: Tensor::zeros((c.horizon, c.horizon), candle_core::DType::F32, vb.device())?,
             cost_to_go,
         })
     }
@@ -92,10 +89,7 @@ impl ChunkCritic {
     /// chunk [N, H, 2] (network units) with memory rows [N] → values [N]. Differentiable.
     pub fn forward(&self, memory: &Memory, chunk: &Tensor) -> Result<Tensor, PolicyError> {
         let n = memory.len();
-        let (h, a) = self
-            .open
-            .dims2()
-            .map(|(h, _)| (h, self.input.weight().dims()[1]))?;
+        let (h, a) = (self.pos.dims2()?.0, self.input.weight().dims()[1]);
         if chunk.dims() != [n, h, a] {
             return Err(PolicyError::Shape {
                 what: "critic chunk",
@@ -114,9 +108,10 @@ impl ChunkCritic {
             x = (x + v.broadcast_matmul(&w.t()?)?)?;
         }
         for layer in &self.layers {
-            x = layer.forward(&x, &mem, &self.open, Kernels::Differentiable)?;
+            // Non-causal: every chunk token sees every other.
+            x = layer.forward(&x, &mem, false)?;
         }
-        let pooled = self.norm.forward(&x, Kernels::Differentiable)?.mean(1)?;
+        let pooled = self.norm.forward(&x)?.mean(1)?;
         let q = self.fc2.forward(&self.fc1.forward(&pooled)?.silu()?)?;
         Ok(q.squeeze(D::Minus1)?)
     }

@@ -4,17 +4,19 @@
 //! Written for the backward pass on CPU. candle's gradient of a broadcast sums the
 //! broadcast dimensions one element at a time, an index division per element, and its
 //! convolution backward is a direct transposed convolution: together more than half of a
-//! pretraining step (docs/BENCHMARKS.md, "Where a training step goes"). Here every
-//! per-feature term (bias, LayerNorm's γ and β, positional embedding) is spread over the rows
-//! by a matmul with ones, so its gradient is one matmul too, and the convolution is an
-//! im2col gather and one matmul, whose backward is a scatter-add and a matmul. The forward
-//! values are those of the candle_nn layers up to float rounding, and the parameters keep
-//! their names and shapes, so checkpoints load unchanged.
+//! pretraining step (docs/BENCHMARKS.md, "Where a training step goes"). Here Linear (with
+//! its bias), LayerNorm and multi-head attention are fused kernels with their own backward
+//! ([`crate::fused`]), the positional embedding is spread over the rows by a matmul with
+//! ones, so its gradient is one matmul too, and the convolution is an im2col gather and one
+//! fused Linear, whose backward is a scatter-add and matmuls. Training and sampling run the
+//! same kernels. The forward values are those of the candle_nn layers up to float rounding,
+//! and the parameters keep their names and shapes, so checkpoints load unchanged.
 
-use candle_core::{D, Module, Tensor};
+use candle_core::{Module, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use crate::config::PolicyConfig;
+use crate::fused;
 
 /// `v` [shape of x's trailing dims] repeated over x's leading rows as `ones @ v`: the
 /// same values as a broadcast, with a matmul for a gradient.
@@ -31,22 +33,17 @@ fn spread(x: &Tensor, v: &Tensor) -> candle_core::Result<Tensor> {
     ones.matmul(&v.reshape((1, n))?)?.reshape(x.shape())
 }
 
-/// `x + v`, `v` shaped like x's trailing dimensions (a bias, β, a positional embedding).
+/// `x + v`, `v` shaped like x's trailing dimensions (a positional embedding).
 pub(crate) fn add_trailing(x: &Tensor, v: &Tensor) -> candle_core::Result<Tensor> {
     x + spread(x, v)?
 }
 
-/// `x * v`, `v` shaped like x's trailing dimensions (LayerNorm's γ).
-pub(crate) fn mul_trailing(x: &Tensor, v: &Tensor) -> candle_core::Result<Tensor> {
-    x * spread(x, v)?
-}
-
 /// `y = x Wᵀ + b` over the last dimension, as `candle_nn::Linear` (same parameters and
-/// initialisation), with the input flattened to one matmul and the bias spread by matmul.
+/// initialisation), one fused matmul-and-bias.
 #[derive(Debug, Clone)]
 pub struct Linear {
     weight: Tensor,
-    bias: Option<Tensor>,
+    bias: Tensor,
 }
 
 impl Linear {
@@ -58,30 +55,20 @@ impl Linear {
 
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let mut dims = x.dims().to_vec();
-        let k = x.dim(D::Minus1)?;
-        let (out, _) = self.weight.dims2()?;
-        let y = x
-            .contiguous()?
-            .reshape(((), k))?
-            .matmul(&self.weight.t()?)?;
-        let y = match &self.bias {
-            Some(b) => add_trailing(&y, b)?,
-            None => y,
-        };
-        if let Some(last) = dims.last_mut() {
-            *last = out;
-        }
-        y.reshape(dims)
+        fused::linear(x, &self.weight, &self.bias)
     }
 }
 
 /// A Linear `in_dim → out_dim` initialised as `candle_nn::linear`.
 pub(crate) fn linear(in_dim: usize, out_dim: usize, vb: VarBuilder) -> candle_core::Result<Linear> {
     let l = candle_nn::linear(in_dim, out_dim, vb)?;
+    let bias = l
+        .bias()
+        .cloned()
+        .ok_or_else(|| candle_core::Error::Msg("candle_nn::linear without a bias".into()))?;
     Ok(Linear {
         weight: l.weight().clone(),
-        bias: l.bias().cloned(),
+        bias,
     })
 }
 
@@ -163,19 +150,8 @@ impl Conv3x3 {
             .permute((0, 2, 3, 1))?
             .contiguous()?
             .reshape((c_out, 9 * c))?;
-        add_trailing(&patches.matmul(&kernel.t()?)?, &self.bias)?.reshape((b, ho, wo, c_out))
+        fused::linear(&patches, &kernel, &self.bias)?.reshape((b, ho, wo, c_out))
     }
-}
-
-/// Which kernels the forward pass uses. candle_nn's fused layer-norm and `softmax_last_dim`
-/// kernels have no backward pass (gradients would stop there silently), so training uses the
-/// composed primitives and only inference the fused kernels.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(crate) enum Kernels {
-    /// Composed primitives with gradients.
-    Differentiable,
-    /// Fused kernels, no gradients through norms and softmax.
-    Fused,
 }
 
 /// LayerNorm with `weight` and `bias`.
@@ -195,20 +171,8 @@ impl Norm {
         })
     }
 
-    pub(crate) fn forward(&self, x: &Tensor, kernels: Kernels) -> candle_core::Result<Tensor> {
-        match kernels {
-            Kernels::Differentiable => {
-                // candle_nn's layer_norm_slow, with the affine part spread by matmul.
-                let d = x.dim(D::Minus1)? as f64;
-                let x = x.broadcast_sub(&(x.sum_keepdim(D::Minus1)? / d)?)?;
-                let var = (x.sqr()?.sum_keepdim(D::Minus1)? / d)?;
-                let x = x.broadcast_div(&(var + f64::from(Self::EPS))?.sqrt()?)?;
-                add_trailing(&mul_trailing(&x, &self.weight)?, &self.bias)
-            }
-            Kernels::Fused => {
-                candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, Self::EPS)
-            }
-        }
+    pub(crate) fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        fused::layer_norm(x, &self.weight, &self.bias, Self::EPS)
     }
 }
 
@@ -219,10 +183,7 @@ pub(crate) fn zero_linear(
 ) -> candle_core::Result<Linear> {
     let w = vb.get_with_hints((out_dim, in_dim), "weight", Init::Const(0.0))?;
     let b = vb.get_with_hints(out_dim, "bias", Init::Const(0.0))?;
-    Ok(Linear {
-        weight: w,
-        bias: Some(b),
-    })
+    Ok(Linear { weight: w, bias: b })
 }
 
 /// Multi-head attention with separate q, k, v and output projections.
@@ -247,38 +208,16 @@ impl Attention {
         })
     }
 
-    /// [N, L, d] → [N, heads, L, d / heads].
-    fn split(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let (n, l, d) = x.dims3()?;
-        x.reshape((n, l, self.heads, d / self.heads))?
-            .transpose(1, 2)?
-            .contiguous()
-    }
-
-    /// Queries from `x` [N, L, d], keys and values from `ctx` [N, S, d]; `mask` [L, S] is
-    /// added to the scores (0 or -inf).
-    fn forward(
-        &self,
-        x: &Tensor,
-        ctx: &Tensor,
-        mask: Option<&Tensor>,
-        kernels: Kernels,
-    ) -> candle_core::Result<Tensor> {
-        let (n, l, d) = x.dims3()?;
-        let scale = 1.0 / ((d / self.heads) as f64).sqrt();
-        let q = self.split(&self.q.forward(x)?)?;
-        let k = self.split(&self.k.forward(ctx)?)?;
-        let v = self.split(&self.v.forward(ctx)?)?;
-        let mut scores = (q.matmul(&k.t()?)? * scale)?;
-        if let Some(mask) = mask {
-            scores = scores.broadcast_add(mask)?;
-        }
-        let attn = match kernels {
-            Kernels::Differentiable => candle_nn::ops::softmax(&scores, D::Minus1)?,
-            Kernels::Fused => candle_nn::ops::softmax_last_dim(&scores)?,
-        };
-        let y = attn.matmul(&v)?.transpose(1, 2)?.reshape((n, l, d))?;
-        self.out.forward(&y)
+    /// Queries from `x` [N, L, d], keys and values from `ctx` [N, S, d]; with `causal`
+    /// (self-attention, S = L) query i sees keys 0..=i.
+    fn forward(&self, x: &Tensor, ctx: &Tensor, causal: bool) -> candle_core::Result<Tensor> {
+        let (q, k, v) = (
+            self.q.forward(x)?,
+            self.k.forward(ctx)?,
+            self.v.forward(ctx)?,
+        );
+        self.out
+            .forward(&fused::attention(&q, &k, &v, self.heads, causal)?)
     }
 }
 
@@ -309,23 +248,21 @@ impl DecoderLayer {
         })
     }
 
+    /// With `causal`, action token i attends to tokens 0..=i in the self-attention (the
+    /// policy's decoders); without, every token sees every other (the critics).
     pub(crate) fn forward(
         &self,
         x: &Tensor,
         memory: &Tensor,
-        causal: &Tensor,
-        kernels: Kernels,
+        causal: bool,
     ) -> candle_core::Result<Tensor> {
-        let h = self.norm1.forward(x, kernels)?;
-        let x = (x + self.self_attn.forward(&h, &h, Some(causal), kernels)?)?;
-        let h = self.norm2.forward(&x, kernels)?;
-        let x = (&x + self.cross_attn.forward(&h, memory, None, kernels)?)?;
-        let h = self.fc2.forward(
-            &self
-                .fc1
-                .forward(&self.norm3.forward(&x, kernels)?)?
-                .relu()?,
-        )?;
+        let h = self.norm1.forward(x)?;
+        let x = (x + self.self_attn.forward(&h, &h, causal)?)?;
+        let h = self.norm2.forward(&x)?;
+        let x = (&x + self.cross_attn.forward(&h, memory, false)?)?;
+        let h = self
+            .fc2
+            .forward(&self.fc1.forward(&self.norm3.forward(&x)?)?.relu()?)?;
         x + h
     }
 }
@@ -407,7 +344,7 @@ mod tests {
         let params = VarMap::new();
         let vb = VarBuilder::from_varmap(&params, candle_core::DType::F32, &Device::Cpu);
         let ours = linear(6, 4, vb.pp("l")).unwrap();
-        let theirs = candle_nn::Linear::new(ours.weight.clone(), ours.bias.clone());
+        let theirs = candle_nn::Linear::new(ours.weight.clone(), Some(ours.bias.clone()));
         let x = Var::from_tensor(&random(&[3, 5, 6], 2)).unwrap();
         let (got, want) = (ours.forward(&x).unwrap(), theirs.forward(&x).unwrap());
         compare(&x, &params, &got, &want, "linear");
@@ -420,11 +357,9 @@ mod tests {
             var.set(&random(&[6], 10 + i as u64)).unwrap();
         }
         let x = Var::from_tensor(&random(&[3, 5, 6], 3)).unwrap();
-        let got = norm.forward(&x, Kernels::Differentiable).unwrap();
+        let got = norm.forward(&x).unwrap();
         let want =
             candle_nn::ops::layer_norm_slow(&x, &norm.weight, &norm.bias, Norm::EPS).unwrap();
         compare(&x, &params, &got, &want, "norm");
-        let fused = norm.forward(&x, Kernels::Fused).unwrap();
-        assert!(rel_diff(&fused, &want) < 1e-5, "the fused norm differs");
     }
 }

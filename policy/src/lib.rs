@@ -12,6 +12,7 @@ pub mod critic;
 pub mod dataset;
 pub mod diffusion;
 pub mod flops;
+mod fused;
 pub mod guidance;
 pub mod layers;
 pub mod load;

@@ -26,9 +26,7 @@ use candle_nn::{Embedding, Init, VarBuilder, VarMap};
 use crate::chunk_critic::ChunkCritic;
 use crate::config::{PolicyConfig, PolicyError};
 use crate::diffusion::Ddpm;
-use crate::layers::{
-    Conv3x3, DecoderLayer, Kernels, Linear, Norm, add_trailing, linear, zero_linear,
-};
+use crate::layers::{Conv3x3, DecoderLayer, Linear, Norm, add_trailing, linear, zero_linear};
 use crate::memory::Memory;
 use crate::varmaps::{copy_prefix, seeded_builder};
 
@@ -197,19 +195,17 @@ impl Decoder {
         &self,
         x_k: &Tensor,
         memory: &Tensor,
-        causal: &Tensor,
         delta: Option<&Tensor>,
         film: Option<(&Tensor, &Tensor)>,
-        kernels: Kernels,
     ) -> candle_core::Result<Tensor> {
         let mut h = add_trailing(&self.input.forward(x_k)?, &self.pos)?;
         if let Some(delta) = delta {
             h = h.broadcast_add(delta)?;
         }
         for layer in &self.layers {
-            h = layer.forward(&h, memory, causal, kernels)?;
+            h = layer.forward(&h, memory, true)?;
         }
-        let mut h = self.norm.forward(&h, kernels)?;
+        let mut h = self.norm.forward(&h)?;
         if let Some((dgamma, dbeta)) = film {
             // docs/METHOD.md §1, eq. 13: h_e = (1 + dgamma) * h + dbeta.
             h = (h.broadcast_mul(&(dgamma + 1.0)?)?).broadcast_add(dbeta)?;
@@ -265,8 +261,6 @@ pub struct Policy {
     ft: Decoder,
     embodiment: EmbodimentModules,
     score: ChunkCritic,
-    /// [H, H], 0 on and below the diagonal, -inf above.
-    causal: Tensor,
     /// Whether the ft path appends the embodiment memory token (b).
     embodiment_token: bool,
 }
@@ -298,17 +292,6 @@ impl Policy {
         let ft = Decoder::new(c, vb.pp("ft"))?;
         let embodiment = EmbodimentModules::new(c, vb.pp("embodiment"))?;
         let score = ChunkCritic::new(c, vb.pp("score"), false)?;
-        let h = c.horizon;
-        let mask: Vec<f32> = (0..h * h)
-            .map(|i| {
-                if i % h > i / h {
-                    f32::NEG_INFINITY
-                } else {
-                    0.0
-                }
-            })
-            .collect();
-        let causal = Tensor::from_vec(mask, (h, h), device)?;
         Ok(Policy {
             ddpm: Ddpm::cosine(c.diffusion_steps)?,
             config,
@@ -322,7 +305,6 @@ impl Policy {
             ft,
             embodiment,
             score,
-            causal,
             embodiment_token: true,
         })
     }
@@ -497,14 +479,7 @@ impl Policy {
         embodiment: &Tensor,
         use_ft: bool,
     ) -> Result<Tensor, PolicyError> {
-        self.epsilon_with(
-            x_k,
-            &[k],
-            memory,
-            embodiment,
-            use_ft,
-            Kernels::Differentiable,
-        )
+        self.epsilon_with(x_k, &[k], memory, embodiment, use_ft)
     }
 
     /// [`Policy::epsilon`] with its own diffusion step for every row (`ks`, [N]): pretraining
@@ -524,11 +499,10 @@ impl Policy {
                 got: vec![ks.len()],
             });
         }
-        self.epsilon_with(x_k, ks, memory, embodiment, use_ft, Kernels::Differentiable)
+        self.epsilon_with(x_k, ks, memory, embodiment, use_ft)
     }
 
-    /// [`Policy::epsilon`] with candle's fused kernels and no gradients: the sampling hot path.
-    /// Equal to `epsilon` up to float rounding.
+    /// [`Policy::epsilon`] detached from the graph: the sampling hot path.
     pub fn epsilon_inference(
         &self,
         x_k: &Tensor,
@@ -537,7 +511,7 @@ impl Policy {
         embodiment: &Tensor,
         use_ft: bool,
     ) -> Result<Tensor, PolicyError> {
-        let eps = self.epsilon_with(x_k, &[k], memory, embodiment, use_ft, Kernels::Fused)?;
+        let eps = self.epsilon_with(x_k, &[k], memory, embodiment, use_ft)?;
         Ok(eps.detach())
     }
 
@@ -549,7 +523,6 @@ impl Policy {
         memory: &Memory,
         embodiment: &Tensor,
         use_ft: bool,
-        kernels: Kernels,
     ) -> Result<Tensor, PolicyError> {
         let c = &self.config;
         if let Some(&k) = ks.iter().find(|&&k| k >= c.diffusion_steps) {
@@ -576,9 +549,7 @@ impl Policy {
         let time = self.time_tokens(ks)?.broadcast_as((n, 1, c.d_model))?;
         if !use_ft {
             let mem = Tensor::cat(&[&time, memory.goal(), memory.obs()], 1)?;
-            return Ok(self
-                .base
-                .forward(x_k, &mem, &self.causal, None, None, kernels)?);
+            return Ok(self.base.forward(x_k, &mem, None, None)?);
         }
         // Frozen encoders and time embedding in RL: the ft loss sees them as constants.
         let memory = memory.detach();
@@ -590,22 +561,14 @@ impl Policy {
         }
         let mem = Tensor::cat(&tokens, 1)?;
         let eps = match &self.embodiment.full {
-            None => self
-                .ft
-                .forward(x_k, &mem, &self.causal, None, None, kernels)?,
+            None => self.ft.forward(x_k, &mem, None, None)?,
             Some((fc1, fc2, film)) => {
                 let delta = fc2.forward(&fc1.forward(&z)?.silu()?)?.unsqueeze(1)?;
                 let gb = film.forward(&z)?.unsqueeze(1)?;
                 let dgamma = gb.narrow(2, 0, c.d_model)?;
                 let dbeta = gb.narrow(2, c.d_model, c.d_model)?;
-                self.ft.forward(
-                    x_k,
-                    &mem,
-                    &self.causal,
-                    Some(&delta),
-                    Some((&dgamma, &dbeta)),
-                    kernels,
-                )?
+                self.ft
+                    .forward(x_k, &mem, Some(&delta), Some((&dgamma, &dbeta)))?
             }
         };
         Ok(eps)
@@ -715,16 +678,6 @@ pub(crate) mod tests {
             let base = policy.epsilon(&x, k, &mem, &ids, false).expect("base");
             let ft = policy.epsilon(&x, k, &mem, &ids, true).expect("ft");
             assert!(max_abs_diff(&base, &ft) < 1e-6);
-        }
-        for use_ft in [false, true] {
-            let train = policy.epsilon(&x, 4, &mem, &ids, use_ft).expect("train");
-            let fused = policy
-                .epsilon_inference(&x, 4, &mem, &ids, use_ft)
-                .expect("fused");
-            assert!(
-                max_abs_diff(&train, &fused) < 1e-4,
-                "fused kernels disagree"
-            );
         }
         policy.set_embodiment_token(true);
         let base = policy.epsilon(&x, 0, &mem, &ids, false).expect("base");
@@ -917,6 +870,69 @@ pub(crate) mod tests {
         let after = mean_loss();
         println!("overfit: denoising loss {before:.4} -> {after:.4}");
         assert!(after < before / 10.0, "loss {before} -> {after}");
+    }
+
+    /// One SGD step of pretraining's three losses (base denoising, ft denoising, the
+    /// filtering score) through the fused kernels and through the composed layers they
+    /// replaced: the same loss, gradients and updated weights to 1e-4 relative.
+    #[test]
+    fn a_training_step_equals_the_composed_layers_step() {
+        let policy = Policy::new(PolicyConfig::default(), &Device::Cpu).expect("policy");
+        let (depth, goal, ids) = inputs(&policy, 6);
+        let x = uniform(&[6, 24, 2], -1.0, 1.0, 5);
+        let target = uniform(&[6, 24, 2], -1.0, 1.0, 6);
+        let step = |p: &Policy| -> (f32, Vec<Tensor>, Vec<Tensor>) {
+            let mem = p.encode_observation(&depth, Some(&goal)).expect("mem");
+            let base = p.epsilon_rows(&x, &[0, 3, 9, 5, 7, 1], &mem, &ids, false);
+            let ft = p.epsilon(&x, 2, &mem, &ids, true).expect("ft");
+            let score = p.score(&mem, &x).expect("score").mean_all().expect("mean");
+            let loss = ((base.expect("base") - &target).and_then(|d| d.sqr()))
+                .and_then(|d| d.mean_all())
+                .and_then(|l| l + (ft - &target)?.sqr()?.mean_all()?)
+                .and_then(|l| l + score)
+                .expect("loss");
+            let mut vars = p.trainable_vars(Mode::Pretrain).expect("vars");
+            vars.extend(p.trainable_vars(Mode::Rl).expect("vars"));
+            let grads = loss.backward().expect("backward");
+            let grads: Vec<Tensor> = vars
+                .iter()
+                .map(|v| {
+                    grads
+                        .get(v)
+                        .expect("every variable gets a gradient")
+                        .clone()
+                })
+                .collect();
+            let mut sgd = candle_nn::SGD::new(vars.clone(), 0.1).expect("sgd");
+            sgd.backward_step(&loss).expect("step");
+            let after = vars
+                .iter()
+                .map(|v| v.as_tensor().copy().expect("copy"))
+                .collect();
+            (loss.to_scalar::<f32>().expect("scalar"), grads, after)
+        };
+        let copy = policy.deep_copy().expect("copy");
+        let (loss, grads, weights) = step(&policy);
+        let (want_loss, want_grads, want_weights) = crate::fused::composed::with(|| step(&copy));
+        assert!(
+            (loss - want_loss).abs() <= 1e-4 * want_loss.abs(),
+            "{loss} vs {want_loss}"
+        );
+        // Relative to the tensor's largest entry; a gradient that is zero but for float
+        // noise (below 1e-3 everywhere) is compared absolutely.
+        let rel = |a: &Tensor, b: &Tensor| {
+            let scale = b
+                .abs()
+                .and_then(|t| t.max_all())
+                .and_then(|t| t.to_scalar::<f32>());
+            max_abs_diff(a, b) / scale.expect("scale").max(1e-3)
+        };
+        for (i, (a, b)) in grads.iter().zip(&want_grads).enumerate() {
+            assert!(rel(a, b) < 1e-4, "gradient {i} differs by {}", rel(a, b));
+        }
+        for (i, (a, b)) in weights.iter().zip(&want_weights).enumerate() {
+            assert!(rel(a, b) < 1e-4, "weight {i} differs by {}", rel(a, b));
+        }
     }
 
     #[test]

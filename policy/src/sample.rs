@@ -258,6 +258,25 @@ mod tests {
     }
 
     #[test]
+    fn samples_equal_those_of_the_composed_layers() {
+        let (policy, depth, goals, ids) = setup(3);
+        let fused = sample(&policy, &depth, &goals, &ids, 8, 8, 11).expect("fused");
+        let composed = crate::fused::composed::with(|| {
+            sample(&policy, &depth, &goals, &ids, 8, 8, 11).expect("composed")
+        });
+        for (a, b) in [
+            (&fused.goal, &composed.goal),
+            (&fused.nogoal, &composed.nogoal),
+        ] {
+            assert!(
+                max_abs_diff(a, b) < 1e-4,
+                "samples differ by {}",
+                max_abs_diff(a, b)
+            );
+        }
+    }
+
+    #[test]
     fn batched_sampling_shapes() {
         let (policy, depth, goals, ids) = setup(2);
         let s = sample(&policy, &depth, &goals, &ids, 3, 2, 7).expect("sample");

@@ -2,7 +2,9 @@
 //! of a list of variables, in the list's order (both sides derive the list from the same
 //! config, sorted by name, so no names travel).
 
-use candle_core::{DType, Tensor, Var};
+use std::mem::MaybeUninit;
+
+use candle_core::{CpuStorage, DType, Storage, Tensor, Var};
 
 use crate::config::PolicyError;
 use crate::critic::TwinCritic;
@@ -21,8 +23,16 @@ pub fn byte_len(vars: &[Var]) -> usize {
     vars.iter().map(|v| 4 * v.elem_count()).sum()
 }
 
-/// Writes every variable's values into `out` (which must be [`byte_len`] long).
-pub fn write(vars: &[Var], out: &mut [u8]) -> Result<(), PolicyError> {
+/// Writes every variable's values into `out` (which must be [`byte_len`] long): when it
+/// returns `Ok`, every byte of `out` is written. `out` may be uninitialised (a loaned
+/// shared-memory blob), so the broadcast copies each value once, straight from the
+/// variable's storage; `each` sees every variable's values just after they are written
+/// (while they are in cache: the learner's checksum).
+pub fn write(
+    vars: &[Var],
+    out: &mut [MaybeUninit<u8>],
+    mut each: impl FnMut(&[f32]),
+) -> Result<(), PolicyError> {
     if out.len() != byte_len(vars) {
         return Err(PolicyError::InvalidRequest(format!(
             "weight blob buffer of {} bytes, the variables need {}",
@@ -32,17 +42,33 @@ pub fn write(vars: &[Var], out: &mut [u8]) -> Result<(), PolicyError> {
     }
     let mut at = 0;
     for v in vars {
-        let values = v
-            .as_tensor()
-            .to_dtype(DType::F32)?
-            .flatten_all()?
-            .to_vec1::<f32>()?;
-        for x in values {
-            out[at..at + 4].copy_from_slice(&x.to_le_bytes());
-            at += 4;
+        let n = 4 * v.elem_count();
+        let dst = &mut out[at..at + n];
+        let (storage, layout) = v.as_tensor().storage_and_layout();
+        if let (Storage::Cpu(CpuStorage::F32(all)), Some((start, end))) =
+            (&*storage, layout.contiguous_offsets())
+        {
+            write_le(&all[start..end], dst);
+            each(&all[start..end]);
+        } else {
+            drop(storage);
+            let values = v.as_tensor().to_dtype(DType::F32)?.flatten_all()?;
+            let values = values.to_vec1::<f32>()?;
+            write_le(&values, dst);
+            each(&values);
         }
+        at += n;
     }
     Ok(())
+}
+
+/// `values` as little-endian bytes into `out` (4 bytes each).
+fn write_le(values: &[f32], out: &mut [MaybeUninit<u8>]) {
+    for (dst, x) in out.chunks_exact_mut(4).zip(values) {
+        for (d, b) in dst.iter_mut().zip(x.to_le_bytes()) {
+            d.write(b);
+        }
+    }
 }
 
 /// Sets every variable from a blob written by [`write`] for the same list; checks the length
@@ -88,14 +114,19 @@ mod tests {
             a.trainable_vars(Mode::Rl).unwrap(),
             b.trainable_vars(Mode::Rl).unwrap(),
         );
-        let mut blob = vec![0u8; byte_len(&va)];
-        write(&va, &mut blob).unwrap();
+        let mut blob = vec![MaybeUninit::new(0u8); byte_len(&va)];
+        let mut seen = 0;
+        write(&va, &mut blob, |v| seen += v.len()).unwrap();
+        assert_eq!(4 * seen, blob.len());
+        // SAFETY: every byte was initialised (to 0, then by `write`).
+        let blob: Vec<u8> = blob.iter().map(|b| unsafe { b.assume_init() }).collect();
         read(&vb, &blob).unwrap();
         for (x, y) in va.iter().zip(&vb) {
             let (x, y) = (x.flatten_all().unwrap(), y.flatten_all().unwrap());
             assert_eq!(x.to_vec1::<f32>().unwrap(), y.to_vec1::<f32>().unwrap());
         }
         assert!(read(&vb, &blob[1..]).is_err());
-        assert!(write(&va, &mut blob[1..]).is_err());
+        let mut short = vec![MaybeUninit::new(0u8); blob.len() - 1];
+        assert!(write(&va, &mut short, |_| {}).is_err());
     }
 }

@@ -499,7 +499,7 @@ pub fn validate_weights(
             expected: expected_len,
         });
     }
-    let found = checksum(payload);
+    let found = blob_checksum(payload);
     if found != h.checksum {
         return Err(RecordError::Checksum {
             found,
@@ -507,6 +507,107 @@ pub fn validate_weights(
         });
     }
     Ok(())
+}
+
+/// The weight blob's checksum of `bytes`: [`BlobChecksum`] over its 4-byte little-endian
+/// words, the 0–3 bytes left over into lane 0.
+pub fn blob_checksum(bytes: &[u8]) -> u64 {
+    let mut sum = BlobChecksum::new();
+    let words = bytes.chunks_exact(4);
+    let tail = words.remainder();
+    for w in words {
+        sum.word(u32::from_le_bytes([w[0], w[1], w[2], w[3]]));
+    }
+    for &b in tail {
+        sum.lanes[0] = (sum.lanes[0] ^ u32::from(b)).wrapping_mul(BlobChecksum::PRIME);
+    }
+    sum.finish()
+}
+
+/// The weight blob's checksum, fed word by word or a whole f32 slice at a time (the
+/// learner hashes each variable's values as it writes them, while they are in cache):
+/// FNV-1a 32 in sixteen interleaved lanes (word i into lane i mod 16), the lanes folded in
+/// order by FNV-1a 64. One FNV chain waits on each multiply (about 2.5 GB/s); sixteen
+/// 32-bit lanes are one vector multiply per 64 bytes, so checking a blob costs less than
+/// copying it (docs/BENCHMARKS.md, "Weight broadcast"). Each step is a bijection of a
+/// lane's state, so blobs that differ in one word always differ in checksum. Not
+/// cryptographic; [`checksum`] stays the replay files' checksum.
+#[derive(Clone, Debug)]
+pub struct BlobChecksum {
+    lanes: [u32; 16],
+    /// Words taken so far, mod 16: the lane of the next one.
+    next: usize,
+}
+
+impl Default for BlobChecksum {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl BlobChecksum {
+    const PRIME: u32 = 0x0100_0193;
+
+    pub fn new() -> BlobChecksum {
+        let mut lanes = [0u32; 16];
+        for (i, lane) in lanes.iter_mut().enumerate() {
+            *lane = 0x811c_9dc5 ^ i as u32;
+        }
+        BlobChecksum { lanes, next: 0 }
+    }
+
+    /// One 4-byte word of the blob.
+    pub fn word(&mut self, w: u32) {
+        self.lanes[self.next] = (self.lanes[self.next] ^ w).wrapping_mul(Self::PRIME);
+        self.next = (self.next + 1) % 16;
+    }
+
+    /// The little-endian words of `values`, in order.
+    pub fn f32s(&mut self, values: &[f32]) {
+        // Up to the next lane 0 one word at a time, then whole rows of 16 lanes.
+        let lead = ((16 - self.next) % 16).min(values.len());
+        for v in &values[..lead] {
+            self.word(v.to_bits());
+        }
+        let rest = &values[lead..];
+        let rows = rest.len() / 16 * 16;
+        rows_f32(&mut self.lanes, &rest[..rows]);
+        for v in &rest[rows..] {
+            self.word(v.to_bits());
+        }
+    }
+
+    pub fn finish(&self) -> u64 {
+        self.lanes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &lane| {
+            (h ^ u64::from(lane)).wrapping_mul(0x0000_0100_0000_01b3)
+        })
+    }
+}
+
+/// Whole rows of 16 words into the 16 lanes, with AVX2 where the CPU has it (the loop is
+/// one vector multiply per row).
+fn rows_f32(lanes: &mut [u32; 16], values: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, the one feature `rows_f32_avx2` is compiled for.
+        return unsafe { rows_f32_avx2(lanes, values) };
+    }
+    rows_f32_lanes(lanes, values);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn rows_f32_avx2(lanes: &mut [u32; 16], values: &[f32]) {
+    rows_f32_lanes(lanes, values);
+}
+
+#[inline(always)]
+fn rows_f32_lanes(lanes: &mut [u32; 16], values: &[f32]) {
+    for row in values.chunks_exact(16) {
+        for (lane, v) in lanes.iter_mut().zip(row) {
+            *lane = (*lane ^ v.to_bits()).wrapping_mul(BlobChecksum::PRIME);
+        }
+    }
 }
 
 /// FNV-1a 64 over 8-byte words (then the tail bytes): detects torn or corrupted blobs at
@@ -657,7 +758,7 @@ mod tests {
             policy_version: 1,
             updates: 8,
             byte_len: payload.len() as u64,
-            checksum: checksum(&payload),
+            checksum: blob_checksum(&payload),
             actor_updates: 0,
             _pad: 0,
         };
@@ -666,12 +767,31 @@ mod tests {
             validate_weights(&header, &payload[..1000], 3, 1001),
             Err(RecordError::Length { .. })
         ));
-        let mut torn = payload.clone();
-        torn[500] ^= 1;
-        assert!(matches!(
-            validate_weights(&header, &torn, 3, 1001),
-            Err(RecordError::Checksum { .. })
-        ));
+        // One flipped bit in several lanes and in the tail (1001 = 15 blocks of 64 + 41);
+        // two words of different lanes swapped.
+        for at in [0, 4, 60, 500, 959, 960, 1000] {
+            let mut torn = payload.clone();
+            torn[at] ^= 1;
+            assert!(matches!(
+                validate_weights(&header, &torn, 3, 1001),
+                Err(RecordError::Checksum { .. })
+            ));
+        }
+        let mut swapped = payload.clone();
+        swapped[..16].rotate_left(8);
+        assert_ne!(blob_checksum(&swapped), blob_checksum(&payload));
+        // Fed as f32 slices of any lengths, the checksum is that of their bytes.
+        let values: Vec<f32> = (0..300).map(|i| i as f32 * 0.37 - 20.0).collect();
+        let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        for cuts in [vec![], vec![1], vec![5, 40, 41], vec![16, 32, 299]] {
+            let mut sum = BlobChecksum::new();
+            let mut at = 0;
+            for cut in cuts.into_iter().chain([300]) {
+                sum.f32s(&values[at..cut]);
+                at = cut;
+            }
+            assert_eq!(sum.finish(), blob_checksum(&bytes));
+        }
         assert!(matches!(
             validate_weights(&header, &payload, 4, 1001),
             Err(RecordError::ForeignRun { .. })

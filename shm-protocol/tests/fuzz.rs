@@ -9,7 +9,7 @@ use proptest::prelude::*;
 use xnavdp_shm_protocol::file_format::{self, TRANSITION_BYTES};
 use xnavdp_shm_protocol::{
     CHUNK_LEN, DEPTH_PIXELS, Expect, MAGIC, PROTOCOL_VERSION, RecordHeader, RewardTerms,
-    Transition, WeightHeader, checksum, validate_transition, validate_weights,
+    Transition, WeightHeader, blob_checksum, validate_transition, validate_weights,
 };
 
 fn cases() -> u32 {
@@ -96,7 +96,7 @@ proptest! {
             policy_version: 1,
             updates: 0,
             byte_len: if len_ok { payload.len() as u64 } else { byte_len },
-            checksum: if sum_ok { checksum(&payload) } else { checksum(&payload) ^ 1 },
+            checksum: if sum_ok { blob_checksum(&payload) } else { blob_checksum(&payload) ^ 1 },
             actor_updates: 0,
             _pad: 0,
         };
