@@ -1,18 +1,33 @@
 //! Fused CPU kernels with their own backward pass: the Linear layer with its bias, layer
-//! norm, and the attention softmax (scale and causal mask included).
+//! norm, and multi-head attention (scale, causal mask and softmax included).
 //!
 //! Why (docs/BENCHMARKS.md, "Where sampling and a training step go"): candle_nn's fused
 //! layer norm and softmax have no backward, so training composed them from 13 and 7
 //! primitives, and candle's backprop allocates a zero tensor and adds into it for every edge
-//! of the graph; sampling spent a sixth of its time in the softmax's scalar `exp` and an
-//! eighth spreading biases. Here each layer is one graph node for training and inference
-//! alike, its forward one pass over the rows, its backward one pass (norm, softmax) or
-//! three matmuls (Linear). Values equal the composed layers up to float rounding
-//! (unit tests below and in `layers.rs`).
+//! of the graph; sampling spent a sixth of its time in the softmax's scalar `exp`, an eighth
+//! spreading biases and a seventh in attention's head copies and batched matmuls. Here each
+//! layer is one graph node for training and inference alike: layer norm one pass over the
+//! rows each way, Linear one `gemm` forward and three matmuls back, attention two strided
+//! `gemm` calls per row and head forward and four back (P recomputed). Values equal the
+//! composed layers up to float rounding (unit tests below and in `layers.rs`).
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor, bail};
 
 type Result<T> = candle_core::Result<T>;
+
+/// The contiguous f32 values of a `CustomOp3`'s three inputs, named `what` in errors.
+fn three<'a>(
+    (s1, l1): (&'a CpuStorage, &Layout),
+    (s2, l2): (&'a CpuStorage, &Layout),
+    (s3, l3): (&'a CpuStorage, &Layout),
+    what: [&str; 3],
+) -> Result<[&'a [f32]; 3]> {
+    Ok([
+        values(s1, l1, what[0])?,
+        values(s2, l2, what[1])?,
+        values(s3, l3, what[2])?,
+    ])
+}
 
 /// The contiguous f32 values of a CPU tensor's storage.
 fn values<'a>(storage: &'a CpuStorage, layout: &Layout, what: &str) -> Result<&'a [f32]> {
@@ -279,9 +294,8 @@ impl CustomOp3 for Attention {
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let m = self.dims(l1.shape(), l2.shape(), l3.shape())?;
-        let q = values(s1, l1, "attention queries")?;
-        let k = values(s2, l2, "attention keys")?;
-        let v = values(s3, l3, "attention values")?;
+        let names = ["attention queries", "attention keys", "attention values"];
+        let [q, k, v] = three((s1, l1), (s2, l2), (s3, l3), names)?;
         let y = attention_forward(self, m, q, k, v);
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
@@ -502,9 +516,8 @@ impl CustomOp3 for LayerNorm {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = values(s1, l1, "layer norm input")?;
-        let gamma = values(s2, l2, "layer norm weight")?;
-        let beta = values(s3, l3, "layer norm bias")?;
+        let names = ["layer norm input", "layer norm weight", "layer norm bias"];
+        let [x, gamma, beta] = three((s1, l1), (s2, l2), (s3, l3), names)?;
         let d = gamma.len();
         if d == 0 || beta.len() != d || l1.shape().dims().last() != Some(&d) {
             bail!(
@@ -575,9 +588,8 @@ impl CustomOp3 for Linear {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = values(s1, l1, "linear input")?;
-        let w = values(s2, l2, "linear weight")?;
-        let b = values(s3, l3, "linear bias")?;
+        let names = ["linear input", "linear weight", "linear bias"];
+        let [x, w, b] = three((s1, l1), (s2, l2), (s3, l3), names)?;
         let (Some(&k), &[n, kw]) = (l1.shape().dims().last(), l2.shape().dims()) else {
             bail!("linear: input {:?} and weight {:?}", l1.shape(), l2.shape())
         };
@@ -720,28 +732,8 @@ pub(crate) mod composed {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::layers::tests::{random, rel_diff};
     use candle_core::{Device, Var};
-    use rand::{Rng, SeedableRng};
-    use rand_chacha::ChaCha8Rng;
-
-    fn random(shape: &[usize], seed: u64) -> Tensor {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let n = shape.iter().product();
-        let v: Vec<f32> = (0..n).map(|_| rng.random_range(-2.0..2.0)).collect();
-        Tensor::from_vec(v, shape, &Device::Cpu).expect("tensor")
-    }
-
-    fn max_rel(a: &Tensor, b: &Tensor) -> f32 {
-        let scale = b
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-        let diff = (a - b).unwrap().abs().unwrap().max_all().unwrap();
-        diff.to_scalar::<f32>().unwrap() / scale.max(1e-12)
-    }
 
     #[test]
     fn the_exponential_is_within_float_noise_of_libm() {
@@ -775,10 +767,10 @@ mod tests {
             .iter()
             .map(|v| {
                 let (a, b) = (gf.get(v).expect(what), gc.get(v).expect(what));
-                max_rel(a, b)
+                rel_diff(a, b)
             })
             .collect();
-        (max_rel(fused, composed), grads)
+        (rel_diff(fused, composed), grads)
     }
 
     #[test]

@@ -268,14 +268,15 @@ impl DecoderLayer {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use candle_core::{Device, Var};
     use candle_nn::VarMap;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
-    fn random(shape: &[usize], seed: u64) -> Tensor {
+    /// Seeded values in [−1, 1); shared by the kernels' tests.
+    pub(crate) fn random(shape: &[usize], seed: u64) -> Tensor {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let n = shape.iter().product();
         let v: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
@@ -283,7 +284,7 @@ mod tests {
     }
 
     /// Largest difference relative to the largest magnitude of `want`.
-    fn rel_diff(got: &Tensor, want: &Tensor) -> f32 {
+    pub(crate) fn rel_diff(got: &Tensor, want: &Tensor) -> f32 {
         let scale = want
             .abs()
             .and_then(|a| a.max_all())
