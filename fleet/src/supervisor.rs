@@ -342,6 +342,33 @@ fn status_line(m: &RoundMetrics) -> String {
 mod tests {
     use super::*;
 
+    /// A fleet process sees candle's pool at one thread and rayon's at `threads` (for 0,
+    /// whatever the launcher had): `env` as the process prints what it was started with
+    /// into its log.
+    #[test]
+    fn fleet_processes_start_with_their_thread_counts() {
+        let tmp = tempfile::tempdir().unwrap();
+        let inherited = std::env::var("RAYON_NUM_THREADS").ok();
+        for threads in [3, 0] {
+            let log = tmp.path().join(format!("env-{threads}.log"));
+            let mut p = spawn(Path::new("/usr/bin/env"), vec![], log.clone(), threads).unwrap();
+            assert!(p.child.wait().unwrap().success());
+            let env = std::fs::read_to_string(&log).unwrap();
+            let lines: Vec<&str> = env.lines().collect();
+            assert!(lines.contains(&"CANDLE_NUM_THREADS=1"), "{env}");
+            let rayon = lines
+                .iter()
+                .find_map(|l| l.strip_prefix("RAYON_NUM_THREADS="))
+                .map(str::to_string);
+            let want = if threads > 0 {
+                Some(threads.to_string())
+            } else {
+                inherited.clone()
+            };
+            assert_eq!(rayon, want, "{env}");
+        }
+    }
+
     #[test]
     fn the_tail_reads_whole_lines_once_and_survives_bytes_that_are_not_text() {
         let tmp = tempfile::tempdir().unwrap();
