@@ -187,7 +187,7 @@ impl Proc {
 
 /// Starts a fleet process with `threads` rayon threads (0: rayon's default, one per core)
 /// and candle's element-wise pool at one thread: that pool spin-waits for work, and beside
-/// other processes on the same cores its spinning took most of a core from the learner
+/// other processes on the same cores its spinning was a fifth of the learner's samples
 /// (docs/BENCHMARKS.md, "Threads of the fleet").
 fn spawn(exe: &Path, args: Vec<String>, log: PathBuf, threads: usize) -> Result<Proc, FleetError> {
     let file = std::fs::OpenOptions::new()

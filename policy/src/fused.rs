@@ -235,20 +235,43 @@ impl<'a> Strided<'a> {
     }
 }
 
-/// `dst = beta · a b` for a [m, k], b [k, n] and dst [m, n] with rows `dst_rs` apart: one
-/// gemm call on the views, as candle's batched matmul calls it, without copying the heads
-/// out first.
+/// `dst = beta · a b` for a [m, k], b [k, n] and dst [m, n] with rows `dst_rs` apart, on
+/// this thread: attention's per-head products on the views, as candle's batched matmul
+/// calls gemm, without copying the heads out first.
 #[inline(always)]
 fn matmul(
     dst: &mut [f32],
     dst_rs: usize,
     a: Strided<'_>,
     b: Strided<'_>,
-    (m, n, k): (usize, usize, usize),
+    dims: (usize, usize, usize),
     beta: f32,
 ) {
+    gemm_views(
+        (dst, dst_rs),
+        a,
+        b,
+        dims,
+        beta,
+        false,
+        gemm::Parallelism::None,
+    );
+}
+
+/// The one gemm call of the kernels: `dst (+)= beta · a b` on strided views (`accumulate`
+/// adds to what dst holds instead of overwriting it).
+#[inline(always)]
+fn gemm_views(
+    (dst, dst_rs): (&mut [f32], usize),
+    a: Strided<'_>,
+    b: Strided<'_>,
+    (m, n, k): (usize, usize, usize),
+    beta: f32,
+    accumulate: bool,
+    threads: gemm::Parallelism,
+) {
     let fits = a.holds(m, k) && b.holds(k, n) && Strided::new(dst, dst_rs, 1).holds(m, n);
-    assert!(fits, "attention: a gemm view runs past its buffer");
+    assert!(fits, "a gemm view runs past its buffer");
     if m == 0 || n == 0 || k == 0 {
         return;
     }
@@ -262,19 +285,19 @@ fn matmul(
             dst.as_mut_ptr(),
             1,
             dst_rs as isize,
-            false,
+            accumulate,
             a.data.as_ptr(),
             a.cs as isize,
             a.rs as isize,
             b.data.as_ptr(),
             b.cs as isize,
             b.rs as isize,
-            0.0,
+            if accumulate { 1.0 } else { 0.0 },
             beta,
             false,
             false,
             false,
-            gemm::Parallelism::None,
+            threads,
         );
     }
 }
@@ -565,7 +588,7 @@ struct Linear;
 
 /// gemm's thread setting, as candle's matmul chooses it, read once: candle's
 /// `get_num_threads` reads the environment (and, without `RAYON_NUM_THREADS`, the CPU
-/// mask) on every call, a few percent of a learner's time at these matrix sizes.
+/// mask) on every call: 7.5 % of a learner's samples at these matrix sizes.
 fn parallelism() -> gemm::Parallelism {
     static THREADS: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
     match *THREADS.get_or_init(candle_core::utils::get_num_threads) {
@@ -609,33 +632,9 @@ impl CustomOp3 for Linear {
         for _ in 0..m {
             y.extend_from_slice(b);
         }
-        if m > 0 && n > 0 && k > 0 {
-            // SAFETY: y is m×n row-major, x m×k row-major, W n×k row-major read as its k×n
-            // transpose (row stride 1, column stride k); all lengths were checked above.
-            unsafe {
-                gemm::gemm(
-                    m,
-                    n,
-                    k,
-                    y.as_mut_ptr(),
-                    1,
-                    n as isize,
-                    true,
-                    x.as_ptr(),
-                    1,
-                    k as isize,
-                    w.as_ptr(),
-                    k as isize,
-                    1,
-                    1.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    parallelism(),
-                );
-            }
-        }
+        // W [n, k] read as its [k, n] transpose: row stride 1, column stride k.
+        let (xv, wt) = (Strided::new(x, k, 1), Strided::new(w, 1, k));
+        gemm_views((&mut y, n), xv, wt, (m, n, k), 1.0, true, parallelism());
         Ok((CpuStorage::F32(y), Shape::from(out)))
     }
 
@@ -732,7 +731,7 @@ pub(crate) mod composed {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::layers::tests::{random, rel_diff};
+    use crate::layers::tests::{diffs, random};
     use candle_core::{Device, Var};
 
     #[test]
@@ -745,32 +744,6 @@ mod tests {
         }
         assert!(worst < 3e-7, "relative error {worst}");
         assert!(exp_nonpositive(-1e30) >= 0.0 && exp_nonpositive(-1e30) < 1e-37);
-    }
-
-    /// Value and input gradient of a fused op against the composed one, for a fixed
-    /// weighting of the output.
-    fn compare_grad(
-        inputs: &[&Var],
-        fused: &Tensor,
-        composed: &Tensor,
-        what: &str,
-    ) -> (f32, Vec<f32>) {
-        let w = random(fused.dims(), 7);
-        let gf = (fused * &w).unwrap().sum_all().unwrap().backward().unwrap();
-        let gc = (composed * &w)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
-        let grads = inputs
-            .iter()
-            .map(|v| {
-                let (a, b) = (gf.get(v).expect(what), gc.get(v).expect(what));
-                rel_diff(a, b)
-            })
-            .collect();
-        (rel_diff(fused, composed), grads)
     }
 
     #[test]
@@ -788,7 +761,7 @@ mod tests {
             let v = Var::from_tensor(&random(&[n, s, d], 3)).unwrap();
             let fused = attention(&q, &k, &v, heads, causal).unwrap();
             let reference = composed::attention(&q, &k, &v, heads, causal).unwrap();
-            let (value, grads) = compare_grad(&[&q, &k, &v], &fused, &reference, "attention");
+            let (value, grads) = diffs(&[&q, &k, &v], &fused, &reference);
             assert!(value < 1e-5, "{n}x{l}x{s}x{d}: value differs by {value}");
             for (g, name) in grads.iter().zip(["q", "k", "v"]) {
                 assert!(
@@ -811,7 +784,7 @@ mod tests {
             let beta = Var::from_tensor(&random(&[d], 4)).unwrap();
             let fused = layer_norm(&x, &gamma, &beta, 1e-5).unwrap();
             let composed = candle_nn::ops::layer_norm_slow(&x, &gamma, &beta, 1e-5).unwrap();
-            let (value, grads) = compare_grad(&[&x, &gamma, &beta], &fused, &composed, "norm");
+            let (value, grads) = diffs(&[&x, &gamma, &beta], &fused, &composed);
             assert!(value < 1e-5, "{shape:?}: value differs by {value}");
             for (g, name) in grads.iter().zip(["x", "γ", "β"]) {
                 assert!(*g < 1e-4, "{shape:?}: gradient of {name} differs by {g}");
@@ -843,7 +816,7 @@ mod tests {
                 .unwrap()
                 .broadcast_add(&b)
                 .unwrap();
-            let (value, grads) = compare_grad(&[&x, &w, &b], &fused, &composed, "linear");
+            let (value, grads) = diffs(&[&x, &w, &b], &fused, &composed);
             assert!(value < 1e-5, "{m}x{k}x{n}: value differs by {value}");
             for (g, name) in grads.iter().zip(["x", "W", "b"]) {
                 assert!(*g < 1e-4, "{m}x{k}x{n}: gradient of {name} differs by {g}");

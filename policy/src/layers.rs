@@ -296,10 +296,10 @@ pub(crate) mod tests {
         diff.expect("diff") / scale.expect("scale").max(1e-12)
     }
 
-    /// A layer's output and the gradients of a fixed weighting of it with respect to its
-    /// input and every parameter, against the candle_nn layer on the same parameters.
-    fn compare(input: &Var, params: &VarMap, ours: &Tensor, theirs: &Tensor, what: &str) {
-        assert!(rel_diff(ours, theirs) < 1e-5, "{what}: forward differs");
+    /// How far `ours` is from `theirs` (relative, [`rel_diff`]) in value and in the gradient
+    /// of a fixed weighting of it with respect to each of `inputs`; shared by the kernels'
+    /// tests.
+    pub(crate) fn diffs(inputs: &[&Var], ours: &Tensor, theirs: &Tensor) -> (f32, Vec<f32>) {
         let w = random(ours.dims(), 99);
         let g_ours = (ours * &w).unwrap().sum_all().unwrap().backward().unwrap();
         let g_theirs = (theirs * &w)
@@ -308,12 +308,24 @@ pub(crate) mod tests {
             .unwrap()
             .backward()
             .unwrap();
+        let grads = inputs
+            .iter()
+            .map(|v| rel_diff(g_ours.get(v).unwrap(), g_theirs.get(v).unwrap()))
+            .collect();
+        (rel_diff(ours, theirs), grads)
+    }
+
+    /// A layer's output and the gradients of a fixed weighting of it with respect to its
+    /// input and every parameter, against the candle_nn layer on the same parameters.
+    fn compare(input: &Var, params: &VarMap, ours: &Tensor, theirs: &Tensor, what: &str) {
         let mut vars: Vec<(String, Var)> =
             params.data().lock().unwrap().clone().into_iter().collect();
         vars.push(("input".into(), input.clone()));
-        for (name, var) in vars {
-            let (a, b) = (g_ours.get(&var).unwrap(), g_theirs.get(&var).unwrap());
-            assert!(rel_diff(a, b) < 1e-4, "{what}: gradient of {name} differs");
+        let refs: Vec<&Var> = vars.iter().map(|(_, v)| v).collect();
+        let (value, grads) = diffs(&refs, ours, theirs);
+        assert!(value < 1e-5, "{what}: forward differs");
+        for ((name, _), g) in vars.iter().zip(grads) {
+            assert!(g < 1e-4, "{what}: gradient of {name} differs");
         }
     }
 
