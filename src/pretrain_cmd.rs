@@ -1,5 +1,7 @@
 //! `xnavdp pretrain`: imitation pretraining from the A* oracle (nominal robot only), then
-//! optional DAgger rounds (docs/METHOD.md, "DAgger"), resumable at round boundaries. The run
+//! optional DAgger rounds (docs/METHOD.md, "DAgger"), resumable from its last resume point
+//! (every round's end, every `--checkpoint-every` steps, at least every
+//! `resume_every_s` seconds). The run
 //! is `xnavdp_pretrain`; this file is its arguments and its progress output.
 
 use std::path::PathBuf;
@@ -28,8 +30,11 @@ pub struct PretrainArgs {
     /// Train on this expert dataset instead of generating one.
     #[arg(long)]
     data: Option<PathBuf>,
-    /// Continue the run of `--out` after its last finished round, with its own config,
-    /// checkpoint, optimiser state and data (`--dagger-rounds` may raise the round count).
+    /// Continue the run of `--out` where it stopped (its last resume point: a round's end,
+    /// a `--checkpoint-every` checkpoint, or the last of the saves every `resume_every_s`
+    /// seconds), with its own config, weights, optimiser state, data and minibatch stream,
+    /// to the same result as a run that never stopped (`--dagger-rounds` may raise the
+    /// round count).
     #[arg(long)]
     resume: bool,
     /// Override the preset's optimiser steps on the expert data (round 0).
@@ -60,8 +65,8 @@ pub struct PretrainArgs {
     seed: u64,
     /// Override any entry of the run's config, e.g. `--set train.batch=128` or
     /// `--set policy.d_model=96` (the value is TOML; repeatable; applied after the flags).
-    /// A resumed run accepts only `dagger.*` and `eval_episodes_per_scene`: what is done
-    /// stays as it was.
+    /// A resumed run accepts only `dagger.*`, `eval_episodes_per_scene` and
+    /// `resume_every_s`: what is done stays as it was.
     #[arg(long = "set", value_name = "PATH=VALUE")]
     overrides: Vec<String>,
     /// Start a new run from this checkpoint's weights and model config (a fresh optimiser
@@ -76,9 +81,18 @@ pub struct PretrainArgs {
 
 pub fn run(args: PretrainArgs) -> Result<()> {
     let files = RunFiles::new(&args.out);
-    let (mut config, rounds_done) = if args.resume {
+    let mut state = if args.resume {
         let state = RunState::read(&files)?;
-        (state.config, Some(state.rounds_done))
+        if args
+            .checkpoint_every
+            .is_some_and(|n| Some(n) != state.config.checkpoint_every)
+        {
+            bail!(
+                "--checkpoint-every: a resumed run keeps its segments ({:?}), which its minibatches depend on",
+                state.config.checkpoint_every
+            );
+        }
+        state
     } else {
         let mut c = RunConfig::preset(&args.preset)?;
         c.data.seed = args.seed;
@@ -103,8 +117,13 @@ pub fn run(args: PretrainArgs) -> Result<()> {
                 .1;
             c.init = Some(init.clone());
         }
-        (c, None)
+        if let Some(n) = args.checkpoint_every {
+            c.checkpoint_every = Some(n);
+        }
+        RunState::new(c)
     };
+    let resumed = args.resume;
+    let config = &mut state.config;
     // How the rounds still to come run may change on resume; what is done stays as it was.
     if let Some(r) = args.dagger_rounds {
         config.dagger.rounds = r;
@@ -118,10 +137,7 @@ pub fn run(args: PretrainArgs) -> Result<()> {
     if let Some(s) = args.dagger_share {
         config.dagger.share = s;
     }
-    if let Some(n) = args.checkpoint_every {
-        config.checkpoint_every = Some(n);
-    }
-    if rounds_done.is_some() && args.init.is_some() {
+    if resumed && args.init.is_some() {
         bail!("--init starts a new run; a resumed run continues from its own checkpoint");
     }
     for o in &args.overrides {
@@ -129,17 +145,19 @@ pub fn run(args: PretrainArgs) -> Result<()> {
         if config.init.is_some() && path.starts_with("policy.") {
             bail!("--set `{o}`: with --init the model is the checkpoint's");
         }
-        if rounds_done.is_some()
-            && !(path.starts_with("dagger.") || path == "eval_episodes_per_scene")
+        if resumed
+            && !(path.starts_with("dagger.")
+                || path == "eval_episodes_per_scene"
+                || path == "resume_every_s")
         {
             bail!(
-                "--set `{o}`: a resumed run keeps its data, model and schedule; only dagger.* and eval_episodes_per_scene may change"
+                "--set `{o}`: a resumed run keeps its data, model and schedule; only dagger.*, eval_episodes_per_scene and resume_every_s may change"
             );
         }
-        config = overrides::apply(&config, o)?;
+        *config = overrides::apply(config, o)?;
     }
     let report = Terminal::default();
-    let done = xnavdp_pretrain::run(&files, &config, rounds_done, &report)?;
+    let done = xnavdp_pretrain::run(&files, &state, &report)?;
     xnavdp_pretrain::curves::write_plots(&files)?;
     println!(
         "wrote {} (round {}, {} samples, {} steps), {:.0} s",

@@ -827,6 +827,100 @@ fn pretrain_runs_dagger_rounds_and_resumes_after_the_last_finished_one() {
 }
 
 #[test]
+fn pretrain_killed_within_a_round_resumes_to_the_weights_and_losses_of_a_run_that_never_stopped() {
+    let dir = tempfile::tempdir().unwrap();
+    // Segments of 40 steps; a resume point after every call of the trainer (25 steps) and at
+    // every segment's end, so the first one (step 25) lies within a segment's stream.
+    let pretrain = |out: &Path| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_xnavdp"));
+        c.args(["pretrain", "--out", out.to_str().unwrap()])
+            .args([
+                "--steps",
+                "60",
+                "--max-scenes",
+                "1",
+                "--episodes-per-scene",
+                "1",
+            ])
+            .args(["--dagger-rounds", "0", "--checkpoint-every", "40"])
+            .args(["--set", "resume_every_s=0"])
+            .env("RAYON_NUM_THREADS", "1")
+            .env("CANDLE_NUM_THREADS", "1");
+        c
+    };
+    let whole = dir.path().join("whole.safetensors");
+    let o = pretrain(&whole).output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+
+    let stopped = dir.path().join("stopped.safetensors");
+    let state = dir.path().join("stopped.pretrain/state.json");
+    let mut child = pretrain(&stopped)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    while !state.exists() {
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "ended before its first resume point"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let saved: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&state).unwrap()).unwrap();
+    let at = saved["partial"]["steps"].as_u64().unwrap();
+    assert!(
+        at == 25 || at == 40,
+        "stopped within the round, at step {at}"
+    );
+    assert!(!stopped.exists(), "killed before the round's end");
+
+    let o = xnavdp(&["pretrain", "--out", stopped.to_str().unwrap(), "--resume"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains(&format!("resuming round 0 at its step {at}")),
+        "{}",
+        stderr(&o)
+    );
+    // The same weights (the tensors after the header) and the same loss of every step.
+    let tensors = |path: &Path| {
+        let bytes = std::fs::read(path).unwrap();
+        let header = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+        bytes[8 + header..].to_vec()
+    };
+    assert!(
+        tensors(&stopped) == tensors(&whole),
+        "the resumed run's weights differ"
+    );
+    let losses = |out: &Path| std::fs::read_to_string(out.with_extension("loss.csv")).unwrap();
+    assert_eq!(losses(&stopped).lines().count(), 1 + 60);
+    assert_eq!(losses(&stopped), losses(&whole));
+    // The segment checkpoints are kept; the resume point is gone once the round is done.
+    let work: Vec<String> = std::fs::read_dir(dir.path().join("stopped.pretrain"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(
+        work.contains(&"round-000.step-000040.safetensors".to_string()),
+        "{work:?}"
+    );
+    assert!(!work.iter().any(|f| f.starts_with("resume-")), "{work:?}");
+    // A resumed run keeps its segments: the minibatches depend on them.
+    let o = xnavdp(&[
+        "pretrain",
+        "--out",
+        stopped.to_str().unwrap(),
+        "--resume",
+        "--checkpoint-every",
+        "7",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("keeps its segments"), "{}", stderr(&o));
+}
+
+#[test]
 fn probe_critic_reports_a_deterministic_ranking_and_the_filtering_score_alone_of_a_base() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let trained = root.join("checkpoints/xnavdp-tiny-gqrm.safetensors");

@@ -194,7 +194,8 @@ pub fn pretrain(
     progress: impl FnMut(usize, StepLoss),
 ) -> Result<Vec<StepLoss>, PretrainError> {
     let mut trainer = Pretrainer::new(policy, config.clone())?;
-    let losses = trainer.train(data, Draw::UNIFORM, config.steps, config.seed, progress)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
+    let losses = trainer.train(data, Draw::UNIFORM, config.steps, &mut rng, progress)?;
     policy.sync_ft_from_base()?;
     Ok(losses)
 }
@@ -257,7 +258,8 @@ impl<'a> Pretrainer<'a> {
     }
 
     /// `steps` more optimiser steps on `data`, samples drawn as `draw` says; samples,
-    /// diffusion steps and noise come from `seed`. Calls `progress(step, loss)` with the
+    /// diffusion steps and noise come from `rng` (calls of `n` and `m` steps on one stream
+    /// equal one call of `n + m`). Calls `progress(step, loss)` with the
     /// global step after each. The ft decoder is not synced (call
     /// [`Policy::sync_ft_from_base`] before using the policy).
     pub fn train(
@@ -265,7 +267,7 @@ impl<'a> Pretrainer<'a> {
         data: &Dataset,
         draw: Draw,
         steps: usize,
-        seed: u64,
+        rng: &mut ChaCha8Rng,
         mut progress: impl FnMut(usize, StepLoss),
     ) -> Result<Vec<StepLoss>, PretrainError> {
         let (policy, config) = (self.policy, &self.config);
@@ -282,14 +284,13 @@ impl<'a> Pretrainer<'a> {
             )));
         }
         let device = policy.device().clone();
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
         // The nominal robot: pretraining data is embodiment-blind (docs/METHOD.md,
         // Imitation pretraining).
         let ids = Tensor::zeros(config.batch, candle_core::DType::U32, &device)?;
         let mut losses = Vec::with_capacity(steps);
         for _ in 0..steps {
             let index: Vec<usize> = (0..config.batch)
-                .map(|_| draw.index(data.len(), &mut rng))
+                .map(|_| draw.index(data.len(), rng))
                 .collect();
             let batch = minibatch(data, &index, c.action_scale, &device)?;
             // A diffusion step per sample (one per batch made the loss jump between steps).
@@ -297,7 +298,7 @@ impl<'a> Pretrainer<'a> {
                 .map(|_| rng.random_range(0..c.diffusion_steps))
                 .collect();
             let noise: Vec<f32> = (0..batch.x0.elem_count())
-                .map(|_| standard_normal(&mut rng) as f32)
+                .map(|_| standard_normal(rng) as f32)
                 .collect();
             let eps = Tensor::from_vec(noise, batch.x0.shape(), &device)?;
             let x_k = policy.ddpm().add_noise_rows(&batch.x0, &eps, &ks)?;
@@ -637,6 +638,73 @@ mod tests {
                 .unwrap();
             assert_eq!(diff.to_scalar::<f32>().unwrap(), 0.0, "{name}");
         }
+    }
+
+    #[test]
+    fn training_continued_from_a_saved_state_and_stream_position_equals_one_go() {
+        let config = PolicyConfig::tiny();
+        let data = synthetic(8, &config);
+        let train = PretrainConfig {
+            steps: 6,
+            batch: 4,
+            warmup: 2,
+            ..Default::default()
+        };
+        let values = |policy: &Policy| -> Vec<(String, Vec<f32>)> {
+            let vars = policy.varmap().data().lock().unwrap();
+            let mut v: Vec<_> = vars
+                .iter()
+                .map(|(n, var)| {
+                    let t = var.as_tensor().flatten_all().unwrap();
+                    (n.clone(), t.to_vec1::<f32>().unwrap())
+                })
+                .collect();
+            v.sort_by(|a, b| a.0.cmp(&b.0));
+            v
+        };
+        let new = || Policy::new(config.clone(), &Device::Cpu).unwrap();
+        let whole = new();
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let all = Pretrainer::new(&whole, train.clone())
+            .unwrap()
+            .train(&data, Draw::UNIFORM, 6, &mut rng, |_, _| {})
+            .unwrap();
+        // Stopped after 2 steps; its weights, optimiser state and stream position go into
+        // a new policy, trainer and generator, as `--resume` does from its files.
+        let stopped = new();
+        let mut trainer = Pretrainer::new(&stopped, train.clone()).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let mut losses = trainer
+            .train(&data, Draw::UNIFORM, 2, &mut rng, |_, _| {})
+            .unwrap();
+        let (moments, t, step) = trainer.state();
+        let position = rng.get_word_pos();
+        let resumed = new();
+        {
+            let from = stopped.varmap().data().lock().unwrap();
+            let to = resumed.varmap().data().lock().unwrap();
+            for (name, var) in to.iter() {
+                var.set(from[name].as_tensor()).unwrap();
+            }
+        }
+        let mut trainer = Pretrainer::new(&resumed, train).unwrap();
+        trainer.load_state(&moments, t, step).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        rng.set_word_pos(position);
+        let mut steps = Vec::new();
+        losses.extend(
+            trainer
+                .train(&data, Draw::UNIFORM, 4, &mut rng, |s, _| steps.push(s))
+                .unwrap(),
+        );
+        assert_eq!(steps, [2, 3, 4, 5]);
+        assert_eq!(losses, all);
+        assert_eq!(values(&resumed), values(&whole));
+        assert_ne!(
+            values(&resumed),
+            values(&new()),
+            "training moved the weights"
+        );
     }
 
     /// `n` states of `m` candidates bent by a random amount each; the label prefers the

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
-use xnavdp_deploy::dagger::DaggerConfig;
+use xnavdp_deploy::dagger::{DaggerConfig, RoundStats};
 use xnavdp_env::dataset::DatasetConfig;
 use xnavdp_learner::pretrain::PretrainConfig;
 use xnavdp_policy::config::{ConfigError, PolicyConfig};
@@ -28,14 +28,63 @@ pub struct RunConfig {
     /// Steps between the within-round checkpoints (`--checkpoint-every`).
     #[serde(default)]
     pub checkpoint_every: Option<usize>,
+    /// Seconds between resume points within a round (the policy, the optimiser and the
+    /// position in the minibatch stream): a stopped run loses at most about this much.
+    #[serde(default = "default_resume_every_s")]
+    pub resume_every_s: f64,
+}
+
+fn default_resume_every_s() -> f64 {
+    300.0
 }
 
 #[derive(Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RunState {
     pub config: RunConfig,
-    /// Rounds finished (0 = the expert round), each with its checkpoint and data shard.
-    pub rounds_done: usize,
+    /// Rounds finished (0 = the expert round), each with its checkpoint and data shard;
+    /// none while the expert round trains.
+    #[serde(default)]
+    pub rounds_done: Option<usize>,
+    /// How far the next round got, when the run stopped within it.
+    #[serde(default)]
+    pub partial: Option<Partial>,
+}
+
+/// The last resume point of an unfinished round: `--resume` continues from it to the same
+/// weights and losses as a run that never stopped.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Partial {
+    /// Steps of the round taken.
+    pub steps: usize,
+    /// The run's steps taken (the resume point's name, `OUT.pretrain/resume-SSSSSS.*`).
+    pub step: usize,
+    /// Words drawn from the minibatch stream of the segment holding the next step.
+    pub stream_position: u128,
+    /// The round's rollout statistics (a DAgger round; its shard is on disk).
+    pub stats: RoundStats,
+}
+
+impl RunState {
+    /// A run that has done nothing yet.
+    pub fn new(config: RunConfig) -> RunState {
+        RunState {
+            config,
+            rounds_done: None,
+            partial: None,
+        }
+    }
+
+    /// Whether the run has anything to continue from.
+    pub fn is_fresh(&self) -> bool {
+        self.rounds_done.is_none() && self.partial.is_none()
+    }
+
+    /// The round the run continues with.
+    pub fn next_round(&self) -> usize {
+        self.rounds_done.map_or(0, |done| done + 1)
+    }
 }
 
 impl RunConfig {
@@ -85,6 +134,7 @@ impl RunConfig {
             expert_data: None,
             init: None,
             checkpoint_every: None,
+            resume_every_s: default_resume_every_s(),
         })
     }
 
@@ -106,6 +156,9 @@ impl RunConfig {
         if self.checkpoint_every == Some(0) {
             return Err(ConfigError::new("--checkpoint-every", "must be at least 1 step").into());
         }
+        if !(self.resume_every_s.is_finite() && self.resume_every_s >= 0.0) {
+            return Err(ConfigError::new("resume_every_s", "must be 0 or more seconds").into());
+        }
         Ok(())
     }
 }
@@ -113,7 +166,7 @@ impl RunConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::{RunFiles, RunState};
+    use crate::{Partial, RunFiles, RunState};
 
     #[test]
     fn presets_validate_and_bad_values_are_refused_before_anything_runs() {
@@ -134,6 +187,9 @@ mod tests {
             c.validate(),
             Err(RunError::Invalid(e)) if e.key == "--checkpoint-every"
         ));
+        let mut c = quick.clone();
+        c.resume_every_s = f64::NAN;
+        assert!(matches!(c.validate(), Err(RunError::Invalid(e)) if e.key == "resume_every_s"));
         let mut c = quick;
         c.dagger.rounds = 1;
         c.dagger.beta = 2.0;
@@ -155,14 +211,40 @@ mod tests {
             }
             other => panic!("expected NothingToResume, got {:?}", other.err()),
         }
+        let partial = Partial {
+            steps: 25,
+            step: 5025,
+            // Beyond u64: the position is a u128 and must survive JSON.
+            stream_position: u128::from(u64::MAX) + 7,
+            stats: RoundStats {
+                episodes: 3,
+                ..RoundStats::default()
+            },
+        };
         let state = RunState {
             config: RunConfig::preset("paper").unwrap(),
-            rounds_done: 2,
+            rounds_done: Some(2),
+            partial: Some(partial.clone()),
         };
         state.write(&files).unwrap();
         let back = RunState::read(&files).unwrap();
-        assert_eq!(back.rounds_done, 2);
+        assert_eq!((back.rounds_done, back.next_round()), (Some(2), 3));
+        assert_eq!(back.partial, Some(partial));
         assert_eq!(back.config.dagger.rounds, state.config.dagger.rounds);
+        // A state written before resume points existed: a number of rounds, no partial round.
+        let mut old: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(files.state()).unwrap()).unwrap();
+        old["rounds_done"] = 1.into();
+        old.as_object_mut().unwrap().remove("partial");
+        old["config"]
+            .as_object_mut()
+            .unwrap()
+            .remove("resume_every_s");
+        std::fs::write(files.state(), old.to_string()).unwrap();
+        let back = RunState::read(&files).unwrap();
+        assert_eq!((back.rounds_done, back.partial), (Some(1), None));
+        assert_eq!(back.config.resume_every_s, 300.0);
+        assert!(RunState::new(back.config).is_fresh());
         std::fs::write(files.state(), "{\"rounds_done\": \"two\"}").unwrap();
         assert!(matches!(
             RunState::read(&files),

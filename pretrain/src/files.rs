@@ -43,6 +43,14 @@ impl RunFiles {
         self.work
             .join(format!("round-{round:03}.optim.safetensors"))
     }
+    /// A resume point after `step` steps of the run: the policy, and the optimiser beside it.
+    pub fn resume_point(&self, step: usize) -> (PathBuf, PathBuf) {
+        (
+            self.work.join(format!("resume-{step:06}.safetensors")),
+            self.work
+                .join(format!("resume-{step:06}.optim.safetensors")),
+        )
+    }
     pub fn losses(&self) -> PathBuf {
         self.out.with_extension("loss.csv")
     }

@@ -6,7 +6,8 @@
 //!
 //! Files, for `--out OUT.safetensors`: the checkpoint, the expert data
 //! `OUT.data.safetensors`, `OUT.loss.csv` and `OUT.rounds.csv`, and `OUT.pretrain/` with
-//! each round's data shard, policy, optimiser state and `state.json`.
+//! each round's data shard, policy, optimiser state and `state.json`, and the last resume
+//! point of an unfinished round (`resume-SSSSSS.*`, at least every `resume_every_s`).
 
 pub mod config;
 pub mod curves;
@@ -15,7 +16,7 @@ pub mod files;
 pub mod run;
 pub mod score_fit;
 
-pub use config::{RunConfig, RunState};
+pub use config::{Partial, RunConfig, RunState};
 pub use error::RunError;
 pub use files::RunFiles;
 pub use run::{Report, Step, Summary, run};

@@ -21,12 +21,18 @@ impl FileError {
     }
 }
 
-/// Writes `text` to `path`, creating its folder first.
+/// Writes `text` to `path`, creating its folder first, through a temporary file beside it
+/// and a rename: a process stopped while writing leaves the old file or the new one, never
+/// a part (a run's state must survive a kill).
 pub fn write_file(path: &Path, text: &str) -> Result<(), FileError> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(FileError::on("create", dir))?;
     }
-    std::fs::write(path, text).map_err(FileError::on("write", path))
+    let mut partial = path.as_os_str().to_owned();
+    partial.push(".partial");
+    let partial = PathBuf::from(partial);
+    std::fs::write(&partial, text).map_err(FileError::on("write", &partial))?;
+    std::fs::rename(&partial, path).map_err(FileError::on("write", path))
 }
 
 /// Appends `text` to `path`, creating the file if it does not exist.
@@ -51,6 +57,14 @@ mod tests {
         write_file(&path, "x\n").unwrap();
         append_file(&path, "y\n").unwrap();
         assert_eq!(std::fs::read_to_string(&path).unwrap(), "x\ny\n");
+        // A rewrite replaces the whole file and leaves no temporary file behind.
+        write_file(&path, "z\n").unwrap();
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), "z\n");
+        let names: Vec<_> = std::fs::read_dir(path.parent().unwrap())
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(names, ["run.csv"]);
         // A file where a folder must be.
         let e = write_file(&path.join("under-a-file.txt"), "z").unwrap_err();
         assert_eq!(e.what, "create");
