@@ -6,12 +6,14 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use xnavdp_deploy::critic_probe::{self, ProbeConfig};
 use xnavdp_deploy::eval::{
-    EVAL_CANDIDATES, EvalConfig, OraclePlanner, Planner, first_scenes, report, run_episodes,
+    EVAL_CANDIDATES, EvalConfig, OraclePlanner, Planner, first_scenes, report, run_remaining,
 };
+use xnavdp_deploy::journal::Journal;
 use xnavdp_deploy::policy_planner::{ChunkScorer, Pick, PolicyPlanner};
 use xnavdp_deploy::rtc::RtcConfig;
 use xnavdp_deploy::trace::write_traces;
 use xnavdp_env::dataset::DatasetConfig;
+use xnavdp_policy::checkpoint::read_meta;
 use xnavdp_policy::load::{load_critic, load_policy};
 use xnavdp_scenes::RobotId;
 use xnavdp_scenes::split::Split;
@@ -58,8 +60,15 @@ pub struct EvalArgs {
     /// the actor update can use instead of a critic: privileged).
     #[arg(long, default_value = "filter", conflicts_with = "oracle")]
     pick: String,
+    /// Write the report here, and every scene × robot job as it finishes to the journal
+    /// beside it (JSON with the extension `jobs.jsonl`), from which `--resume` continues.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Continue the evaluation of `--json` that stopped before its end: the jobs in its
+    /// journal are kept, the others run; the report is the one a single run gives. The
+    /// other arguments must be the stopped evaluation's.
+    #[arg(long, requires = "json")]
+    resume: bool,
     #[arg(long)]
     markdown: Option<PathBuf>,
     /// Write a top-down PNG of every episode here: the robot's free space, the path it
@@ -139,7 +148,46 @@ pub fn run(args: EvalArgs) -> Result<()> {
         }
         None => first_scenes(config.split, config.scenes),
     };
-    let episodes = run_episodes(planner.as_ref(), &scenes, &config, &tell)?;
+    let (journal, done) = match &args.json {
+        Some(json) => {
+            let path = json.with_extension("jobs.jsonl");
+            let evaluation = serde_json::json!({
+                "config": config,
+                "method": method,
+                "checkpoint": match &args.checkpoint {
+                    Some(c) => Some(read_meta(c)?.content_hash),
+                    None => None,
+                },
+                "pick": args.pick,
+                "rtc": args.rtc,
+                "scenes": scenes.iter().map(|s| s.id.as_str()).collect::<Vec<_>>(),
+            });
+            let traces = args.trace.is_some();
+            if args.resume {
+                let (journal, done) = Journal::resume(&path, &evaluation, &scenes, traces)?;
+                eprintln!(
+                    "resuming: {} of {} jobs done in {}",
+                    done.len(),
+                    scenes.len() * config.robots.len(),
+                    path.display()
+                );
+                (Some(journal), done)
+            } else {
+                (
+                    Some(Journal::create(&path, &evaluation, &scenes, traces)?),
+                    Vec::new(),
+                )
+            }
+        }
+        None => (None, Vec::new()),
+    };
+    let record = |job: &_| -> Result<()> {
+        match &journal {
+            Some(j) => Ok(j.record(job)?),
+            None => Ok(()),
+        }
+    };
+    let episodes = run_remaining(planner.as_ref(), &scenes, &config, done, &record, &tell)?;
     let report = report(&scenes, &config, &episodes);
     let table = report.markdown(&method);
     println!("{table}");

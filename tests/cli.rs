@@ -465,6 +465,100 @@ fn mpc_tracks_a_chunk_file_and_rejects_bad_ones() {
 }
 
 #[test]
+fn eval_resumes_from_its_journal_without_running_the_finished_jobs_again() {
+    let dir = tempfile::tempdir().unwrap();
+    // With --trace, the journal keeps the episodes' traces for the resumed run's pictures.
+    let eval = |json: &Path, seed: &str, resume: bool| {
+        let trace = json.with_extension("trace");
+        let mut args = vec![
+            "eval",
+            "--trace",
+            trace.to_str().unwrap(),
+            "--oracle",
+            "--robots",
+            "dingo,g1",
+            "--episodes-per-scene",
+            "1",
+            "--scenes",
+            "1",
+            "--seed",
+            seed,
+            "--json",
+            json.to_str().unwrap(),
+        ];
+        if resume {
+            args.push("--resume");
+        }
+        xnavdp(&args)
+    };
+    let report = |json: &Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(json).unwrap()).unwrap()
+    };
+    let whole = dir.path().join("whole.json");
+    let o = eval(&whole, "3", false);
+    assert!(o.status.success(), "{}", stderr(&o));
+    // A header and one line per scene × robot job.
+    let journal = std::fs::read_to_string(dir.path().join("whole.jobs.jsonl")).unwrap();
+    let lines: Vec<&str> = journal.lines().collect();
+    assert_eq!(lines.len(), 1 + 4, "{journal}");
+
+    // Stopped after two jobs, killed while writing the third. The first job's episode is
+    // altered, so a report that shows the change read it rather than ran it again.
+    let mut first: serde_json::Value = serde_json::from_str(lines[1]).unwrap();
+    let success = first["outcomes"][0]["success"].as_bool().unwrap();
+    first["outcomes"][0]["success"] = (!success).into();
+    let stopped = dir.path().join("stopped.json");
+    let cut = &lines[3][..lines[3].len() / 2];
+    std::fs::write(
+        dir.path().join("stopped.jobs.jsonl"),
+        format!("{}\n{first}\n{}\n{cut}", lines[0], lines[2]),
+    )
+    .unwrap();
+    let o = eval(&stopped, "3", true);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("resuming: 2 of 4 jobs done"),
+        "{}",
+        stderr(&o)
+    );
+    let (a, b) = (report(&whole), report(&stopped));
+    let successes = |r: &serde_json::Value| r["overall"]["successes"].as_i64().unwrap();
+    assert_eq!(successes(&b) - successes(&a), if success { -1 } else { 1 });
+    // Everything the altered episode does not touch is the uninterrupted run's.
+    assert_eq!(a["robots"]["humanoid"], b["robots"]["humanoid"]);
+    assert_eq!(a["config"], b["config"]);
+    let resumed = std::fs::read_to_string(dir.path().join("stopped.jobs.jsonl")).unwrap();
+    assert_eq!(
+        resumed.lines().count(),
+        1 + 4,
+        "the cut line is replaced: {resumed}"
+    );
+    let pictures = |run: &str| std::fs::read_dir(dir.path().join(run)).unwrap().count();
+    assert_eq!((pictures("whole.trace"), pictures("stopped.trace")), (4, 4));
+
+    // Another evaluation's journal, and a damaged line, are refused with what they are.
+    let o = eval(&stopped, "4", true);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("journal of another evaluation"),
+        "{}",
+        stderr(&o)
+    );
+    let broken = format!("{}\n{{\"scene\": 7}}\n{}\n", lines[0], lines[2]);
+    std::fs::write(dir.path().join("stopped.jobs.jsonl"), broken).unwrap();
+    let o = eval(&stopped, "3", true);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("stopped.jobs.jsonl line 2"),
+        "{}",
+        stderr(&o)
+    );
+    let o = eval(&dir.path().join("never.json"), "3", true);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("never.jobs.jsonl"), "{}", stderr(&o));
+}
+
+#[test]
 fn eval_writes_the_paper_table_for_the_oracle() {
     let dir = tempfile::tempdir().unwrap();
     let (json, md) = (dir.path().join("eval.json"), dir.path().join("eval.md"));

@@ -204,20 +204,44 @@ pub fn run_episodes(
     config: &EvalConfig,
     progress: Progress<'_>,
 ) -> Result<Vec<SceneEpisodes>, EnvError> {
+    run_remaining(planner, scenes, config, Vec::new(), &|_| Ok(()), progress)
+}
+
+/// [`run_episodes`] without running again the jobs of `done` (a stopped evaluation's,
+/// from its [`crate::journal::Journal`]), calling `finished` with every job that ends,
+/// from whichever thread ran it: the same episodes, in the same order, as one run, since
+/// a job's episodes depend only on the config and the job.
+pub fn run_remaining<E: From<EnvError> + Send>(
+    planner: &dyn Planner,
+    scenes: &[split::SceneEntry],
+    config: &EvalConfig,
+    done: Vec<SceneEpisodes>,
+    finished: &(dyn Fn(&SceneEpisodes) -> Result<(), E> + Sync),
+    progress: Progress<'_>,
+) -> Result<Vec<SceneEpisodes>, E> {
     use rayon::prelude::*;
     if config.episodes_per_scene == 0 || config.robots.is_empty() || scenes.is_empty() {
         return Err(EnvError::Config(
             "evaluation needs at least one episode, robot and scene".into(),
-        ));
+        )
+        .into());
     }
-    let jobs: Vec<(usize, RobotId)> = (0..scenes.len())
+    let order =
+        |scene: usize, robot: RobotId| (scene, config.robots.iter().position(|&r| r == robot));
+    let all: Vec<(usize, RobotId)> = (0..scenes.len())
         .flat_map(|k| config.robots.iter().map(move |&r| (k, r)))
         .collect();
+    let jobs: Vec<(usize, RobotId)> = all
+        .iter()
+        .copied()
+        .filter(|&(k, r)| !done.iter().any(|d| (d.scene, d.robot) == (k, r)))
+        .collect();
     let forks: Vec<Box<dyn Planner>> = jobs.iter().map(|_| planner.fork()).collect();
-    let counter = JobCounter::new(jobs.len(), progress);
-    jobs.into_par_iter()
+    let counter = JobCounter::new(all.len(), progress).after(all.len() - jobs.len());
+    let ran: Vec<SceneEpisodes> = jobs
+        .into_par_iter()
         .zip(forks)
-        .map(|((k, robot), mut planner)| {
+        .map(|((k, robot), mut planner)| -> Result<SceneEpisodes, E> {
             let env_config = EnvConfig {
                 envs: config.episodes_per_scene,
                 render_depth: planner.needs_depth(),
@@ -231,14 +255,23 @@ pub fn run_episodes(
                 &[Embodiment::builtin(robot)],
             )?;
             let outcomes = run_first_episodes(&mut env, config.latency_s, |env| planner.plan(env))?;
-            counter.finished_one();
-            Ok(SceneEpisodes {
+            let job = SceneEpisodes {
                 scene: k,
                 robot,
                 outcomes,
-            })
+            };
+            finished(&job)?;
+            counter.finished_one();
+            Ok(job)
         })
-        .collect()
+        .collect::<Result<_, E>>()?;
+    let mut episodes: Vec<SceneEpisodes> = done
+        .into_iter()
+        .filter(|d| all.contains(&(d.scene, d.robot)))
+        .chain(ran)
+        .collect();
+    episodes.sort_by_key(|e| order(e.scene, e.robot));
+    Ok(episodes)
 }
 
 /// The paper's table of `episodes` run on `scenes`.

@@ -4,6 +4,7 @@
 pub mod critic_probe;
 pub mod dagger;
 pub mod eval;
+pub mod journal;
 pub mod plan;
 pub mod policy_planner;
 pub mod rtc;

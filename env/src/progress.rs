@@ -23,6 +23,12 @@ impl<'a> JobCounter<'a> {
         }
     }
 
+    /// Counting on from `done` jobs finished before (a resumed command).
+    pub fn after(self, done: usize) -> JobCounter<'a> {
+        self.done.store(done, Ordering::Relaxed);
+        self
+    }
+
     pub fn finished_one(&self) {
         let done = self.done.fetch_add(1, Ordering::Relaxed) + 1;
         (self.progress)(done, self.total);

@@ -1,7 +1,7 @@
 //! Running every env of a [`VecEnv`] through its first episode with any planner: the loop
 //! shared by the oracle's report and the closed-loop evaluator.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use xnavdp_scenes::episode::Episode;
 
 use crate::frame::Frame;
@@ -9,7 +9,7 @@ use crate::reward::{RewardTerms, Termination};
 use crate::vec_env::{EnvError, VecEnv};
 
 /// One finished episode.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct EpisodeOutcome {
     pub success: bool,
     /// Success weighted by the geodesic shortest path (Anderson et al. 2018).
@@ -34,7 +34,7 @@ pub struct EpisodeOutcome {
 }
 
 /// An episode as driven, in world metres.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeTrace {
     /// The robot's position at every decision, then where it ended.
     pub path: Vec<[f64; 2]>,
