@@ -535,6 +535,23 @@ fn eval_resumes_from_its_journal_without_running_the_finished_jobs_again() {
     );
     let pictures = |run: &str| std::fs::read_dir(dir.path().join(run)).unwrap().count();
     assert_eq!((pictures("whole.trace"), pictures("stopped.trace")), (4, 4));
+    // Killed after a whole record but before its newline: the record counts, the next
+    // one starts on a line of its own.
+    let later = dir.path().join("later.json");
+    std::fs::write(
+        dir.path().join("later.jobs.jsonl"),
+        format!("{}\n{}", lines[0], lines[1]),
+    )
+    .unwrap();
+    let o = eval(&later, "3", true);
+    assert!(
+        stderr(&o).contains("resuming: 1 of 4 jobs done"),
+        "{}",
+        stderr(&o)
+    );
+    assert_eq!(report(&later), a);
+    let journal = std::fs::read_to_string(dir.path().join("later.jobs.jsonl")).unwrap();
+    assert_eq!(journal.lines().count(), 1 + 4, "{journal}");
 
     // Another evaluation's journal, and a damaged line, are refused with what they are.
     let o = eval(&stopped, "4", true);

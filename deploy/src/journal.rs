@@ -181,6 +181,10 @@ impl Journal {
             .map_err(io("open"))?;
         file.set_len(whole as u64).map_err(io("cut"))?;
         file.seek(SeekFrom::End(0)).map_err(io("open"))?;
+        // A whole record whose newline the kill cut off.
+        if !text[..whole].ends_with('\n') {
+            file.write_all(b"\n").map_err(io("append to"))?;
+        }
         Ok((Journal::open(path, file, scenes, traces), jobs))
     }
 
