@@ -129,6 +129,7 @@ impl Figure<'_> {
             .configure_mesh()
             .x_desc(self.x_label)
             .x_label_formatter(&|x| format!("{x:.0}"))
+            .y_label_formatter(&|y| tick(*y))
             .y_desc(self.y_label)
             .label_style(("sans-serif", 14))
             .axis_desc_style(("sans-serif", 16))
@@ -178,6 +179,21 @@ fn register_font() -> Result<(), PlotError> {
 }
 
 /// The index ranges of consecutive values that `keep` accepts.
+/// A y tick's label with three significant digits and no trailing zeros: a log axis's
+/// ticks (0.7, 0.3) come from powers of ten and print as 0.7000000000000001 otherwise.
+fn tick(v: f64) -> String {
+    if v == 0.0 || !v.is_finite() {
+        return format!("{v}");
+    }
+    let decimals = (2 - v.abs().log10().floor() as i32).clamp(0, 12) as usize;
+    let s = format!("{v:.decimals$}");
+    if s.contains('.') {
+        s.trim_end_matches('0').trim_end_matches('.').to_string()
+    } else {
+        s
+    }
+}
+
 fn runs(values: &[f64], keep: impl Fn(f64) -> bool) -> Vec<std::ops::Range<usize>> {
     let mut out = Vec::new();
     let mut start = None;
@@ -230,6 +246,22 @@ pub fn write_rgb(path: &Path, width: u32, height: u32, rgb: &[u8]) -> std::io::R
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn ticks_print_three_significant_digits() {
+        let got: Vec<String> = [
+            0.7000000000000001,
+            0.30000000000000004,
+            0.0123,
+            1500.0,
+            2.5,
+            0.0,
+        ]
+        .into_iter()
+        .map(tick)
+        .collect();
+        assert_eq!(got, ["0.7", "0.3", "0.0123", "1500", "2.5", "0"]);
+    }
 
     fn read_png(path: &Path) -> (u32, u32, Vec<u8>) {
         let decoder =
