@@ -70,9 +70,10 @@ impl SceneOrder {
 }
 
 /// The shipped pretrained base post-training starts from, relative to the repository
-/// (docs/RESULTS.md, seventh session; the post-training figures of earlier sessions started
-/// from `checkpoints/navdp-tiny.safetensors`).
-pub const SHIPPED_CHECKPOINT: &str = "checkpoints/navdp-tiny-onerun.safetensors";
+/// (docs/RESULTS.md, eighteenth session; the post-training figures of the eighth to the
+/// seventeenth sessions started from `checkpoints/navdp-tiny-onerun.safetensors`, earlier
+/// ones from `checkpoints/navdp-tiny.safetensors`).
+pub const SHIPPED_CHECKPOINT: &str = "checkpoints/navdp-tiny-2x.safetensors";
 
 impl TrainConfig {
     /// `paper`: docs/METHOD.md §2–§3 values. `quick`: the same algorithm scaled for a 2-core
