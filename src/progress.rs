@@ -1,5 +1,6 @@
 //! Progress of a long command: a bar with an ETA on a terminal, a line every 5 % in a log.
 
+use std::sync::OnceLock;
 use std::time::Instant;
 
 use indicatif::{ProgressBar, ProgressStyle};
@@ -8,6 +9,9 @@ pub struct Progress {
     bar: ProgressBar,
     what: String,
     start: Instant,
+    /// Jobs done before this process started (a resumed command): the estimate counts
+    /// only the rest.
+    before: OnceLock<usize>,
 }
 
 impl Progress {
@@ -25,18 +29,21 @@ impl Progress {
             bar,
             what: what.to_string(),
             start: Instant::now(),
+            before: OnceLock::new(),
         }
     }
 
     /// `done` of `total` jobs finished; each `done` comes once (from any thread).
     pub fn tell(&self, done: usize, total: usize) {
+        let before = *self.before.get_or_init(|| done.saturating_sub(1));
         self.bar.set_length(total as u64);
         self.bar.set_position(done as u64);
         if self.bar.is_hidden()
             && (done * 20 / total.max(1) > done.saturating_sub(1) * 20 / total.max(1))
         {
             let elapsed = self.start.elapsed().as_secs_f64();
-            let left = elapsed / done.max(1) as f64 * total.saturating_sub(done) as f64;
+            let ran = done.saturating_sub(before).max(1) as f64;
+            let left = elapsed / ran * total.saturating_sub(done) as f64;
             eprintln!(
                 "  {done}/{total} {} ({:.0} %), {elapsed:.0} s, about {left:.0} s left",
                 self.what,
