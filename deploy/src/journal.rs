@@ -50,6 +50,14 @@ pub enum JournalError {
     },
 }
 
+impl JournalError {
+    /// The error of an I/O call doing `what` on `path`, for `map_err`.
+    fn io(what: &'static str, path: &Path) -> impl FnOnce(std::io::Error) -> JournalError {
+        let path = path.to_path_buf();
+        move |source| JournalError::Io { what, path, source }
+    }
+}
+
 /// The first line: which evaluation the jobs belong to.
 #[derive(Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -88,10 +96,7 @@ impl Journal {
         scenes: &[SceneEntry],
         traces: bool,
     ) -> Result<Journal, JournalError> {
-        let io = |what| {
-            let path = path.to_path_buf();
-            move |source| JournalError::Io { what, path, source }
-        };
+        let io = |what| JournalError::io(what, path);
         let mut file = File::create(path).map_err(io("create"))?;
         let header = Header {
             format: FORMAT.into(),
@@ -111,10 +116,7 @@ impl Journal {
         scenes: &[SceneEntry],
         traces: bool,
     ) -> Result<(Journal, Vec<SceneEpisodes>), JournalError> {
-        let io = |what| {
-            let path = path.to_path_buf();
-            move |source| JournalError::Io { what, path, source }
-        };
+        let io = |what| JournalError::io(what, path);
         let text = std::fs::read_to_string(path).map_err(io("read"))?;
         let line_error = |line: usize, why: String| JournalError::Line {
             path: path.to_path_buf(),
@@ -209,14 +211,10 @@ impl Journal {
                 Vec::new()
             },
         };
-        let io = |source| JournalError::Io {
-            what: "append to",
-            path: self.path.clone(),
-            source,
-        };
-        let mut line = serde_json::to_string(&record).map_err(|e| io(e.into()))?;
+        let io = || JournalError::io("append to", &self.path);
+        let mut line = serde_json::to_string(&record).map_err(|e| io()(e.into()))?;
         line.push('\n');
         let mut file = self.file.lock().unwrap_or_else(|e| e.into_inner());
-        file.write_all(line.as_bytes()).map_err(io)
+        file.write_all(line.as_bytes()).map_err(io())
     }
 }
