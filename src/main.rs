@@ -3,7 +3,6 @@
 mod bench_cmd;
 mod env_cmd;
 mod eval_cmd;
-mod overrides;
 mod pretrain_cmd;
 mod progress;
 mod replay_cmd;

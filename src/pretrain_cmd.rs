@@ -10,10 +10,10 @@ use std::sync::Mutex;
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
+use xnavdp_policy::config::apply_override;
 use xnavdp_policy::load::read_model_config;
 use xnavdp_pretrain::{Report, RunConfig, RunFiles, RunState, Step};
 
-use crate::overrides;
 use crate::progress::Progress;
 
 #[derive(Args)]
@@ -154,7 +154,7 @@ pub fn run(args: PretrainArgs) -> Result<()> {
                 "--set `{o}`: a resumed run keeps its data, model and schedule; only dagger.*, eval_episodes_per_scene and resume_every_s may change"
             );
         }
-        *config = overrides::apply(config, o)?;
+        *config = apply_override(config, o)?;
     }
     let report = Terminal::default();
     let done = xnavdp_pretrain::run(&files, &state, &report)?;

@@ -216,33 +216,7 @@ fn generate(out: &Path, which: &str) -> Result<()> {
         "all" => vec![Split::Train, Split::Test],
         other => vec![other.parse::<Split>().map_err(anyhow::Error::msg)?],
     };
-    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
-    let entries: Vec<_> = splits.into_iter().flat_map(split::entries).collect();
-    let scenes = split::generate_all(&entries);
-    let mut index = Vec::with_capacity(entries.len());
-    for (entry, spec) in entries.iter().zip(&scenes) {
-        let file = format!("{}.json", entry.id);
-        write_file(&out.join(&file), &spec.to_json())?;
-        index.push(serde_json::json!({
-            "id": entry.id,
-            "split": entry.split,
-            "kind": entry.kind,
-            "seed": entry.seed,
-            "file": file,
-        }));
-    }
-    let index = serde_json::json!({
-        "format_version": xnavdp_scenes::spec::SCENE_FORMAT_VERSION,
-        "scenes": index,
-    });
-    write_file(
-        &out.join("index.json"),
-        &serde_json::to_string_pretty(&index)?,
-    )?;
-    println!(
-        "wrote {} scenes and index.json to {}",
-        entries.len(),
-        out.display()
-    );
+    let n = split::write_all(out, &splits)?;
+    println!("wrote {n} scenes and index.json to {}", out.display());
     Ok(())
 }

@@ -6,9 +6,9 @@ use std::path::PathBuf;
 use anyhow::Result;
 use clap::Args;
 use xnavdp_fleet::SHIPPED_CHECKPOINT;
+use xnavdp_policy::config::apply_override;
 use xnavdp_pretrain::score_fit::{self, ScoreFitRun, ScoreRunConfig};
 
-use crate::overrides;
 use crate::progress::Progress;
 
 #[derive(Args)]
@@ -36,7 +36,7 @@ pub fn run(args: ScoreArgs) -> Result<()> {
     let mut config = ScoreRunConfig::default();
     config.fit.seed = args.seed;
     for o in &args.overrides {
-        config = overrides::apply(&config, o)?;
+        config = apply_override(&config, o)?;
     }
     let progress = Progress::new("scenes");
     score_fit::fit(

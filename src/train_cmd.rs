@@ -7,6 +7,7 @@ use anyhow::{Context, Result};
 use clap::Args;
 use xnavdp_fleet::{RunFolder, TrainConfig};
 use xnavdp_learner::gqrm::Method;
+use xnavdp_policy::config::apply_override;
 use xnavdp_policy::perturb::PerturbConfig;
 
 #[derive(Args)]
@@ -120,7 +121,7 @@ fn new_config(args: &TrainArgs) -> Result<TrainConfig> {
         config.max_minutes = args.minutes;
     }
     for o in &args.overrides {
-        config = crate::overrides::apply(&config, o)?;
+        config = apply_override(&config, o)?;
     }
     Ok(config)
 }
@@ -150,39 +151,4 @@ pub fn train(args: TrainArgs) -> Result<()> {
         run.checkpoints().display()
     );
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn overrides_set_nested_values_and_refuse_unknown_paths_and_bad_values() {
-        let apply = crate::overrides::apply::<TrainConfig>;
-        let quick = TrainConfig::preset("quick").unwrap();
-        let c = [
-            "learner.actor.critic_only_updates=4",
-            "learner.actor.method = \"dpmd\"",
-            "actor.perturb.flip_prob=0",
-            "max_minutes=2.5",
-        ]
-        .iter()
-        .fold(quick.clone(), |c, o| apply(&c, o).unwrap());
-        assert_eq!(c.learner.actor.critic_only_updates, 4);
-        assert_eq!(c.learner.actor.method, Method::Dpmd);
-        assert_eq!(c.actor.perturb.flip_prob, 0.0);
-        assert_eq!(c.max_minutes, Some(2.5));
-        // A bare word is a string.
-        let c = apply(&quick, "learner.actor.method=sft").unwrap();
-        assert_eq!(c.learner.actor.method, Method::Sft);
-        for bad in [
-            "learner.actor.top_kk=3",
-            "learner.nothing.top_k=3",
-            "learner.actor.top_k=three",
-            "learner.actor.method=bogus",
-            "no-equals-sign",
-        ] {
-            assert!(apply(&quick, bad).is_err(), "{bad}");
-        }
-    }
 }

@@ -195,6 +195,36 @@ mod tests {
     use super::*;
 
     #[test]
+    fn overrides_set_nested_values_and_refuse_unknown_paths_and_bad_values() {
+        let apply = xnavdp_policy::config::apply_override::<TrainConfig>;
+        let quick = TrainConfig::preset("quick").unwrap();
+        let c = [
+            "learner.actor.critic_only_updates=4",
+            "learner.actor.method = \"dpmd\"",
+            "actor.perturb.flip_prob=0",
+            "max_minutes=2.5",
+        ]
+        .iter()
+        .fold(quick.clone(), |c, o| apply(&c, o).unwrap());
+        assert_eq!(c.learner.actor.critic_only_updates, 4);
+        assert_eq!(c.learner.actor.method, xnavdp_learner::gqrm::Method::Dpmd);
+        assert_eq!(c.actor.perturb.flip_prob, 0.0);
+        assert_eq!(c.max_minutes, Some(2.5));
+        // A bare word is a string.
+        let c = apply(&quick, "learner.actor.method=sft").unwrap();
+        assert_eq!(c.learner.actor.method, xnavdp_learner::gqrm::Method::Sft);
+        for bad in [
+            "learner.actor.top_kk=3",
+            "learner.nothing.top_k=3",
+            "learner.actor.top_k=three",
+            "learner.actor.method=bogus",
+            "no-equals-sign",
+        ] {
+            assert!(apply(&quick, bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
     fn two_actors_cover_both_scene_kinds_and_earlier_runs_keep_their_scenes() {
         use xnavdp_scenes::SceneKind;
         let quick = TrainConfig::preset("quick").unwrap();

@@ -3,6 +3,7 @@
 //! `Default` is a small model that trains and samples quickly on a CPU; the paper-scale sizes
 //! are a matter of changing `d_model`, `decoder_layers` and friends.
 
+use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 /// A config value no run can use: its dotted key and the rule it breaks. Every crate's
@@ -32,6 +33,43 @@ impl ConfigError {
             ..self
         }
     }
+}
+
+/// `config` with `PATH=VALUE` applied (the CLI's `--set`, for any config that round-trips
+/// through TOML): VALUE parses as TOML (a bare word is a string), PATH names a table entry;
+/// the result must still deserialize as a `T`.
+pub fn apply_override<T: Serialize + DeserializeOwned>(
+    config: &T,
+    assignment: &str,
+) -> Result<T, ConfigError> {
+    let refuse = |rule: String| ConfigError::new(format!("--set `{assignment}`"), rule);
+    let (path, value) = assignment
+        .split_once('=')
+        .ok_or_else(|| refuse("expected PATH=VALUE".into()))?;
+    let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(value.trim().to_string()));
+    let mut root = toml::Value::try_from(config)
+        .map_err(|e| refuse(format!("the config is not TOML: {e}")))?;
+    let keys: Vec<&str> = path.trim().split('.').collect();
+    let (last, parents) = keys
+        .split_last()
+        .filter(|(l, _)| !l.is_empty())
+        .ok_or_else(|| refuse("empty path".into()))?;
+    let mut table = &mut root;
+    for k in parents {
+        table = table
+            .get_mut(*k)
+            .filter(|t| t.is_table())
+            .ok_or_else(|| refuse(format!("the config has no table `{k}`")))?;
+    }
+    table
+        .as_table_mut()
+        .ok_or_else(|| refuse("not a table entry".into()))?
+        .insert((*last).to_string(), value);
+    root.try_into()
+        .map_err(|e: toml::de::Error| refuse(format!("does not give a valid config: {e}")))
 }
 
 /// Everything that can go wrong in the policy crate.

@@ -5,8 +5,9 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use crate::SceneError;
+use crate::files::{FileError, write_file};
 use crate::generate::generate;
-use crate::spec::{SceneKind, SceneSpec};
+use crate::spec::{SCENE_FORMAT_VERSION, SceneKind, SceneSpec};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -147,4 +148,25 @@ pub fn resolve(id_or_file: &str) -> Result<SceneSpec, SceneError> {
 pub fn generate_all(entries: &[SceneEntry]) -> Vec<SceneSpec> {
     use rayon::prelude::*;
     entries.par_iter().map(SceneEntry::generate).collect()
+}
+
+/// Writes every scene of `splits` as `out/ID.json` and their index (id, split, kind, seed,
+/// file) as `out/index.json`; returns the number of scenes.
+pub fn write_all(out: &Path, splits: &[Split]) -> Result<usize, FileError> {
+    let entries: Vec<SceneEntry> = splits.iter().flat_map(|&s| entries(s)).collect();
+    let mut index = Vec::with_capacity(entries.len());
+    for (entry, spec) in entries.iter().zip(generate_all(&entries)) {
+        let file = format!("{}.json", entry.id);
+        write_file(&out.join(&file), &spec.to_json())?;
+        index.push(serde_json::json!({
+            "id": entry.id,
+            "split": entry.split,
+            "kind": entry.kind,
+            "seed": entry.seed,
+            "file": file,
+        }));
+    }
+    let index = serde_json::json!({ "format_version": SCENE_FORMAT_VERSION, "scenes": index });
+    write_file(&out.join("index.json"), &format!("{index:#}"))?;
+    Ok(entries.len())
 }

@@ -1,7 +1,10 @@
 //! [`MpcSolver::Dense`](super::MpcSolver::Dense): condensed single shooting, the 2N × 2N
 //! Gauss-Newton Hessian JᵀQJ + R and a projected-Newton box QP (Bertsekas 1982), O(N³).
+//! The per-stage blocks are nalgebra's fixed-size matrices; the free set's dense Cholesky
+//! factor is faer's.
 
-use nalgebra::{Cholesky, DMatrix, DVector, Dyn};
+use faer::linalg::solvers::{Llt, Solve};
+use faer::{Col, Mat, Side};
 
 use super::dynamics::{half_cost, rollout, state_error};
 use super::linalg::{Mat2, Mat3, Mat32, Vec2, Vec3, clamp, dot, quadratic_form, symmetric};
@@ -128,7 +131,7 @@ pub(super) struct DenseScratch {
     /// The free set `factor` belongs to (refactored only when the free set changes).
     factored: Vec<usize>,
     /// Cholesky factor of H restricted to the free set.
-    factor: Option<Cholesky<f64, Dyn>>,
+    factor: Option<Llt<f64>>,
 }
 
 impl DenseScratch {
@@ -184,17 +187,16 @@ impl DenseScratch {
             let nf = self.free.len();
             if self.factor.is_none() || self.factored != self.free {
                 let free = &self.free;
-                let block = DMatrix::from_fn(nf, nf, |r, c| self.hessian[free[r] * dim + free[c]]);
+                let block = Mat::from_fn(nf, nf, |r, c| self.hessian[free[r] * dim + free[c]]);
                 // Not positive definite cannot happen with R > 0 unless numbers overflow.
-                self.factor = Cholesky::new(block);
+                self.factor = block.llt(Side::Lower).ok();
                 self.factored.clone_from(&self.free);
             }
             let Some(factor) = &self.factor else {
                 break;
             };
-            let mut newton =
-                DVector::from_iterator(nf, self.free.iter().map(|&i| -self.qp_gradient[i]));
-            factor.solve_mut(&mut newton);
+            let mut newton = Col::from_fn(nf, |r| -self.qp_gradient[self.free[r]]);
+            factor.solve_in_place(&mut newton);
             self.qp_direction.fill(0.0);
             for (&i, d) in self.free.iter().zip(newton.iter()) {
                 self.qp_direction[i] = *d;
