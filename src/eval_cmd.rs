@@ -15,11 +15,9 @@ use xnavdp_deploy::trace::write_traces;
 use xnavdp_env::dataset::DatasetConfig;
 use xnavdp_policy::checkpoint::read_meta;
 use xnavdp_policy::load::{load_critic, load_policy};
-use xnavdp_scenes::RobotId;
-use xnavdp_scenes::split::Split;
+use xnavdp_scenes::{RobotId, files::write_file, split::Split};
 
 use crate::progress::Progress;
-use xnavdp_scenes::files::write_file;
 
 #[derive(Args)]
 pub struct EvalArgs {
@@ -60,6 +58,9 @@ pub struct EvalArgs {
     /// the actor update can use instead of a critic: privileged).
     #[arg(long, default_value = "filter", conflicts_with = "oracle")]
     pick: String,
+    /// Samples per decision that `--pick` chooses among (NavDP's best of N).
+    #[arg(long, default_value_t = EVAL_CANDIDATES, conflicts_with = "oracle")]
+    candidates: usize,
     /// Write the report here, and every scene × robot job as it finishes to the journal
     /// beside it (JSON with the extension `jobs.jsonl`), from which `--resume` continues.
     #[arg(long)]
@@ -82,6 +83,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let robots = RobotId::parse_list(&args.robots)?;
     if !(args.latency.is_finite() && args.latency > 0.0) {
         bail!("--latency must be positive, got {}", args.latency);
+    }
+    if !(1..=256).contains(&args.candidates) {
+        bail!("--candidates must be 1 to 256, got {}", args.candidates);
     }
     // Before minutes of episodes, not after.
     if let Some(dir) = &args.trace {
@@ -110,14 +114,14 @@ pub fn run(args: EvalArgs) -> Result<()> {
                 _ => None,
             };
             let mut planner =
-                PolicyPlanner::new(policy, EVAL_CANDIDATES, args.seed).with_pick(pick);
+                PolicyPlanner::new(policy, args.candidates, args.seed).with_pick(pick);
             if let Some(critic) = critic {
                 planner = planner.with_critic(critic);
             }
             if args.rtc {
                 planner = planner.with_rtc(RtcConfig::default());
             }
-            let selection = pick.describe(EVAL_CANDIDATES);
+            let selection = pick.describe(args.candidates);
             let method = format!(
                 "policy {}{} ({selection})",
                 path.display(),

@@ -843,13 +843,33 @@ fn pretrain_writes_data_checkpoint_and_loss_curve_and_can_rerun_from_the_data() 
         "1",
         "--robots",
         "go2",
+        "--candidates",
+        "3",
         "--json",
         json.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("(best of 3 samples by its filtering score)"),
+        "{}",
+        stderr(&o)
+    );
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(v["overall"]["episodes"], 2);
+    let none = xnavdp(&[
+        "eval",
+        "--checkpoint",
+        out.to_str().unwrap(),
+        "--candidates",
+        "0",
+    ]);
+    assert_eq!(none.status.code(), Some(1));
+    assert!(
+        stderr(&none).contains("--candidates must be 1 to 256, got 0"),
+        "{}",
+        stderr(&none)
+    );
     let o = xnavdp(&[
         "pretrain",
         "--preset",
