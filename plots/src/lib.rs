@@ -178,7 +178,6 @@ fn register_font() -> Result<(), PlotError> {
     if ok { Ok(()) } else { Err(PlotError::Font) }
 }
 
-/// The index ranges of consecutive values that `keep` accepts.
 /// A y tick's label with three significant digits and no trailing zeros: a log axis's
 /// ticks (0.7, 0.3) come from powers of ten and print as 0.7000000000000001 otherwise.
 fn tick(v: f64) -> String {
@@ -194,6 +193,7 @@ fn tick(v: f64) -> String {
     }
 }
 
+/// The index ranges of consecutive values that `keep` accepts.
 fn runs(values: &[f64], keep: impl Fn(f64) -> bool) -> Vec<std::ops::Range<usize>> {
     let mut out = Vec::new();
     let mut start = None;
