@@ -54,8 +54,9 @@ pub struct EvalArgs {
     /// `progress` (the oracle's label on the map: privileged, how good the candidates are
     /// under a perfect selector), `reach` (the same label with its progress read one macro
     /// step along the chunk: privileged), `first` (no selection), `critic` (a training
-    /// run's critic: privileged when it reads the cost-to-go) or `cost-to-go` (the score
-    /// the actor update can use instead of a critic: privileged).
+    /// run's critic: privileged when it reads the cost-to-go), `cost-to-go` (the score
+    /// the actor update can use instead of a critic: privileged), `depth` (the label rule on
+    /// what the depth image shows: deployable) or `filter+depth` (the two scores summed).
     #[arg(long, default_value = "filter", conflicts_with = "oracle")]
     pick: String,
     /// Samples per decision that `--pick` chooses among (NavDP's best of N).

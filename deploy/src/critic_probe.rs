@@ -22,6 +22,7 @@ use xnavdp_policy::sample::sample;
 use xnavdp_scenes::RobotId;
 use xnavdp_scenes::split::Split;
 
+use crate::depth_score::DepthView;
 use crate::eval::first_scenes;
 use crate::policy_planner::{ChunkScorer, observation_batch, scorer_values};
 
@@ -50,6 +51,9 @@ pub struct ProbeReport {
     /// without a critic), and their filtering score.
     pub rho_q: Option<f64>,
     pub rho_filter: f64,
+    /// Spearman ρ between Δ and the depth score ([`crate::depth_score::DepthView::score`]),
+    /// the deployable selector read off the depth image.
+    pub rho_depth: f64,
     /// Spearman ρ between Δ and the label the filtering head is trained on
     /// ([`xnavdp_env::dataset::chunk_score`], on the map): how well the head could rank
     /// if it learned its label perfectly.
@@ -86,11 +90,13 @@ impl std::fmt::Display for ProbeReport {
         };
         writeln!(
             f,
-            "{} states: Spearman ρ(progress, Q) {}, ρ(progress, filtering score) {:.3} \
-             (the label at the chunk's end: {:.3}, one macro step along: {:.3})",
+            "{} states: Spearman ρ(progress, Q) {}, ρ(progress, filtering score) {:.3}, \
+             ρ(progress, depth score) {:.3} (the label at the chunk's end: {:.3}, one macro \
+             step along: {:.3})",
             self.states,
             opt(self.rho_q, 3),
             self.rho_filter,
+            self.rho_depth,
             self.rho_label,
             self.rho_label_reach
         )?;
@@ -166,6 +172,7 @@ pub fn path_length(chunk: &[[f64; 2]]) -> f64 {
 struct StateStats {
     rho_q: Option<f64>,
     rho_filter: Option<f64>,
+    rho_depth: Option<f64>,
     rho_label: Option<f64>,
     rho_label_reach: Option<f64>,
     oracle_above_q: Option<f64>,
@@ -193,6 +200,7 @@ fn report(states: &[StateStats], with_critic: bool) -> ProbeReport {
         states: states.len(),
         rho_q: with_critic.then(|| mean_defined(|s| s.rho_q)),
         rho_filter: mean_defined(|s| s.rho_filter),
+        rho_depth: mean_defined(|s| s.rho_depth),
         rho_label: mean_defined(|s| s.rho_label),
         rho_label_reach: mean_defined(|s| s.rho_label_reach),
         oracle_above_q: with_critic.then(|| mean_defined(|s| s.oracle_above_q)),
@@ -301,6 +309,7 @@ fn probe_env(
             .score(&memory, &x)
             .and_then(|t| Ok(t.to_vec1::<f32>()?))?;
         let reach = env.config().macro_reach_m();
+        let observations = env.observations();
         for i in 0..b {
             let (xy, yaw) = env.pose(i);
             let now = env.cost_to_goal(i);
@@ -345,9 +354,17 @@ fn probe_env(
                     .map(|l| l.into_iter().map(f64::from).collect())
             };
             let (labels, labels_reach) = (labels_at(None), labels_at(Some(reach)));
+            let (o, e) = (observations[i], env.embodiment(i));
+            let view = DepthView::new(&o.depth, e.intrinsics(), &e.body)
+                .map_err(|err| EnvError::Config(format!("depth score: {err}")))?;
+            let depth_scores: Vec<f64> = chunks[i][..n]
+                .iter()
+                .map(|ch| f64::from(view.score(o.goal.map(f64::from), ch, None)))
+                .collect();
             stats.push(StateStats {
                 rho_q: qs.as_ref().and_then(|qs| spearman(cand_progress, &qs[..n])),
                 rho_filter: spearman(cand_progress, &fs[..n]),
+                rho_depth: spearman(cand_progress, &depth_scores),
                 rho_label: labels.and_then(|l| spearman(cand_progress, &l)),
                 rho_label_reach: labels_reach.and_then(|l| spearman(cand_progress, &l)),
                 oracle_above_q: qs.as_ref().map(|qs| share_below(qs[n], &qs[..n])),

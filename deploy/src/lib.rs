@@ -3,6 +3,7 @@
 
 pub mod critic_probe;
 pub mod dagger;
+pub mod depth_score;
 pub mod eval;
 pub mod journal;
 pub mod plan;

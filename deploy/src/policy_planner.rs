@@ -4,6 +4,7 @@
 use std::sync::Arc;
 
 use candle_core::Tensor;
+use xnavdp_env::frame::Frame;
 use xnavdp_env::oracle::Oracle;
 use xnavdp_env::vec_env::{EnvError, VecEnv};
 use xnavdp_policy::config::PolicyError;
@@ -12,6 +13,7 @@ use xnavdp_policy::critic::TwinCritic;
 use xnavdp_policy::memory::Memory;
 use xnavdp_policy::model::Policy;
 
+use crate::depth_score::{DepthView, SeenMap};
 use crate::eval::Planner;
 use crate::plan::plan;
 use crate::rtc::{ChunkMemory, Pose2, RtcConfig, guidance};
@@ -37,6 +39,15 @@ pub enum Pick {
     /// The best by [`xnavdp_policy::cost_to_go::chunk_score`] on the cost-to-go patch, the
     /// privileged score the actor update can use instead of a critic: privileged.
     CostToGo,
+    /// The best by [`DepthView::score`]: the label rule on what the depth image shows, with
+    /// straight-line progress to the goal. Deployable: it reads only the policy's inputs.
+    Depth,
+    /// The best by the filtering score plus the depth score: deployable.
+    FilterDepth,
+    /// The best by the filtering label on a [`SeenMap`]: the obstacles the episode's depth
+    /// images showed, placed by the robot's pose (odometry), with geodesic progress around
+    /// them. Deployable with odometry.
+    SeenMap,
 }
 
 impl std::str::FromStr for Pick {
@@ -49,8 +60,12 @@ impl std::str::FromStr for Pick {
             "first" => Ok(Pick::First),
             "critic" => Ok(Pick::Critic),
             "cost-to-go" => Ok(Pick::CostToGo),
+            "depth" => Ok(Pick::Depth),
+            "filter+depth" => Ok(Pick::FilterDepth),
+            "seen-map" => Ok(Pick::SeenMap),
             other => Err(format!(
-                "unknown pick {other:?}: filter, progress, reach, first, critic or cost-to-go"
+                "unknown pick {other:?}: filter, progress, reach, first, critic, cost-to-go, \
+                 depth, filter+depth or seen-map"
             )),
         }
     }
@@ -72,9 +87,17 @@ impl Pick {
             Pick::CostToGo => {
                 format!("best of {n} samples by the cost-to-go patch's score: privileged")
             }
+            Pick::Depth => format!("best of {n} samples by the depth score"),
+            Pick::FilterDepth => {
+                format!("best of {n} samples by the filtering score plus the depth score")
+            }
+            Pick::SeenMap => format!("best of {n} samples by the label on the seen map"),
         }
     }
 }
+
+/// An episode as the planner tells episodes apart: its start and goal (world, m).
+type EpisodeKey = ([f64; 2], [f64; 2]);
 
 /// Samples `candidates` goal-conditioned chunks per env and executes the one the policy's
 /// filtering score rates highest (NavDP's selection among its own samples; see [`Pick`] for
@@ -92,6 +115,8 @@ pub struct PolicyPlanner {
     oracle: Oracle,
     /// Per env: the episode it is in (start, goal) and its chunk memory.
     memories: Vec<([f64; 2], [f64; 2], ChunkMemory)>,
+    /// Per env: the episode it is in and what its depth images showed ([`Pick::SeenMap`]).
+    seen: Vec<Option<(EpisodeKey, SeenMap)>>,
 }
 
 impl PolicyPlanner {
@@ -106,6 +131,7 @@ impl PolicyPlanner {
             critic: None,
             oracle: Oracle::new(),
             memories: Vec::new(),
+            seen: Vec::new(),
         }
     }
 
@@ -121,6 +147,7 @@ impl PolicyPlanner {
             critic: self.critic.clone(),
             oracle: Oracle::new(),
             memories: Vec::new(),
+            seen: Vec::new(),
         }
     }
 
@@ -316,6 +343,55 @@ impl Planner for PolicyPlanner {
                     })
                     .collect()
             }
+            Pick::Depth | Pick::FilterDepth => {
+                let learned = self.pick == Pick::FilterDepth;
+                let observations = env.observations();
+                (0..env.len())
+                    .map(|i| {
+                        let (o, e) = (observations[i], env.embodiment(i));
+                        let view = DepthView::new(&o.depth, e.intrinsics(), &e.body)
+                            .map_err(|err| EnvError::Config(format!("depth score: {err}")))?;
+                        let goal = o.goal.map(f64::from);
+                        let values: Vec<f32> = (0..self.candidates)
+                            .map(|j| {
+                                let depth = view.score(goal, &decision.candidate(i, j), None);
+                                depth + if learned { decision.values[i][j] } else { 0.0 }
+                            })
+                            .collect();
+                        let j = xnavdp_policy::perturb::argmax(&values).unwrap_or(0);
+                        Ok(decision.candidate(i, j))
+                    })
+                    .collect::<Result<_, EnvError>>()?
+            }
+            Pick::SeenMap => {
+                let observations = env.observations();
+                self.seen.resize_with(env.len(), || None);
+                let mut chosen = Vec::with_capacity(env.len());
+                for (i, slot) in self.seen.iter_mut().enumerate() {
+                    let (o, e) = (observations[i], env.embodiment(i));
+                    let episode = env.episode(i);
+                    let (p, yaw) = env.pose(i);
+                    let goal = Frame::new(p, yaw).to_world(o.goal.map(f64::from));
+                    let key = (episode.start, episode.goal);
+                    if slot.as_ref().is_some_and(|(k, _)| *k != key) {
+                        *slot = None;
+                    }
+                    let (_, map) =
+                        slot.get_or_insert_with(|| (key, SeenMap::around(p, goal, e.body)));
+                    let view = DepthView::new(&o.depth, e.intrinsics(), &e.body)
+                        .map_err(|err| EnvError::Config(format!("depth score: {err}")))?;
+                    map.observe(&view, p, yaw);
+                    let candidates: Vec<Vec<[f64; 2]>> = (0..self.candidates)
+                        .map(|j| decision.candidate(i, j))
+                        .collect();
+                    let j = map
+                        .labels(p, yaw, goal, &candidates)
+                        .and_then(|l| xnavdp_policy::perturb::argmax(&l))
+                        .unwrap_or(decision.best[i]);
+                    chosen.push(candidates[j].clone());
+                }
+                chosen
+            }
             Pick::Critic | Pick::CostToGo => {
                 let by_patch = PatchScore { scale };
                 let scorer: &dyn ChunkScorer = match (self.pick, &self.critic) {
@@ -401,6 +477,65 @@ mod tests {
         assert_eq!("progress".parse::<Pick>(), Ok(Pick::Progress));
         assert_eq!("reach".parse::<Pick>(), Ok(Pick::Reach));
         assert!("best".parse::<Pick>().is_err());
+    }
+
+    #[test]
+    fn the_depth_picks_run_the_candidate_their_depth_score_rates_highest() {
+        let policy = Policy::new(PolicyConfig::tiny(), &candle_core::Device::Cpu).unwrap();
+        let env = dingo_env(EnvConfig {
+            render_depth: true,
+            ..EnvConfig::default()
+        });
+        let (n, seed) = (8, 11);
+        let planner = PolicyPlanner::new(policy, n, seed);
+        let (depth, goals, ids) = observation_batch(&planner.policy, &env).unwrap();
+        let call_seed = seed.wrapping_mul(1_000_003).wrapping_add(1);
+        let decision = plan(
+            &planner.policy,
+            &depth,
+            Some(&goals),
+            &ids,
+            n,
+            call_seed,
+            None,
+        )
+        .unwrap();
+        for pick in [Pick::Depth, Pick::FilterDepth, Pick::SeenMap] {
+            let chosen = planner.fork_with(pick).plan(&env).unwrap();
+            for (i, chunk) in chosen.iter().enumerate() {
+                let (o, e) = (env.observations()[i], env.embodiment(i));
+                let view = DepthView::new(&o.depth, e.intrinsics(), &e.body).unwrap();
+                let goal = o.goal.map(f64::from);
+                let candidates: Vec<Vec<[f64; 2]>> =
+                    (0..n).map(|j| decision.candidate(i, j)).collect();
+                let values: Vec<f32> = match pick {
+                    Pick::SeenMap => {
+                        let (p, yaw) = env.pose(i);
+                        let world_goal = Frame::new(p, yaw).to_world(goal);
+                        let mut map = SeenMap::around(p, world_goal, e.body);
+                        map.observe(&view, p, yaw);
+                        map.labels(p, yaw, world_goal, &candidates).unwrap()
+                    }
+                    _ => candidates
+                        .iter()
+                        .zip(&decision.values[i])
+                        .map(|(c, v)| {
+                            let learned = if pick == Pick::FilterDepth { *v } else { 0.0 };
+                            view.score(goal, c, None) + learned
+                        })
+                        .collect(),
+                };
+                let best = xnavdp_policy::perturb::argmax(&values).unwrap();
+                assert_eq!(chunk, &candidates[best], "env {i}: {pick:?} {values:?}");
+            }
+        }
+        for (name, pick) in [
+            ("depth", Pick::Depth),
+            ("filter+depth", Pick::FilterDepth),
+            ("seen-map", Pick::SeenMap),
+        ] {
+            assert_eq!(name.parse::<Pick>(), Ok(pick));
+        }
     }
 
     #[test]

@@ -289,6 +289,26 @@ pub fn chunk_label(
     let metres = |cell| field.length_cells_at(cell).map(|l| l * g.resolution);
     let start = metres(g.cell_at(p)?)?;
     let frame = Frame::new(p, yaw);
+    Some(label_along(start, chunk, reach_m, |q| {
+        let cell = g
+            .cell_at(frame.to_world(q))
+            .filter(|&cell| map.is_free(cell))?;
+        let margin = f64::from(map.clearance_at(cell)) - map.body.footprint_radius;
+        Some((metres(cell)?, margin))
+    }))
+}
+
+/// The rule of [`chunk_label`] for any reading of the world: `at(q)` gives, for a robot-frame
+/// waypoint, the distance still to go from it and its margin over the footprint (m), or
+/// `None` where the robot does not fit; `start` is the distance to go from the robot. The
+/// map gives the privileged label, the depth image a deployable score
+/// (docs/METHOD.md, "Depth score").
+pub fn label_along(
+    start: f64,
+    chunk: &[[f64; 2]],
+    reach_m: Option<f64>,
+    mut at: impl FnMut([f64; 2]) -> Option<(f64, f64)>,
+) -> f32 {
     let mut reached = start;
     let mut closeness = 0.0;
     let mut valid = 0usize;
@@ -297,21 +317,13 @@ pub fn chunk_label(
     for q in chunk {
         arc += (q[0] - last[0]).hypot(q[1] - last[1]);
         last = *q;
-        let Some(cell) = g
-            .cell_at(frame.to_world(*q))
-            .filter(|&cell| map.is_free(cell))
-        else {
-            collided = true;
-            break;
-        };
-        let Some(l) = metres(cell) else {
+        let Some((to_go, margin)) = at(*q) else {
             collided = true;
             break;
         };
         if reach_m.is_none_or(|r| arc <= r) {
-            reached = l;
+            reached = to_go;
         }
-        let margin = f64::from(map.clearance_at(cell)) - map.body.footprint_radius;
         closeness += (1.0 - margin / NEAR_M).max(0.0);
         valid += 1;
     }
@@ -321,7 +333,7 @@ pub fn chunk_label(
     } else {
         1.0
     };
-    Some((progress - 2.0 * f64::from(u8::from(collided)) - 0.5 * near) as f32)
+    (progress - 2.0 * f64::from(u8::from(collided)) - 0.5 * near) as f32
 }
 
 /// The expert chunk and [`SCORE_CANDIDATES`] − 1 perturbations of it: turned away by
