@@ -453,6 +453,24 @@ mod tests {
         .unwrap()
     }
 
+    /// The decision a fresh fork of `planner` makes on its first call on `env` (the same
+    /// call seed, the same samples).
+    fn first_decision(planner: &PolicyPlanner, env: &VecEnv) -> crate::plan::Plan {
+        let (depth, goals, ids) = observation_batch(&planner.policy, env).unwrap();
+        let call_seed = planner.seed.wrapping_mul(1_000_003).wrapping_add(1);
+        let n = planner.candidates;
+        plan(
+            &planner.policy,
+            &depth,
+            Some(&goals),
+            &ids,
+            n,
+            call_seed,
+            None,
+        )
+        .unwrap()
+    }
+
     #[test]
     fn the_progress_pick_runs_the_candidate_the_oracle_labels_best() {
         let policy = Policy::new(PolicyConfig::tiny(), &candle_core::Device::Cpu).unwrap();
@@ -488,18 +506,7 @@ mod tests {
         });
         let (n, seed) = (8, 11);
         let planner = PolicyPlanner::new(policy, n, seed);
-        let (depth, goals, ids) = observation_batch(&planner.policy, &env).unwrap();
-        let call_seed = seed.wrapping_mul(1_000_003).wrapping_add(1);
-        let decision = plan(
-            &planner.policy,
-            &depth,
-            Some(&goals),
-            &ids,
-            n,
-            call_seed,
-            None,
-        )
-        .unwrap();
+        let decision = first_decision(&planner, &env);
         for pick in [Pick::Depth, Pick::FilterDepth, Pick::SeenMap] {
             let chosen = planner.fork_with(pick).plan(&env).unwrap();
             for (i, chunk) in chosen.iter().enumerate() {
@@ -552,19 +559,7 @@ mod tests {
         let planner = PolicyPlanner::new(policy, n, seed).with_critic(critic);
         assert!(planner.needs_cost_to_go());
         let chosen = planner.fork().plan(&env).unwrap();
-        // The decision the fork made: its first call's seed, the same samples.
-        let (depth, goals, ids) = observation_batch(&planner.policy, &env).unwrap();
-        let call_seed = seed.wrapping_mul(1_000_003).wrapping_add(1);
-        let decision = plan(
-            &planner.policy,
-            &depth,
-            Some(&goals),
-            &ids,
-            n,
-            call_seed,
-            None,
-        )
-        .unwrap();
+        let decision = first_decision(&planner, &env);
         let critic = planner.critic.as_ref().unwrap();
         for (i, chunk) in chosen.iter().enumerate() {
             let patch = &env.observations()[i].cost_to_go;
