@@ -355,8 +355,7 @@ fn probe_env(
             };
             let (labels, labels_reach) = (labels_at(None), labels_at(Some(reach)));
             let (o, e) = (observations[i], env.embodiment(i));
-            let view = DepthView::new(&o.depth, e.intrinsics(), &e.body)
-                .map_err(|err| EnvError::Config(format!("depth score: {err}")))?;
+            let view = DepthView::new(&o.depth, e.intrinsics(), &e.body)?;
             let depth_scores: Vec<f64> = chunks[i][..n]
                 .iter()
                 .map(|ch| f64::from(view.score(o.goal.map(f64::from), ch, None)))

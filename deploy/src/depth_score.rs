@@ -8,6 +8,7 @@
 use xnavdp_env::dataset::{chunk_label, label_along};
 use xnavdp_env::frame::Frame;
 use xnavdp_env::oracle::expert_grid;
+use xnavdp_env::vec_env::EnvError;
 use xnavdp_scenes::astar::CostToGo;
 use xnavdp_scenes::camera::Intrinsics;
 use xnavdp_scenes::grid::RESOLUTION_M;
@@ -31,6 +32,12 @@ pub enum DepthScoreError {
         width: u32,
         height: u32,
     },
+}
+
+impl From<DepthScoreError> for EnvError {
+    fn from(e: DepthScoreError) -> EnvError {
+        EnvError::Config(format!("depth score: {e}"))
+    }
 }
 
 /// What one depth image says about the space around the robot, in the robot frame at the

@@ -349,8 +349,7 @@ impl Planner for PolicyPlanner {
                 (0..env.len())
                     .map(|i| {
                         let (o, e) = (observations[i], env.embodiment(i));
-                        let view = DepthView::new(&o.depth, e.intrinsics(), &e.body)
-                            .map_err(|err| EnvError::Config(format!("depth score: {err}")))?;
+                        let view = DepthView::new(&o.depth, e.intrinsics(), &e.body)?;
                         let goal = o.goal.map(f64::from);
                         let values: Vec<f32> = (0..self.candidates)
                             .map(|j| {
@@ -378,8 +377,7 @@ impl Planner for PolicyPlanner {
                     }
                     let (_, map) =
                         slot.get_or_insert_with(|| (key, SeenMap::around(p, goal, e.body)));
-                    let view = DepthView::new(&o.depth, e.intrinsics(), &e.body)
-                        .map_err(|err| EnvError::Config(format!("depth score: {err}")))?;
+                    let view = DepthView::new(&o.depth, e.intrinsics(), &e.body)?;
                     map.observe(&view, p, yaw);
                     let candidates: Vec<Vec<[f64; 2]>> = (0..self.candidates)
                         .map(|j| decision.candidate(i, j))
