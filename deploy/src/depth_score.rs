@@ -108,11 +108,6 @@ impl<'a> DepthView<'a> {
         })
     }
 
-    /// How many obstacle cells the image holds.
-    pub fn obstacle_cells(&self) -> usize {
-        self.obstacles.len()
-    }
-
     /// The floor-plan positions (robot frame, m) of the obstacle cells.
     pub fn obstacles(&self) -> &[[f64; 2]] {
         &self.obstacles
@@ -289,7 +284,7 @@ mod tests {
     fn a_wall_seen_ahead_blocks_the_chunk_into_it_and_not_the_one_beside_it() {
         let (image, dingo) = dingo_image(&[WALL]);
         let view = DepthView::new(&image, dingo.intrinsics(), &dingo.body).unwrap();
-        assert!(view.obstacle_cells() > 10, "{}", view.obstacle_cells());
+        assert!(view.obstacles().len() > 10, "{}", view.obstacles().len());
         assert!((view.clearance([1.4, 0.0]) - 0.1).abs() < 0.06);
         let goal = [4.0, 0.0];
         let (into, beside) = (
@@ -310,7 +305,7 @@ mod tests {
     fn in_the_open_a_chunk_toward_the_goal_scores_above_one_that_turns_away() {
         let (image, dingo) = dingo_image(&[]);
         let view = DepthView::new(&image, dingo.intrinsics(), &dingo.body).unwrap();
-        assert_eq!(view.obstacle_cells(), 0);
+        assert!(view.obstacles().is_empty());
         let goal = [3.0, 1.0];
         let toward = view.score(goal, &straight(goal[1].atan2(goal[0])), None);
         assert!((toward - 1.0).abs() < 1e-3, "{toward}");
