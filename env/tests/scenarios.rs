@@ -352,7 +352,7 @@ fn an_episode_trace_holds_the_driven_path_and_world_frame_chunks() {
 
 #[test]
 fn the_privileged_patch_reads_the_cost_to_go_around_the_robot_only_when_asked() {
-    use xnavdp_policy::cost_to_go::{CELLS, lookup, point};
+    use xnavdp_policy::cost_to_go::{CELLS, LIMIT_M, lookup, point};
     let (start, goal) = ([2.0, 3.0], [5.0, 3.0]);
     let plain = env_with(RobotId::Dingo, 1, &[episode(start, 0.0, goal)]);
     assert!(plain.observations()[0].cost_to_go.is_empty());
@@ -389,4 +389,20 @@ fn the_privileged_patch_reads_the_cost_to_go_around_the_robot_only_when_asked() 
     assert!((-1.8..-1.4).contains(&ahead), "{ahead}");
     assert!((lookup(&away, [-1.5, 0.0]) - ahead).abs() < 0.15);
     assert!(lookup(&away, [1.5, 0.0]) > 1.4);
+
+    // 1.2 m ahead of a robot at x = 4.5 lies 0.2 m from the wall's face at x = 5.9, where
+    // Dingo (radius 0.3 m) does not fit: an obstacle (+3 m), though free floor lies 0.1 m
+    // nearer; 0.9 m ahead it fits, and the cell reads the path it saves or costs.
+    let config = EnvConfig {
+        cost_to_go_patch: true,
+        ..room_config(1)
+    };
+    let env = env_from(
+        config,
+        RobotId::Dingo,
+        &[episode([4.5, 3.0], 0.0, [3.0, 3.0])],
+    );
+    let patch = &env.observations()[0].cost_to_go;
+    assert_eq!(patch[12 * 17 + 8], LIMIT_M, "{}", patch[12 * 17 + 8]);
+    assert!(patch[11 * 17 + 8] < 2.0, "{}", patch[11 * 17 + 8]);
 }
