@@ -488,19 +488,30 @@ pub fn draw_groups(
     let device = policy.device();
     let (depth, goal) = observation(states, device)?;
     let embodiments: Vec<u32> = states.iter().map(|t| t.header.embodiment).collect();
+    // A candidate kept as drawn never reads its no-goal partner, so those are not sampled
+    // (half the sampling under `targets = "base"`); the goal samples' noise comes first in
+    // the draw, so they are the same chunks either way.
+    let keep_all = perturb.keep_prob >= 1.0;
+    let n_nogoal = if keep_all { 0 } else { c.samples };
     let s = sample(
         sampler,
         &depth,
         &goal,
         &embodiments,
         c.samples,
-        c.samples,
+        n_nogoal,
         seed,
     )?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x9e37_79b9);
+    let goal_chunks = chunks_of(&s.goal)?;
+    let nogoal_chunks = if keep_all {
+        goal_chunks.clone()
+    } else {
+        chunks_of(&s.nogoal)?
+    };
     let groups = perturbed_candidates(
-        &chunks_of(&s.goal)?,
-        &chunks_of(&s.nogoal)?,
+        &goal_chunks,
+        &nogoal_chunks,
         c.candidates,
         perturb,
         &mut rng,
@@ -1408,6 +1419,40 @@ mod tests {
         let current = ActorUpdate::new(&policy, anchored, none).unwrap();
         assert!(current.start.is_some());
         assert!(std::ptr::eq(current.sampler(&policy), &policy));
+    }
+
+    /// Kept-as-drawn candidates skip the no-goal samples and are the same chunks as a draw
+    /// with them (float noise of the smaller batch aside).
+    #[test]
+    fn kept_candidates_are_the_goal_samples_of_a_full_draw() {
+        let (policy, _, shard, gqrm) = base_targets_setup(0);
+        let states: Vec<&Transition> = shard
+            .sample(4, &mut ChaCha8Rng::seed_from_u64(9))
+            .into_iter()
+            .map(|x| x.transition)
+            .collect();
+        let (depth, goal) = observation(&states, policy.device()).unwrap();
+        let ids: Vec<u32> = states.iter().map(|t| t.header.embodiment).collect();
+        let full = sample(&policy, &depth, &goal, &ids, 8, 8, 7).unwrap();
+        let none = PerturbConfig::named("none").unwrap();
+        let kept = ActorUpdate::new(&policy, gqrm.clone(), none).unwrap();
+        let drawn = draw_groups(&policy, &policy, &states, &gqrm, &kept.perturb, 7).unwrap();
+        let scale = policy.config().action_scale;
+        let want: Vec<f32> = chunks_of(&full.goal)
+            .unwrap()
+            .iter()
+            .flatten()
+            .flat_map(|ch| network_units::<CHUNK_LEN>(ch, scale))
+            .flatten()
+            .collect();
+        let got = drawn.x0.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(got.len(), want.len());
+        let worst = got
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(worst < 1e-4, "largest difference {worst}");
     }
 
     /// `base_refresh = 3`: the start stays the first policy for three updates, is the
