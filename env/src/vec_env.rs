@@ -655,11 +655,12 @@ impl VecEnv {
                 let cost_to_go = if patch {
                     let map = &assets[&e.id].map;
                     let field = &slot.progress_field;
-                    // Where the robot does not fit reads as an obstacle, as in the filtering
-                    // label (docs/METHOD.md §3, "Privileged input"): the progress reward's
-                    // nearest reachable value would read such a cell as the floor beside it.
+                    // The field itself, infinite where the robot does not fit (its grid is
+                    // the robot's free space), so such a cell reads as an obstacle, as in the
+                    // filtering label (docs/METHOD.md §3, "Privileged input"): the progress
+                    // reward's nearest reachable value would read it as the floor beside it.
                     cost_to_go::patch(p, yaw, map.geometry().resolution, |q| {
-                        let cell = map.geometry().cell_at(q).filter(|&c| map.is_free(c));
+                        let cell = map.geometry().cell_at(q);
                         cell.and_then(|c| field.cost_at(c)).unwrap_or(f64::INFINITY)
                     })
                 } else {

@@ -489,8 +489,7 @@ pub fn draw_groups(
     let (depth, goal) = observation(states, device)?;
     let embodiments: Vec<u32> = states.iter().map(|t| t.header.embodiment).collect();
     // A candidate kept as drawn never reads its no-goal partner, so those are not sampled
-    // (half the sampling under `targets = "base"`); the goal samples' noise comes first in
-    // the draw, so they are the same chunks either way.
+    // (half the sampling under `targets = "base"`).
     let keep_all = perturb.keep_prob >= 1.0;
     let n_nogoal = if keep_all { 0 } else { c.samples };
     let s = sample(
@@ -1421,10 +1420,10 @@ mod tests {
         assert!(std::ptr::eq(current.sampler(&policy), &policy));
     }
 
-    /// Kept-as-drawn candidates skip the no-goal samples and are the same chunks as a draw
-    /// with them (float noise of the smaller batch aside).
+    /// Kept-as-drawn candidates are the sampler's goal samples of a draw without no-goal
+    /// samples, in order.
     #[test]
-    fn kept_candidates_are_the_goal_samples_of_a_full_draw() {
+    fn kept_candidates_are_the_goal_samples_of_a_draw_without_nogoal() {
         let (policy, _, shard, gqrm) = base_targets_setup(0);
         let states: Vec<&Transition> = shard
             .sample(4, &mut ChaCha8Rng::seed_from_u64(9))
@@ -1433,26 +1432,22 @@ mod tests {
             .collect();
         let (depth, goal) = observation(&states, policy.device()).unwrap();
         let ids: Vec<u32> = states.iter().map(|t| t.header.embodiment).collect();
-        let full = sample(&policy, &depth, &goal, &ids, 8, 8, 7).unwrap();
+        let goal_only = sample(&policy, &depth, &goal, &ids, 8, 0, 7).unwrap();
         let none = PerturbConfig::named("none").unwrap();
         let kept = ActorUpdate::new(&policy, gqrm.clone(), none).unwrap();
         let drawn = draw_groups(&policy, &policy, &states, &gqrm, &kept.perturb, 7).unwrap();
         let scale = policy.config().action_scale;
-        let want: Vec<f32> = chunks_of(&full.goal)
+        let want: Vec<f32> = chunks_of(&goal_only.goal)
             .unwrap()
             .iter()
             .flatten()
             .flat_map(|ch| network_units::<CHUNK_LEN>(ch, scale))
             .flatten()
             .collect();
-        let got = drawn.x0.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        assert_eq!(got.len(), want.len());
-        let worst = got
-            .iter()
-            .zip(&want)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0f32, f32::max);
-        assert!(worst < 1e-4, "largest difference {worst}");
+        assert_eq!(
+            drawn.x0.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            want
+        );
     }
 
     /// `base_refresh = 3`: the start stays the first policy for three updates, is the
