@@ -1137,7 +1137,8 @@ fn the_longer_trained_base_loads_with_its_provenance_and_drives() {
     drives(&ckpt, "dingo");
 }
 
-/// `ckpt` runs one closed-loop episode per scene kind with each of `robots`.
+/// `ckpt` runs one closed-loop episode per scene kind with each of `robots` (two samples per
+/// decision: the same inference path as eight, in half the time).
 fn drives(ckpt: &Path, robots: &str) {
     let o = xnavdp(&[
         "eval",
@@ -1147,6 +1148,8 @@ fn drives(ckpt: &Path, robots: &str) {
         "1",
         "--episodes-per-scene",
         "1",
+        "--candidates",
+        "2",
         "--robots",
         robots,
     ]);

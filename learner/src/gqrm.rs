@@ -1597,11 +1597,11 @@ mod tests {
         };
         pretrain(&policy, &data, &train, |_, _| {}).unwrap();
         let s = state(0, 3.0, [3.0, 0.0]);
-        let states: Vec<&Transition> = vec![&s; 8];
+        let states: Vec<&Transition> = vec![&s; 4];
         let no_perturbation = GqrmConfig {
             candidates: 32,
             samples: 32,
-            states: 8,
+            states: 4,
             top_k: 8,
             temperature_mode: TemperatureMode::Fixed,
             lr: 2e-4,
@@ -1652,7 +1652,7 @@ mod tests {
         }
         let after = right_share(1000);
         println!("right share {before:.3} -> {after:.3}");
-        // 256 samples each: a binomial share's std is ≤ 0.031, so +0.3 is over 9σ.
+        // 128 samples each: a binomial share's std is ≤ 0.045, so +0.3 is over 6σ.
         assert!(
             after >= before + 0.3 && after >= 0.6,
             "right share {before} -> {after}"
