@@ -352,7 +352,7 @@ fn an_episode_trace_holds_the_driven_path_and_world_frame_chunks() {
 
 #[test]
 fn the_privileged_patch_reads_the_cost_to_go_around_the_robot_only_when_asked() {
-    use xnavdp_policy::cost_to_go::{CELLS, LIMIT_M, lookup, point};
+    use xnavdp_policy::cost_to_go::{CELLS, LIMIT_M, SIDE, lookup, point};
     let (start, goal) = ([2.0, 3.0], [5.0, 3.0]);
     let plain = env_with(RobotId::Dingo, 1, &[episode(start, 0.0, goal)]);
     assert!(plain.observations()[0].cost_to_go.is_empty());
@@ -403,6 +403,7 @@ fn the_privileged_patch_reads_the_cost_to_go_around_the_robot_only_when_asked() 
         &[episode([4.5, 3.0], 0.0, [3.0, 3.0])],
     );
     let patch = &env.observations()[0].cost_to_go;
-    assert_eq!(patch[12 * 17 + 8], LIMIT_M, "{}", patch[12 * 17 + 8]);
-    assert!(patch[11 * 17 + 8] < 2.0, "{}", patch[11 * 17 + 8]);
+    let on_axis = |row: usize| patch[row * SIDE + SIDE / 2];
+    assert_eq!(on_axis(12), LIMIT_M, "{}", on_axis(12));
+    assert!(on_axis(11) < 2.0, "{}", on_axis(11));
 }

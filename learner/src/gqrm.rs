@@ -488,10 +488,9 @@ pub fn draw_groups(
     let device = policy.device();
     let (depth, goal) = observation(states, device)?;
     let embodiments: Vec<u32> = states.iter().map(|t| t.header.embodiment).collect();
-    // A candidate kept as drawn never reads its no-goal partner, so those are not sampled
-    // (half the sampling under `targets = "base"`).
-    let keep_all = perturb.keep_prob >= 1.0;
-    let n_nogoal = if keep_all { 0 } else { c.samples };
+    // Kept-as-drawn candidates leave the no-goal partners unread: half the sampling under
+    // `targets = "base"`.
+    let n_nogoal = if perturb.reads_nogoal() { c.samples } else { 0 };
     let s = sample(
         sampler,
         &depth,
@@ -503,14 +502,14 @@ pub fn draw_groups(
     )?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x9e37_79b9);
     let goal_chunks = chunks_of(&s.goal)?;
-    let nogoal_chunks = if keep_all {
-        goal_chunks.clone()
-    } else {
-        chunks_of(&s.nogoal)?
+    let nogoal_chunks = match n_nogoal {
+        0 => None,
+        _ => Some(chunks_of(&s.nogoal)?),
     };
+    // Without partners the goal samples stand in: the perturbation does not read them.
     let groups = perturbed_candidates(
         &goal_chunks,
-        &nogoal_chunks,
+        nogoal_chunks.as_ref().unwrap_or(&goal_chunks),
         c.candidates,
         perturb,
         &mut rng,

@@ -109,6 +109,12 @@ impl PerturbConfig {
         "fixed-lambda",
     ];
 
+    /// Whether a candidate can read its no-goal partner: not when every one is kept as
+    /// drawn ([`perturb`]'s first rule), so a caller need not sample the partners.
+    pub fn reads_nogoal(&self) -> bool {
+        self.keep_prob < 1.0
+    }
+
     /// Whether every probability lies in [0, 1] and the ranges are ordered.
     pub fn validate(&self) -> Result<(), ConfigError> {
         for (name, p) in [
@@ -346,6 +352,8 @@ mod tests {
             c
         };
         assert_eq!(perturb(&g, &n, &only(|c| c.keep_prob = 1.0), &mut rng), g);
+        assert!(!only(|c| c.keep_prob = 1.0).reads_nogoal());
+        assert!(only(|c| c.keep_prob = 0.99).reads_nogoal());
         assert_eq!(
             perturb(&g, &n, &only(|c| c.pure_nogoal_prob = 1.0), &mut rng),
             n
