@@ -13,6 +13,7 @@ use xnavdp_deploy::policy_planner::{ChunkScorer, Pick, PolicyPlanner};
 use xnavdp_deploy::rtc::RtcConfig;
 use xnavdp_deploy::trace::write_traces;
 use xnavdp_env::dataset::DatasetConfig;
+use xnavdp_env::embodiment::Embodiment;
 use xnavdp_policy::checkpoint::read_meta;
 use xnavdp_policy::load::{load_critic, load_policy};
 use xnavdp_scenes::{RobotId, files::write_file, split::Split};
@@ -78,6 +79,11 @@ pub struct EvalArgs {
     /// (black) and the goal (ring); the file name ends with the end cause.
     #[arg(long, value_name = "DIR")]
     trace: Option<PathBuf>,
+    /// Simulate a robot from this embodiment file (the format of `env/embodiments/*.toml`;
+    /// its `id` names the robot) instead of its shipped definition: a variant of a body,
+    /// camera mount, control step or drive. Repeatable, one file per robot.
+    #[arg(long, value_name = "FILE")]
+    embodiment: Vec<PathBuf>,
 }
 
 pub fn run(args: EvalArgs) -> Result<()> {
@@ -93,6 +99,13 @@ pub fn run(args: EvalArgs) -> Result<()> {
         std::fs::create_dir_all(dir)
             .with_context(|| format!("--trace: cannot create {}", dir.display()))?;
     }
+    let embodiments = args
+        .embodiment
+        .iter()
+        .map(|path| {
+            Embodiment::load(path).with_context(|| format!("--embodiment {}", path.display()))
+        })
+        .collect::<Result<Vec<_>>>()?;
     let config = EvalConfig {
         split: args.split.parse().map_err(anyhow::Error::msg)?,
         robots,
@@ -100,6 +113,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         scenes: args.scenes,
         latency_s: args.latency,
         seed: args.seed,
+        embodiments,
     };
     let (planner, method): (Box<dyn Planner>, String) = match &args.checkpoint {
         Some(path) => {
@@ -138,6 +152,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
         config.episodes_per_scene,
         config.split.as_str()
     );
+    for (e, path) in config.embodiments.iter().zip(&args.embodiment) {
+        eprintln!("{} from {}", e.id.as_str(), path.display());
+    }
     let progress = Progress::new("scene × robot jobs");
     let tell = |done, total| progress.tell(done, total);
     let scenes = match args.held_out_every {

@@ -692,6 +692,16 @@ fn eval_writes_the_paper_table_for_the_oracle() {
     ]);
     assert_eq!(bad.status.code(), Some(1));
     assert!(stderr(&bad).contains("control steps"), "{}", stderr(&bad));
+    // A user's embodiment file is checked before any episode runs, and named when bad.
+    let file = dir.path().join("dingo-variant.toml");
+    std::fs::write(&file, "id = \"dingo\"\nmass = -1.0\n").unwrap();
+    let bad = xnavdp(&["eval", "--oracle", "--embodiment", file.to_str().unwrap()]);
+    assert_eq!(bad.status.code(), Some(1));
+    assert!(
+        stderr(&bad).contains("--embodiment") && stderr(&bad).contains("dingo-variant.toml"),
+        "{}",
+        stderr(&bad)
+    );
     // The held-out train scenes of pretraining exist only on the train split.
     for split in ["test", "train"] {
         let every = if split == "test" { "8" } else { "0" };

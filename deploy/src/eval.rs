@@ -64,6 +64,12 @@ pub struct EvalConfig {
     /// it. A whole number of every robot's control steps (0.1 and 0.04 s).
     pub latency_s: f64,
     pub seed: u64,
+    /// Robots simulated from a user's embodiment file instead of their shipped definition
+    /// (`eval --embodiment FILE`), at most one per robot. Written into reports and
+    /// journals (so a resume with other files is refused), never read back from them:
+    /// a definition comes only from a file [`Embodiment::load`] checks.
+    #[serde(skip_serializing_if = "Vec::is_empty", skip_deserializing)]
+    pub embodiments: Vec<Embodiment>,
 }
 
 impl Default for EvalConfig {
@@ -75,7 +81,38 @@ impl Default for EvalConfig {
             scenes: None,
             latency_s: 0.4,
             seed: 0,
+            embodiments: Vec::new(),
         }
+    }
+}
+
+impl EvalConfig {
+    /// The definition `robot` is simulated with: the user's file, or the shipped one.
+    pub fn embodiment(&self, robot: RobotId) -> Embodiment {
+        self.embodiments
+            .iter()
+            .find(|e| e.id == robot)
+            .cloned()
+            .unwrap_or_else(|| Embodiment::builtin(robot))
+    }
+
+    /// Refuses two definitions of one robot, and a definition of a robot not evaluated.
+    fn check_embodiments(&self) -> Result<(), EnvError> {
+        for (i, e) in self.embodiments.iter().enumerate() {
+            if self.embodiments[..i].iter().any(|o| o.id == e.id) {
+                return Err(EnvError::Config(format!(
+                    "two embodiment definitions of {}",
+                    e.id.as_str()
+                )));
+            }
+            if !self.robots.contains(&e.id) {
+                return Err(EnvError::Config(format!(
+                    "an embodiment definition of {}, which is not among the robots evaluated",
+                    e.id.as_str()
+                )));
+            }
+        }
+        Ok(())
     }
 }
 
@@ -226,6 +263,7 @@ pub fn run_remaining<E: From<EnvError> + Send>(
         )
         .into());
     }
+    config.check_embodiments()?;
     let order =
         |scene: usize, robot: RobotId| (scene, config.robots.iter().position(|&r| r == robot));
     let all: Vec<(usize, RobotId)> = (0..scenes.len())
@@ -252,7 +290,7 @@ pub fn run_remaining<E: From<EnvError> + Send>(
             let mut env = VecEnv::new(
                 scenes[k].generate(),
                 env_config,
-                &[Embodiment::builtin(robot)],
+                &[config.embodiment(robot)],
             )?;
             let outcomes = run_first_episodes(&mut env, config.latency_s, |env| planner.plan(env))?;
             let job = SceneEpisodes {
@@ -464,6 +502,43 @@ mod tests {
         assert!(md.contains("| Method | Overall SR | Overall SPL | Wheeled Commercial SR |"));
         let json: serde_json::Value = serde_json::to_value(&a).unwrap();
         assert!(json["overall"]["sr"].as_f64().unwrap() <= 1.0);
+    }
+
+    #[test]
+    fn a_robot_runs_as_its_users_file_defines_it() {
+        let config = EvalConfig {
+            scenes: Some(1),
+            episodes_per_scene: 1,
+            robots: vec![RobotId::Dingo],
+            seed: 5,
+            ..EvalConfig::default()
+        };
+        let with = |e: Embodiment| EvalConfig {
+            embodiments: vec![e],
+            ..config.clone()
+        };
+        let shipped = oracle_table(&config).unwrap();
+        let dingo = Embodiment::builtin(RobotId::Dingo);
+        let same = oracle_table(&with(dingo.clone())).unwrap();
+        assert_eq!(same.failures, shipped.failures);
+        assert_eq!(same.overall, shipped.overall);
+        // A Dingo that can barely turn drives another episode than the shipped one.
+        let mut stiff = dingo.clone();
+        stiff.locomotion.max_yaw_rate = 0.02;
+        let other = oracle_table(&with(stiff)).unwrap();
+        assert_ne!(
+            (other.overall.spl, other.overall.successes),
+            (shipped.overall.spl, shipped.overall.successes)
+        );
+        let twice = EvalConfig {
+            embodiments: vec![dingo.clone(), dingo.clone()],
+            ..config.clone()
+        };
+        let e = oracle_table(&twice).unwrap_err().to_string();
+        assert!(e.contains("two embodiment definitions of dingo"), "{e}");
+        let go2 = with(Embodiment::builtin(RobotId::Go2));
+        let e = oracle_table(&go2).unwrap_err().to_string();
+        assert!(e.contains("go2, which is not among the robots"), "{e}");
     }
 
     #[test]
