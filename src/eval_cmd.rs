@@ -84,6 +84,12 @@ pub struct EvalArgs {
     /// camera mount, control step or drive. Repeatable, one file per robot.
     #[arg(long, value_name = "FILE")]
     embodiment: Vec<PathBuf>,
+    /// `ROBOT=M`: the policy sees through a virtual camera at forward offset M (m) from
+    /// ROBOT's base, with the real camera's height and pitch, drawn from the episode's last
+    /// depth images placed by odometry (docs/METHOD.md, "Virtual camera"), e.g.
+    /// `dingo=0.0`. Repeatable, one per robot.
+    #[arg(long, value_name = "ROBOT=M", conflicts_with = "oracle")]
+    virtual_camera: Vec<String>,
 }
 
 pub fn run(args: EvalArgs) -> Result<()> {
@@ -105,6 +111,11 @@ pub fn run(args: EvalArgs) -> Result<()> {
         .map(|path| {
             Embodiment::load(path).with_context(|| format!("--embodiment {}", path.display()))
         })
+        .collect::<Result<Vec<_>>>()?;
+    let virtual_cameras = args
+        .virtual_camera
+        .iter()
+        .map(|a| virtual_camera(a))
         .collect::<Result<Vec<_>>>()?;
     let config = EvalConfig {
         split: args.split.parse().map_err(anyhow::Error::msg)?,
@@ -136,9 +147,17 @@ pub fn run(args: EvalArgs) -> Result<()> {
             if args.rtc {
                 planner = planner.with_rtc(RtcConfig::default());
             }
+            let mut view = String::new();
+            for &(robot, forward_m) in &virtual_cameras {
+                planner = planner.with_virtual_camera(robot, forward_m);
+                view += &format!(
+                    ", {} sees a virtual camera {forward_m} m forward",
+                    robot.as_str()
+                );
+            }
             let selection = pick.describe(args.candidates);
             let method = format!(
-                "policy {}{} ({selection})",
+                "policy {}{} ({selection}{view})",
                 path.display(),
                 if args.rtc { " + RTC" } else { "" }
             );
@@ -224,6 +243,22 @@ pub fn run(args: EvalArgs) -> Result<()> {
         eprintln!("wrote {n} episode pictures to {}", dir.display());
     }
     Ok(())
+}
+
+/// One `--virtual-camera ROBOT=M`.
+fn virtual_camera(arg: &str) -> Result<(RobotId, f64)> {
+    let usage =
+        || format!("--virtual-camera takes ROBOT=M (metres forward of the base), got `{arg}`");
+    let (robot, m) = arg.split_once('=').with_context(usage)?;
+    let robot = match RobotId::parse_list(robot)?.as_slice() {
+        [one] => *one,
+        _ => bail!(usage()),
+    };
+    let m: f64 = m.trim().parse().with_context(usage)?;
+    if !(m.is_finite() && m.abs() <= 2.0) {
+        bail!("--virtual-camera {arg}: the offset must be within ±2 m");
+    }
+    Ok((robot, m))
 }
 
 #[derive(Args)]

@@ -235,7 +235,7 @@ impl SeenMap {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use xnavdp_env::embodiment::Embodiment;
     use xnavdp_scenes::camera::{CameraPose, DepthCamera};
@@ -245,6 +245,18 @@ mod tests {
 
     /// Dingo's depth image at the origin facing +x, in a room holding `walls` (min, max).
     fn dingo_image(walls: &[([f64; 3], [f64; 3])]) -> (Vec<f32>, Embodiment) {
+        let dingo = Embodiment::builtin(RobotId::Dingo);
+        (image_in(walls, &dingo.body, [0.0, 0.0], 0.0), dingo)
+    }
+
+    /// The depth image Dingo's camera, mounted as `body` says, takes at `xy`, `yaw` in a
+    /// room holding `walls` (min, max).
+    pub(crate) fn image_in(
+        walls: &[([f64; 3], [f64; 3])],
+        body: &RobotBody,
+        xy: [f64; 2],
+        yaw: f64,
+    ) -> Vec<f32> {
         let spec = SceneSpec {
             format_version: SCENE_FORMAT_VERSION,
             id: "depth-score-test".into(),
@@ -259,14 +271,13 @@ mod tests {
                 .map(|&(min, max)| Primitive::new(SemanticClass::Wall, Shape::aabb(min, max)))
                 .collect(),
         };
-        let dingo = Embodiment::builtin(RobotId::Dingo);
-        let camera = DepthCamera::new(dingo.intrinsics());
+        let camera = DepthCamera::new(Embodiment::builtin(RobotId::Dingo).intrinsics());
         let mut image = vec![0.0; camera.intrinsics.pixel_count()];
-        let pose = CameraPose::mounted(&dingo.body, 0.0, 0.0, 0.0);
+        let pose = CameraPose::mounted(body, xy[0], xy[1], yaw);
         camera
             .render(&SceneRaycaster::new(&spec).unwrap(), &pose, &mut image)
             .unwrap();
-        (image, dingo)
+        image
     }
 
     /// A straight chunk of 24 waypoints 0.1 m apart heading `angle` rad from the robot's x.

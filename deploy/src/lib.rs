@@ -11,3 +11,4 @@ pub mod policy_planner;
 pub mod rtc;
 pub mod server;
 pub mod trace;
+pub mod virtual_camera;

@@ -12,11 +12,13 @@ use xnavdp_policy::cost_to_go;
 use xnavdp_policy::critic::TwinCritic;
 use xnavdp_policy::memory::Memory;
 use xnavdp_policy::model::Policy;
+use xnavdp_scenes::RobotId;
 
 use crate::depth_score::{DepthView, SeenMap};
 use crate::eval::Planner;
 use crate::plan::plan;
 use crate::rtc::{ChunkMemory, Pose2, RtcConfig, guidance};
+use crate::virtual_camera::VirtualCamera;
 
 /// Which of a decision's candidates is executed.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -117,6 +119,11 @@ pub struct PolicyPlanner {
     memories: Vec<([f64; 2], [f64; 2], ChunkMemory)>,
     /// Per env: the episode it is in and what its depth images showed ([`Pick::SeenMap`]).
     seen: Vec<Option<(EpisodeKey, SeenMap)>>,
+    /// Per robot: the forward offset (m) of the camera the policy sees through, where it is
+    /// not the real one.
+    virtual_forward: Vec<(RobotId, f64)>,
+    /// Per env: the episode it is in and its kept images ([`VirtualCamera`]).
+    virtual_cameras: Vec<Option<(EpisodeKey, VirtualCamera)>>,
 }
 
 impl PolicyPlanner {
@@ -132,6 +139,8 @@ impl PolicyPlanner {
             oracle: Oracle::new(),
             memories: Vec::new(),
             seen: Vec::new(),
+            virtual_forward: Vec::new(),
+            virtual_cameras: Vec::new(),
         }
     }
 
@@ -148,6 +157,8 @@ impl PolicyPlanner {
             oracle: Oracle::new(),
             memories: Vec::new(),
             seen: Vec::new(),
+            virtual_forward: self.virtual_forward.clone(),
+            virtual_cameras: Vec::new(),
         }
     }
 
@@ -162,6 +173,46 @@ impl PolicyPlanner {
         self.pick = Pick::Critic;
         self.critic = Some(Arc::new(critic));
         self
+    }
+
+    /// The same planner with the policy looking through a [`VirtualCamera`] at forward
+    /// offset `forward_m` instead of `robot`'s camera.
+    pub fn with_virtual_camera(mut self, robot: RobotId, forward_m: f64) -> PolicyPlanner {
+        self.virtual_forward.retain(|(r, _)| *r != robot);
+        self.virtual_forward.push((robot, forward_m));
+        self
+    }
+
+    /// Each env's image from its robot's virtual camera (the real image for a robot without
+    /// one), as the policy's depth batch.
+    fn virtual_depth(&mut self, env: &VecEnv) -> Result<Tensor, EnvError> {
+        let observations = env.observations();
+        self.virtual_cameras.resize_with(env.len(), || None);
+        let mut depth = Vec::new();
+        for (i, slot) in self.virtual_cameras.iter_mut().enumerate() {
+            let (o, e) = (observations[i], env.embodiment(i));
+            let Some(&(_, forward_m)) = self.virtual_forward.iter().find(|(r, _)| *r == e.id)
+            else {
+                depth.extend_from_slice(&o.depth);
+                continue;
+            };
+            let episode = env.episode(i);
+            let key = (episode.start, episode.goal);
+            if slot.as_ref().is_some_and(|(k, _)| *k != key) {
+                *slot = None;
+            }
+            let (_, camera) = slot.get_or_insert_with(|| (key, VirtualCamera::new(forward_m)));
+            let (xy, yaw) = env.pose(i);
+            depth.extend(camera.observe(&o.depth, e.intrinsics(), &e.body, xy, yaw)?);
+        }
+        let k = observations
+            .first()
+            .map_or((0, 0), |o| (o.height as usize, o.width as usize));
+        Ok(Tensor::from_vec(
+            depth,
+            (env.len(), 1, k.0, k.1),
+            self.policy.device(),
+        )?)
     }
 
     /// The same planner with RTC guidance.
@@ -292,7 +343,10 @@ impl Planner for PolicyPlanner {
     }
 
     fn plan(&mut self, env: &VecEnv) -> Result<Vec<Vec<[f64; 2]>>, EnvError> {
-        let (depth, goals, ids) = observation_batch(&self.policy, env)?;
+        let (mut depth, goals, ids) = observation_batch(&self.policy, env)?;
+        if !self.virtual_forward.is_empty() {
+            depth = self.virtual_depth(env)?;
+        }
         let c = self.policy.config();
         let device = self.policy.device().clone();
         self.calls += 1;
@@ -432,7 +486,6 @@ mod tests {
     use xnavdp_env::embodiment::Embodiment;
     use xnavdp_env::vec_env::EnvConfig;
     use xnavdp_policy::config::PolicyConfig;
-    use xnavdp_scenes::RobotId;
     use xnavdp_scenes::split::{self, Split};
 
     /// Two Dingo envs on the first train scene, seed 3, otherwise `config`.
@@ -541,6 +594,67 @@ mod tests {
         ] {
             assert_eq!(name.parse::<Pick>(), Ok(pick));
         }
+    }
+
+    #[test]
+    fn the_policy_sees_the_virtual_camera_and_a_new_episode_starts_it_afresh() {
+        let policy = Policy::new(PolicyConfig::tiny(), &candle_core::Device::Cpu).unwrap();
+        let mut env = dingo_env(EnvConfig {
+            render_depth: true,
+            ..EnvConfig::default()
+        });
+        let planner = PolicyPlanner::new(policy, 4, 11);
+        let mut seeing = planner
+            .fork_with(Pick::Filter)
+            .with_virtual_camera(RobotId::Go2, 0.0)
+            .with_virtual_camera(RobotId::Dingo, 0.08);
+        let chosen = seeing.plan(&env).unwrap();
+        // The decision of the policy given each env's virtual image, same call seed.
+        let mut depth = Vec::new();
+        for i in 0..env.len() {
+            let (o, e) = (env.observations()[i], env.embodiment(i));
+            let (xy, yaw) = env.pose(i);
+            let image = VirtualCamera::new(0.08)
+                .observe(&o.depth, e.intrinsics(), &e.body, xy, yaw)
+                .unwrap();
+            assert_ne!(image, o.depth);
+            depth.extend(image);
+        }
+        let c = planner.policy.config();
+        let depth = Tensor::from_vec(
+            depth,
+            (env.len(), 1, c.depth_height, c.depth_width),
+            planner.policy.device(),
+        )
+        .unwrap();
+        let (_, goals, ids) = observation_batch(&planner.policy, &env).unwrap();
+        let call_seed = planner.seed.wrapping_mul(1_000_003).wrapping_add(1);
+        let expected = plan(
+            &planner.policy,
+            &depth,
+            Some(&goals),
+            &ids,
+            4,
+            call_seed,
+            None,
+        )
+        .unwrap()
+        .chosen();
+        assert_eq!(chosen, expected);
+        assert_ne!(chosen, planner.fork_with(Pick::Filter).plan(&env).unwrap());
+        // One kept image per decision, until an env's episode ends.
+        seeing.plan(&env).unwrap();
+        let kept = |p: &PolicyPlanner| -> Vec<usize> {
+            p.virtual_cameras
+                .iter()
+                .map(|s| s.as_ref().map_or(0, |(_, c)| c.kept()))
+                .collect()
+        };
+        assert_eq!(kept(&seeing), [2, 2]);
+        env.reset(0).unwrap();
+        env.refresh_observations();
+        seeing.plan(&env).unwrap();
+        assert_eq!(kept(&seeing), [1, 3]);
     }
 
     #[test]

@@ -238,7 +238,7 @@ impl DepthCamera {
         cast: &(impl Fn([f32; 3], [f32; 3], f32) -> Option<f32> + Sync),
     ) {
         let k = &self.intrinsics;
-        let [forward, right, down] = optical_axes(pose);
+        let [forward, right, down] = pose.axes();
         let origin = pose.position.map(|v| v as f32);
         image
             .chunks_mut(k.width as usize)
@@ -259,15 +259,19 @@ impl DepthCamera {
     }
 }
 
-/// The optical frame's z (forward), x (right) and y (down) axes in the world.
-fn optical_axes(pose: &CameraPose) -> [[f64; 3]; 3] {
-    let (sy, cy) = pose.yaw.sin_cos();
-    let (sp, cp) = pose.pitch.sin_cos();
-    let forward = [cy * cp, sy * cp, -sp];
-    let right = [sy, -cy, 0.0];
-    // forward × right.
-    let down = [-cy * sp, -sy * sp, -cp];
-    [forward, right, down]
+impl CameraPose {
+    /// The optical frame's z (forward), x (right) and y (down) axes in the world: a pixel
+    /// `(u, v)` with planar depth `d` is at `position + d · (forward + a · right + b · down)`,
+    /// `a = (u + 0.5 − cx) / fx`, `b = (v + 0.5 − cy) / fy`.
+    pub fn axes(&self) -> [[f64; 3]; 3] {
+        let (sy, cy) = self.yaw.sin_cos();
+        let (sp, cp) = self.pitch.sin_cos();
+        let forward = [cy * cp, sy * cp, -sp];
+        let right = [sy, -cy, 0.0];
+        // forward × right.
+        let down = [-cy * sp, -sy * sp, -cp];
+        [forward, right, down]
+    }
 }
 
 /// A planar depth image of camera `from` resampled onto camera `to` (same optical centre and
