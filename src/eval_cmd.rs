@@ -12,6 +12,7 @@ use xnavdp_deploy::journal::Journal;
 use xnavdp_deploy::policy_planner::{ChunkScorer, Pick, PolicyPlanner};
 use xnavdp_deploy::rtc::RtcConfig;
 use xnavdp_deploy::trace::write_traces;
+use xnavdp_deploy::virtual_camera::VirtualMount;
 use xnavdp_env::dataset::DatasetConfig;
 use xnavdp_env::embodiment::Embodiment;
 use xnavdp_policy::checkpoint::read_meta;
@@ -89,7 +90,7 @@ pub struct EvalArgs {
     /// depth images placed by odometry (docs/METHOD.md, "Virtual camera"), e.g.
     /// `dingo=0.0`. Repeatable, one per robot.
     #[arg(long, value_name = "ROBOT=M", conflicts_with = "oracle")]
-    virtual_camera: Vec<String>,
+    virtual_camera: Vec<VirtualMount>,
 }
 
 pub fn run(args: EvalArgs) -> Result<()> {
@@ -111,11 +112,6 @@ pub fn run(args: EvalArgs) -> Result<()> {
         .map(|path| {
             Embodiment::load(path).with_context(|| format!("--embodiment {}", path.display()))
         })
-        .collect::<Result<Vec<_>>>()?;
-    let virtual_cameras = args
-        .virtual_camera
-        .iter()
-        .map(|a| virtual_camera(a))
         .collect::<Result<Vec<_>>>()?;
     let config = EvalConfig {
         split: args.split.parse().map_err(anyhow::Error::msg)?,
@@ -148,8 +144,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
                 planner = planner.with_rtc(RtcConfig::default());
             }
             let mut view = String::new();
-            for &(robot, forward_m) in &virtual_cameras {
-                planner = planner.with_virtual_camera(robot, forward_m);
+            for &mount in &args.virtual_camera {
+                let VirtualMount { robot, forward_m } = mount;
+                planner = planner.with_virtual_camera(mount);
                 view += &format!(
                     ", {} sees a virtual camera {forward_m} m forward",
                     robot.as_str()
@@ -243,22 +240,6 @@ pub fn run(args: EvalArgs) -> Result<()> {
         eprintln!("wrote {n} episode pictures to {}", dir.display());
     }
     Ok(())
-}
-
-/// One `--virtual-camera ROBOT=M`.
-fn virtual_camera(arg: &str) -> Result<(RobotId, f64)> {
-    let usage =
-        || format!("--virtual-camera takes ROBOT=M (metres forward of the base), got `{arg}`");
-    let (robot, m) = arg.split_once('=').with_context(usage)?;
-    let robot = match RobotId::parse_list(robot)?.as_slice() {
-        [one] => *one,
-        _ => bail!(usage()),
-    };
-    let m: f64 = m.trim().parse().with_context(usage)?;
-    if !(m.is_finite() && m.abs() <= 2.0) {
-        bail!("--virtual-camera {arg}: the offset must be within ±2 m");
-    }
-    Ok((robot, m))
 }
 
 #[derive(Args)]

@@ -8,6 +8,7 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use xnavdp_deploy::rtc::RtcConfig;
 use xnavdp_deploy::server::{Server, ServerConfig, serve};
+use xnavdp_deploy::virtual_camera::VirtualMount;
 use xnavdp_policy::load::load_policy;
 use xnavdp_scenes::RobotId;
 
@@ -30,6 +31,12 @@ pub struct ServeArgs {
     /// No RTC guidance, even where a request carries state_data.
     #[arg(long)]
     no_rtc: bool,
+    /// `ROBOT=M`: that robot's policy sees through a virtual camera M m forward of its base
+    /// (the real camera's height and pitch), drawn from its recent depth images placed by
+    /// the requests' `state_data` (docs/METHOD.md, "Virtual camera"), e.g. `dingo=0.0`.
+    /// Repeatable, one per robot.
+    #[arg(long, value_name = "ROBOT=M")]
+    virtual_camera: Vec<VirtualMount>,
     /// Largest request body (MiB).
     #[arg(long, default_value_t = 32)]
     max_body_mib: usize,
@@ -48,6 +55,7 @@ pub fn run(args: ServeArgs) -> Result<()> {
         candidates: args.candidates,
         seed: args.seed,
         rtc: (!args.no_rtc).then(RtcConfig::default),
+        virtual_camera: args.virtual_camera.clone(),
         max_body_bytes: args.max_body_mib << 20,
         log_requests: !args.quiet,
         ..ServerConfig::default()
@@ -79,6 +87,13 @@ pub fn run(args: ServeArgs) -> Result<()> {
                 ", RTC guidance where state_data is sent"
             }
         );
+        for m in &args.virtual_camera {
+            eprintln!(
+                "{}'s policy sees a virtual camera {} m forward of its base",
+                m.robot.as_str(),
+                m.forward_m
+            );
+        }
         serve(listener, server, shutdown_signal()).await?;
         eprintln!("server stopped");
         Ok(())

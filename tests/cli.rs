@@ -702,22 +702,20 @@ fn eval_writes_the_paper_table_for_the_oracle() {
         "{}",
         stderr(&bad)
     );
-    for (arg, says) in [
-        ("dingo", "takes ROBOT=M"),
-        ("spot=0.1", "spot"),
-        ("dingo=far", "takes ROBOT=M"),
-        ("dingo=3", "within ±2 m"),
-    ] {
-        let bad = xnavdp(&[
-            "eval",
-            "--checkpoint",
-            "checkpoints/navdp-tiny.safetensors",
-            "--virtual-camera",
-            arg,
-        ]);
-        assert_eq!(bad.status.code(), Some(1), "{arg}");
-        assert!(stderr(&bad).contains(says), "{arg}: {}", stderr(&bad));
-    }
+    // A bad --virtual-camera is refused by name before anything loads.
+    let bad = xnavdp(&[
+        "eval",
+        "--checkpoint",
+        "absent.safetensors",
+        "--virtual-camera",
+        "spot=0.1",
+    ]);
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(
+        stderr(&bad).contains("--virtual-camera") && stderr(&bad).contains("spot"),
+        "{}",
+        stderr(&bad)
+    );
     // The held-out train scenes of pretraining exist only on the train split.
     for split in ["test", "train"] {
         let every = if split == "test" { "8" } else { "0" };

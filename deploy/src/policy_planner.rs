@@ -12,13 +12,12 @@ use xnavdp_policy::cost_to_go;
 use xnavdp_policy::critic::TwinCritic;
 use xnavdp_policy::memory::Memory;
 use xnavdp_policy::model::Policy;
-use xnavdp_scenes::RobotId;
 
 use crate::depth_score::{DepthView, SeenMap};
 use crate::eval::Planner;
 use crate::plan::plan;
 use crate::rtc::{ChunkMemory, Pose2, RtcConfig, guidance};
-use crate::virtual_camera::VirtualCamera;
+use crate::virtual_camera::{VirtualCamera, VirtualMount};
 
 /// Which of a decision's candidates is executed.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -121,7 +120,7 @@ pub struct PolicyPlanner {
     seen: Vec<Option<(EpisodeKey, SeenMap)>>,
     /// Per robot: the forward offset (m) of the camera the policy sees through, where it is
     /// not the real one.
-    virtual_forward: Vec<(RobotId, f64)>,
+    virtual_forward: Vec<VirtualMount>,
     /// Per env: the episode it is in and its kept images ([`VirtualCamera`]).
     virtual_cameras: Vec<Option<(EpisodeKey, VirtualCamera)>>,
 }
@@ -175,11 +174,11 @@ impl PolicyPlanner {
         self
     }
 
-    /// The same planner with the policy looking through a [`VirtualCamera`] at forward
-    /// offset `forward_m` instead of `robot`'s camera.
-    pub fn with_virtual_camera(mut self, robot: RobotId, forward_m: f64) -> PolicyPlanner {
-        self.virtual_forward.retain(|(r, _)| *r != robot);
-        self.virtual_forward.push((robot, forward_m));
+    /// The same planner with the policy looking through a [`VirtualCamera`] at `mount`'s
+    /// forward offset instead of its robot's camera.
+    pub fn with_virtual_camera(mut self, mount: VirtualMount) -> PolicyPlanner {
+        self.virtual_forward.retain(|m| m.robot != mount.robot);
+        self.virtual_forward.push(mount);
         self
     }
 
@@ -191,7 +190,10 @@ impl PolicyPlanner {
         let mut depth = Vec::new();
         for (i, slot) in self.virtual_cameras.iter_mut().enumerate() {
             let (o, e) = (observations[i], env.embodiment(i));
-            let Some(&(_, forward_m)) = self.virtual_forward.iter().find(|(r, _)| *r == e.id)
+            let Some(forward_m) = self
+                .virtual_forward
+                .iter()
+                .find_map(|m| (m.robot == e.id).then_some(m.forward_m))
             else {
                 depth.extend_from_slice(&o.depth);
                 continue;
@@ -486,6 +488,7 @@ mod tests {
     use xnavdp_env::embodiment::Embodiment;
     use xnavdp_env::vec_env::EnvConfig;
     use xnavdp_policy::config::PolicyConfig;
+    use xnavdp_scenes::RobotId;
     use xnavdp_scenes::split::{self, Split};
 
     /// Two Dingo envs on the first train scene, seed 3, otherwise `config`.
@@ -606,8 +609,8 @@ mod tests {
         let planner = PolicyPlanner::new(policy, 4, 11);
         let mut seeing = planner
             .fork_with(Pick::Filter)
-            .with_virtual_camera(RobotId::Go2, 0.0)
-            .with_virtual_camera(RobotId::Dingo, 0.08);
+            .with_virtual_camera("go2=0.0".parse().unwrap())
+            .with_virtual_camera("dingo=0.08".parse().unwrap());
         let chosen = seeing.plan(&env).unwrap();
         // The decision of the policy given each env's virtual image, same call seed.
         let mut depth = Vec::new();

@@ -7,14 +7,46 @@
 //! space is free, as on [`crate::depth_score::SeenMap`]), else as no reading.
 
 use std::collections::VecDeque;
+use std::str::FromStr;
 
-use xnavdp_scenes::RobotBody;
 use xnavdp_scenes::camera::{CameraPose, DEFAULT_MAX_DEPTH, DEFAULT_MIN_DEPTH, Intrinsics};
+use xnavdp_scenes::{RobotBody, RobotId};
 
 use crate::depth_score::DepthScoreError;
 
 /// Depth images kept per episode: 4 s of decisions at the evaluator's 0.4 s latency.
 pub const KEPT_FRAMES: usize = 10;
+
+/// Farthest (m) a virtual camera may sit from the base.
+const MAX_OFFSET_M: f64 = 2.0;
+
+/// A robot whose policy sees through a virtual camera at `forward_m` (m) forward of its base:
+/// `ROBOT=M` on the command line (`--virtual-camera dingo=0.0`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct VirtualMount {
+    pub robot: RobotId,
+    pub forward_m: f64,
+}
+
+impl FromStr for VirtualMount {
+    type Err = String;
+
+    fn from_str(arg: &str) -> Result<VirtualMount, String> {
+        let usage = || format!("takes ROBOT=M (metres forward of the base), got `{arg}`");
+        let (robot, m) = arg.split_once('=').ok_or_else(usage)?;
+        let robot = match RobotId::parse_list(robot).map_err(|e| e.to_string())?[..] {
+            [one] => one,
+            _ => return Err(usage()),
+        };
+        let forward_m: f64 = m.trim().parse().map_err(|_| usage())?;
+        if !(forward_m.is_finite() && forward_m.abs() <= MAX_OFFSET_M) {
+            return Err(format!(
+                "`{arg}`: the offset must be within ±{MAX_OFFSET_M} m of the base"
+            ));
+        }
+        Ok(VirtualMount { robot, forward_m })
+    }
+}
 
 /// Widest square (pixels) one kept reading is drawn as.
 const MAX_SPLAT_PX: usize = 4;
@@ -32,6 +64,15 @@ pub struct VirtualCamera {
     /// mount's.
     forward_m: f64,
     frames: VecDeque<Vec<Point>>,
+}
+
+impl std::fmt::Debug for VirtualCamera {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("VirtualCamera")
+            .field("forward_m", &self.forward_m)
+            .field("kept", &self.frames.len())
+            .finish()
+    }
 }
 
 impl VirtualCamera {
@@ -225,6 +266,32 @@ mod tests {
             .observe(&real, k, &dingo.body, [0.0, 0.0], 0.0)
             .unwrap();
         assert!(agreement(&same, &real) > 0.99);
+    }
+
+    #[test]
+    fn a_mount_is_a_robot_and_an_offset_and_anything_else_is_refused() {
+        assert_eq!(
+            "dingo=0.0".parse(),
+            Ok(VirtualMount {
+                robot: RobotId::Dingo,
+                forward_m: 0.0
+            })
+        );
+        assert_eq!(
+            "quadruped=-0.1".parse::<VirtualMount>().map(|m| m.robot),
+            Ok(RobotId::Go2)
+        );
+        for (bad, says) in [
+            ("dingo", "takes ROBOT=M"),
+            ("spot=0.1", "spot"),
+            ("dingo,g1=0.1", "takes ROBOT=M"),
+            ("dingo=far", "takes ROBOT=M"),
+            ("dingo=3", "within ±2 m"),
+            ("dingo=NaN", "within ±2 m"),
+        ] {
+            let e = bad.parse::<VirtualMount>().unwrap_err();
+            assert!(e.contains(says), "{bad}: {e}");
+        }
     }
 
     #[test]

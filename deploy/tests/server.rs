@@ -12,6 +12,7 @@ use serde_json::{Value, json};
 use xnavdp_deploy::plan::plan;
 use xnavdp_deploy::server::client::{Frame, NavdpClient, Reply, step_parts};
 use xnavdp_deploy::server::{Server, ServerConfig, serve};
+use xnavdp_deploy::virtual_camera::VirtualCamera;
 use xnavdp_env::embodiment::Embodiment;
 use xnavdp_env::vec_env::{EnvConfig, VecEnv};
 use xnavdp_policy::load::load_policy;
@@ -139,7 +140,20 @@ fn expected(
     goals: &[[f64; 2]],
     seed: u64,
 ) -> (Vec<f32>, Vec<f32>, Vec<usize>) {
-    let k = Embodiment::builtin(RobotId::Dingo).intrinsics();
+    expected_through(policy, frames, goals, seed, None)
+}
+
+/// [`expected`], with the policy seeing each frame alone through a virtual camera at
+/// `forward_m` where given.
+fn expected_through(
+    policy: &Policy,
+    frames: &[Frame],
+    goals: &[[f64; 2]],
+    seed: u64,
+    forward_m: Option<f64>,
+) -> (Vec<f32>, Vec<f32>, Vec<usize>) {
+    let dingo = Embodiment::builtin(RobotId::Dingo);
+    let k = dingo.intrinsics();
     let depth: Vec<f32> = frames
         .iter()
         .flat_map(|f| {
@@ -148,7 +162,13 @@ fn expected(
                 .iter()
                 .map(|d| f32::from((d * 10_000.0).round() as u16) / 10_000.0)
                 .collect();
-            remap_depth(&q, &k, &k, DEFAULT_MIN_DEPTH, 5.0)
+            let image = remap_depth(&q, &k, &k, DEFAULT_MIN_DEPTH, 5.0);
+            match forward_m {
+                Some(m) => VirtualCamera::new(m)
+                    .observe(&image, k, &dingo.body, [0.0; 2], 0.0)
+                    .unwrap(),
+                None => image,
+            }
         })
         .collect();
     let b = frames.len();
@@ -565,4 +585,42 @@ fn guidance_state_is_kept_between_calls_and_cleared_on_reset() {
     assert_eq!(plain["guided"], json!([false, false]));
     ok(client.reset(policy_intrinsic(), 2).unwrap());
     assert_eq!(step(&[at(0.3), at(0.3)])["guided"], json!([false, false]));
+}
+
+#[test]
+fn a_virtual_camera_is_what_the_policy_sees_through_the_server() {
+    let s = start(ServerConfig {
+        virtual_camera: vec!["dingo=0.0".parse().unwrap()],
+        rtc: None,
+        ..quiet()
+    });
+    let client = NavdpClient::new(s.addr);
+    ok(client.reset(policy_intrinsic(), 2).unwrap());
+    let (frames, goals) = observations();
+    let policy = load_policy(&checkpoint()).unwrap();
+    let all = |reply: &Value| floats(&reply["all_trajectory"]);
+    let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-5);
+    // The first image of an episode is all its virtual camera has, wherever the robot is.
+    let pose = ([1.0, -2.0, 0.0], [0.0, 0.0, 0.0, 1.0]);
+    let first = ok(client
+        .pointgoal_step(&frames, &goals, Some(&[pose, pose]))
+        .unwrap());
+    let seed = first["seed"].as_u64().unwrap();
+    let (seen, _, _) = expected_through(&policy, &frames, &goals, seed, Some(0.0));
+    let (real, _, _) = expected(&policy, &frames, &goals, seed);
+    assert!(close(&all(&first), &seen) && !close(&all(&first), &real));
+    // A step without odometry is seen from its own image alone.
+    let alone = ok(client.pointgoal_step(&frames, &goals, None).unwrap());
+    let seed = alone["seed"].as_u64().unwrap();
+    let (seen, _, _) = expected_through(&policy, &frames, &goals, seed, Some(0.0));
+    assert!(close(&all(&alone), &seen));
+    // With odometry the kept images add up: the same frame from a pose 0.5 m on is another
+    // view than the frame alone.
+    let on = ([1.5, -2.0, 0.0], [0.0, 0.0, 0.0, 1.0]);
+    let second = ok(client
+        .pointgoal_step(&frames, &goals, Some(&[on, on]))
+        .unwrap());
+    let seed = second["seed"].as_u64().unwrap();
+    let (seen, _, _) = expected_through(&policy, &frames, &goals, seed, Some(0.0));
+    assert!(!close(&all(&second), &seen));
 }

@@ -40,6 +40,7 @@ use xnavdp_scenes::camera::{DEFAULT_MIN_DEPTH, Intrinsics, remap_depth};
 
 use crate::plan::plan;
 use crate::rtc::{ChunkMemory, Pose2, RtcConfig, guidance};
+use crate::virtual_camera::{VirtualCamera, VirtualMount};
 use metrics::Metrics;
 use request::{
     ApiError, Reset, ResetEnvRequest, ResetRequest, decode_depth_png, decode_jpeg, parse_goals,
@@ -56,6 +57,11 @@ pub struct ServerConfig {
     pub seed: u64,
     /// RTC guidance where a request carries `state_data`; `None` = never.
     pub rtc: Option<RtcConfig>,
+    /// Per robot: the forward offset (m) of the [`VirtualCamera`] the policy sees through
+    /// instead of the robot's camera (docs/METHOD.md, "Virtual camera"). Its images are
+    /// kept across steps where requests carry `state_data` (odometry places them); a step
+    /// without it is seen from its own image alone.
+    pub virtual_camera: Vec<VirtualMount>,
     pub max_body_bytes: usize,
     /// Pixels of one stacked image.
     pub max_pixels: usize,
@@ -74,6 +80,7 @@ impl Default for ServerConfig {
             candidates: 8,
             seed: 0,
             rtc: Some(RtcConfig::default()),
+            virtual_camera: Vec::new(),
             max_body_bytes: 32 << 20,
             max_pixels: 16 << 20,
             max_batch: 64,
@@ -105,6 +112,9 @@ struct Navigator {
     envs: Vec<(ChunkMemory, u64)>,
     /// Counts navigator resets, for the same reason.
     generation: u64,
+    /// With a virtual camera for this embodiment: its forward offset and each env's kept
+    /// images (shared by the clones a step plans with).
+    views: Option<(f64, Arc<Mutex<Vec<VirtualCamera>>>)>,
 }
 
 /// The shared state behind every route.
@@ -162,6 +172,17 @@ impl Server {
         if let Some(rtc) = &config.rtc {
             rtc.validate()?;
         }
+        if let Some(m) = config
+            .virtual_camera
+            .iter()
+            .find(|m| !(m.forward_m.is_finite() && m.forward_m.abs() <= 2.0))
+        {
+            return Err(ServerError::Config(format!(
+                "the virtual camera of {} must be within ±2 m of the base, got {}",
+                m.robot.as_str(),
+                m.forward_m
+            )));
+        }
         let c = policy.config();
         for robot in RobotId::ALL {
             let k = Embodiment::builtin(robot).intrinsics();
@@ -190,7 +211,17 @@ impl Server {
         let reset = ResetRequest::parse(body, self.config.max_batch)?;
         let embodiment = reset.embodiment.unwrap_or(self.config.robot);
         let batch = reset.batch;
+        let views = self
+            .config
+            .virtual_camera
+            .iter()
+            .find(|m| m.robot == embodiment)
+            .map(|&VirtualMount { forward_m, .. }| {
+                let cameras = (0..batch).map(|_| VirtualCamera::new(forward_m)).collect();
+                (forward_m, Arc::new(Mutex::new(cameras)))
+            });
         *lock(&self.navigator) = Some(Navigator {
+            views,
             reset,
             embodiment,
             camera: Embodiment::builtin(embodiment).intrinsics(),
@@ -219,6 +250,9 @@ impl Server {
         })?;
         env.0.clear();
         env.1 += 1;
+        if let Some((forward_m, views)) = &nav.views {
+            lock(views)[r.env_id] = VirtualCamera::new(*forward_m);
+        }
         Ok(json!({ "algo": "xnavdp", "env_id": r.env_id }))
     }
 
@@ -262,17 +296,35 @@ impl Server {
         };
         let target = nav.camera;
         let max_depth = self.policy.config().depth_max_m as f32;
-        let pixels: Vec<f32> = (0..b)
-            .flat_map(|i| {
-                remap_depth(
-                    depth.env(i, h),
-                    &source,
-                    &target,
-                    DEFAULT_MIN_DEPTH,
-                    max_depth,
-                )
-            })
-            .collect();
+        let mut pixels = Vec::with_capacity(b * target.pixel_count());
+        for (i, pose) in poses.iter().enumerate() {
+            let mut image = remap_depth(
+                depth.env(i, h),
+                &source,
+                &target,
+                DEFAULT_MIN_DEPTH,
+                max_depth,
+            );
+            if let Some((forward_m, views)) = &nav.views {
+                let body = Embodiment::builtin(nav.embodiment).body;
+                let seen = |camera: &mut VirtualCamera, p: Pose2| {
+                    camera
+                        .observe(&image, target, &body, p.xy, p.yaw)
+                        .map_err(|e| ApiError::internal(e.to_string()))
+                };
+                image = match pose {
+                    Some(p) => seen(&mut lock(views)[i], *p)?,
+                    None => seen(
+                        &mut VirtualCamera::new(*forward_m),
+                        Pose2 {
+                            xy: [0.0; 2],
+                            yaw: 0.0,
+                        },
+                    )?,
+                };
+            }
+            pixels.extend(image);
+        }
         let device = self.policy.device();
         let internal = |e: candle_core::Error| ApiError::internal(e.to_string());
         let shape = (b, 1, target.height as usize, target.width as usize);
