@@ -1,5 +1,6 @@
 //! Benchmark: `/pointgoal_step` over loopback HTTP against the same decision in-process, one
-//! closed-loop client, so the ratio is the server's overhead (decoding, remapping, JSON, HTTP).
+//! closed-loop client, so the ratio is the server's overhead (decoding, remapping, JSON, HTTP);
+//! and the virtual camera's image against the same decision.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -13,6 +14,7 @@ use super::client::{Frame, NavdpClient, step_parts};
 use super::metrics::quantile;
 use super::{Server, ServerConfig, ServerError, serve};
 use crate::plan::plan;
+use crate::virtual_camera::{KEPT_FRAMES, VirtualCamera};
 
 /// Requests per second and latency percentiles of one way of planning.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -185,5 +187,34 @@ pub fn figures(
             ));
         }
     }
+    // The virtual camera's share of a decision: one env's image from ten kept images.
+    let dingo = Embodiment::builtin(RobotId::Dingo);
+    let k = dingo.intrinsics();
+    let image: Vec<f32> = (0..k.pixel_count())
+        .map(|p| 0.5 + (p % 40) as f32 * 0.1)
+        .collect();
+    let mut camera = VirtualCamera::new(0.0);
+    let mut x = 0.0;
+    let mut view = || {
+        x += 0.05;
+        camera
+            .observe(&image, k, &dingo.body, [x, 0.0], 0.0)
+            .map(|_| ())
+            .map_err(|e| e.to_string())
+    };
+    for _ in 0..KEPT_FRAMES {
+        view()?;
+    }
+    let mut latencies = Vec::new();
+    timed(seconds, &mut latencies, view)?;
+    let policy = xnavdp_policy::load::load_policy(checkpoint).map_err(|e| e.to_string())?;
+    let (_, direct) = pointgoal_rates(policy, 1, seconds)?;
+    figures.push(Figure::new(
+        &format!("virtual camera, one 64x48 image from {KEPT_FRAMES} kept: p50 latency"),
+        rate(&latencies).p50_ms,
+        "ms",
+        "the batch-1 decision in-process",
+        direct.p50_ms,
+    ));
     Ok(figures)
 }
