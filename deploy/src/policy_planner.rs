@@ -510,12 +510,22 @@ mod tests {
     /// The decision a fresh fork of `planner` makes on its first call on `env` (the same
     /// call seed, the same samples).
     fn first_decision(planner: &PolicyPlanner, env: &VecEnv) -> crate::plan::Plan {
-        let (depth, goals, ids) = observation_batch(&planner.policy, env).unwrap();
+        let (depth, _, _) = observation_batch(&planner.policy, env).unwrap();
+        first_decision_seeing(planner, env, &depth)
+    }
+
+    /// [`first_decision`] with the policy given `depth` instead of the envs' images.
+    fn first_decision_seeing(
+        planner: &PolicyPlanner,
+        env: &VecEnv,
+        depth: &Tensor,
+    ) -> crate::plan::Plan {
+        let (_, goals, ids) = observation_batch(&planner.policy, env).unwrap();
         let call_seed = planner.seed.wrapping_mul(1_000_003).wrapping_add(1);
         let n = planner.candidates;
         plan(
             &planner.policy,
-            &depth,
+            depth,
             Some(&goals),
             &ids,
             n,
@@ -612,7 +622,7 @@ mod tests {
             .with_virtual_camera("go2=0.0".parse().unwrap())
             .with_virtual_camera("dingo=0.08".parse().unwrap());
         let chosen = seeing.plan(&env).unwrap();
-        // The decision of the policy given each env's virtual image, same call seed.
+        // The decision of the policy given each env's virtual image.
         let mut depth = Vec::new();
         for i in 0..env.len() {
             let (o, e) = (env.observations()[i], env.embodiment(i));
@@ -630,20 +640,10 @@ mod tests {
             planner.policy.device(),
         )
         .unwrap();
-        let (_, goals, ids) = observation_batch(&planner.policy, &env).unwrap();
-        let call_seed = planner.seed.wrapping_mul(1_000_003).wrapping_add(1);
-        let expected = plan(
-            &planner.policy,
-            &depth,
-            Some(&goals),
-            &ids,
-            4,
-            call_seed,
-            None,
-        )
-        .unwrap()
-        .chosen();
-        assert_eq!(chosen, expected);
+        assert_eq!(
+            chosen,
+            first_decision_seeing(&planner, &env, &depth).chosen()
+        );
         assert_ne!(chosen, planner.fork_with(Pick::Filter).plan(&env).unwrap());
         // One kept image per decision, until an env's episode ends.
         seeing.plan(&env).unwrap();

@@ -600,27 +600,26 @@ fn a_virtual_camera_is_what_the_policy_sees_through_the_server() {
     let policy = load_policy(&checkpoint()).unwrap();
     let all = |reply: &Value| floats(&reply["all_trajectory"]);
     let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-5);
+    // The decision on each frame alone through the virtual camera, or the real one, at the
+    // reply's seed.
+    let alone = |reply: &Value, forward_m| {
+        let seed = reply["seed"].as_u64().unwrap();
+        expected_through(&policy, &frames, &goals, seed, forward_m).0
+    };
+    let at = |x: f64| ([x, -2.0, 0.0], [0.0, 0.0, 0.0, 1.0]);
     // The first image of an episode is all its virtual camera has, wherever the robot is.
-    let pose = ([1.0, -2.0, 0.0], [0.0, 0.0, 0.0, 1.0]);
     let first = ok(client
-        .pointgoal_step(&frames, &goals, Some(&[pose, pose]))
+        .pointgoal_step(&frames, &goals, Some(&[at(1.0), at(1.0)]))
         .unwrap());
-    let seed = first["seed"].as_u64().unwrap();
-    let (seen, _, _) = expected_through(&policy, &frames, &goals, seed, Some(0.0));
-    let (real, _, _) = expected(&policy, &frames, &goals, seed);
-    assert!(close(&all(&first), &seen) && !close(&all(&first), &real));
+    assert!(close(&all(&first), &alone(&first, Some(0.0))));
+    assert!(!close(&all(&first), &alone(&first, None)));
     // A step without odometry is seen from its own image alone.
-    let alone = ok(client.pointgoal_step(&frames, &goals, None).unwrap());
-    let seed = alone["seed"].as_u64().unwrap();
-    let (seen, _, _) = expected_through(&policy, &frames, &goals, seed, Some(0.0));
-    assert!(close(&all(&alone), &seen));
+    let blind = ok(client.pointgoal_step(&frames, &goals, None).unwrap());
+    assert!(close(&all(&blind), &alone(&blind, Some(0.0))));
     // With odometry the kept images add up: the same frame from a pose 0.5 m on is another
     // view than the frame alone.
-    let on = ([1.5, -2.0, 0.0], [0.0, 0.0, 0.0, 1.0]);
     let second = ok(client
-        .pointgoal_step(&frames, &goals, Some(&[on, on]))
+        .pointgoal_step(&frames, &goals, Some(&[at(1.5), at(1.5)]))
         .unwrap());
-    let seed = second["seed"].as_u64().unwrap();
-    let (seen, _, _) = expected_through(&policy, &frames, &goals, seed, Some(0.0));
-    assert!(!close(&all(&second), &seen));
+    assert!(!close(&all(&second), &alone(&second, Some(0.0))));
 }
