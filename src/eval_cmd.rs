@@ -266,6 +266,10 @@ pub struct ProbeArgs {
     seed: u64,
     #[arg(long)]
     json: Option<PathBuf>,
+    /// `ROBOT=M`: that robot's policy sees through a virtual camera M m forward of its base,
+    /// as `eval --virtual-camera` (the depth score still reads the real image).
+    #[arg(long, value_name = "ROBOT=M")]
+    virtual_camera: Vec<VirtualMount>,
 }
 
 pub fn probe(args: ProbeArgs) -> Result<()> {
@@ -279,6 +283,7 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
         decisions: args.decisions,
         candidates: args.candidates,
         seed: args.seed,
+        virtual_camera: args.virtual_camera,
     };
     eprintln!(
         "probing {} of {} on oracle rollouts: {} scenes of each kind x {} robots x {} envs x {} decisions…",

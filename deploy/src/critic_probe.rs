@@ -25,6 +25,7 @@ use xnavdp_scenes::split::Split;
 use crate::depth_score::DepthView;
 use crate::eval::first_scenes;
 use crate::policy_planner::{ChunkScorer, observation_batch, scorer_values};
+use crate::virtual_camera::{VirtualMount, VirtualViews};
 
 const H: usize = xnavdp_env::oracle::CHUNK_LEN;
 
@@ -41,6 +42,10 @@ pub struct ProbeConfig {
     /// Policy candidates per state.
     pub candidates: usize,
     pub seed: u64,
+    /// Robots whose policy sees through a virtual camera (docs/METHOD.md, "Virtual camera");
+    /// the depth score still reads the real image.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub virtual_camera: Vec<VirtualMount>,
 }
 
 /// Means over the probed states (each statistic over the states where it is defined).
@@ -276,8 +281,12 @@ fn probe_env(
     let device = policy.device().clone();
     let mut oracle = Oracle::new();
     let mut stats = Vec::new();
+    let mut views = VirtualViews::new(&config.virtual_camera);
     for decision in 0..config.decisions {
-        let (depth, goals, ids) = observation_batch(policy, env)?;
+        let (mut depth, goals, ids) = observation_batch(policy, env)?;
+        if !views.mounts().is_empty() {
+            depth = views.depth(env, &device)?;
+        }
         let b = ids.len();
         let seed = config.seed ^ (job << 32) ^ decision as u64;
         // The candidates `plan` would choose among (same seed, same samples), with the
@@ -450,6 +459,7 @@ mod tests {
             decisions: 4,
             candidates: 12,
             seed: 7,
+            virtual_camera: Vec::new(),
         };
         let reach = EnvConfig::default().macro_reach_m();
         let by_patch = ByPatch {
@@ -473,6 +483,15 @@ mod tests {
         // Without a scorer only the filtering score is reported, on the same states.
         let r = probe(&policy, None, &config, &quiet).unwrap();
         assert!(r.rho_q.is_none() && r.q_spread.is_none());
+        // Through a virtual camera the oracle drives the same states, and the policy samples
+        // other candidates from what it sees there.
+        let seeing = ProbeConfig {
+            virtual_camera: vec!["dingo=0.0".parse().unwrap()],
+            ..config.clone()
+        };
+        let v = probe(&policy, None, &seeing, &quiet).unwrap();
+        assert_eq!((v.states, v.length_oracle), (r.states, r.length_oracle));
+        assert_ne!(v.length_candidates, r.length_candidates);
     }
 
     #[test]

@@ -17,7 +17,7 @@ use crate::depth_score::{DepthView, SeenMap};
 use crate::eval::Planner;
 use crate::plan::plan;
 use crate::rtc::{ChunkMemory, Pose2, RtcConfig, guidance};
-use crate::virtual_camera::{VirtualCamera, VirtualMount};
+use crate::virtual_camera::{VirtualMount, VirtualViews};
 
 /// Which of a decision's candidates is executed.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -118,11 +118,8 @@ pub struct PolicyPlanner {
     memories: Vec<([f64; 2], [f64; 2], ChunkMemory)>,
     /// Per env: the episode it is in and what its depth images showed ([`Pick::SeenMap`]).
     seen: Vec<Option<(EpisodeKey, SeenMap)>>,
-    /// Per robot: the forward offset (m) of the camera the policy sees through, where it is
-    /// not the real one.
-    virtual_forward: Vec<VirtualMount>,
-    /// Per env: the episode it is in and its kept images ([`VirtualCamera`]).
-    virtual_cameras: Vec<Option<(EpisodeKey, VirtualCamera)>>,
+    /// The cameras the policy sees through where they are not the robots' own.
+    views: VirtualViews,
 }
 
 impl PolicyPlanner {
@@ -138,8 +135,7 @@ impl PolicyPlanner {
             oracle: Oracle::new(),
             memories: Vec::new(),
             seen: Vec::new(),
-            virtual_forward: Vec::new(),
-            virtual_cameras: Vec::new(),
+            views: VirtualViews::default(),
         }
     }
 
@@ -156,8 +152,7 @@ impl PolicyPlanner {
             oracle: Oracle::new(),
             memories: Vec::new(),
             seen: Vec::new(),
-            virtual_forward: self.virtual_forward.clone(),
-            virtual_cameras: Vec::new(),
+            views: VirtualViews::new(self.views.mounts()),
         }
     }
 
@@ -174,47 +169,13 @@ impl PolicyPlanner {
         self
     }
 
-    /// The same planner with the policy looking through a [`VirtualCamera`] at `mount`'s
+    /// The same planner with the policy looking through a virtual camera at `mount`'s
     /// forward offset instead of its robot's camera.
     pub fn with_virtual_camera(mut self, mount: VirtualMount) -> PolicyPlanner {
-        self.virtual_forward.retain(|m| m.robot != mount.robot);
-        self.virtual_forward.push(mount);
+        let mounts: Vec<VirtualMount> =
+            self.views.mounts().iter().copied().chain([mount]).collect();
+        self.views = VirtualViews::new(&mounts);
         self
-    }
-
-    /// Each env's image from its robot's virtual camera (the real image for a robot without
-    /// one), as the policy's depth batch.
-    fn virtual_depth(&mut self, env: &VecEnv) -> Result<Tensor, EnvError> {
-        let observations = env.observations();
-        self.virtual_cameras.resize_with(env.len(), || None);
-        let mut depth = Vec::new();
-        for (i, slot) in self.virtual_cameras.iter_mut().enumerate() {
-            let (o, e) = (observations[i], env.embodiment(i));
-            let Some(forward_m) = self
-                .virtual_forward
-                .iter()
-                .find_map(|m| (m.robot == e.id).then_some(m.forward_m))
-            else {
-                depth.extend_from_slice(&o.depth);
-                continue;
-            };
-            let episode = env.episode(i);
-            let key = (episode.start, episode.goal);
-            if slot.as_ref().is_some_and(|(k, _)| *k != key) {
-                *slot = None;
-            }
-            let (_, camera) = slot.get_or_insert_with(|| (key, VirtualCamera::new(forward_m)));
-            let (xy, yaw) = env.pose(i);
-            depth.extend(camera.observe(&o.depth, e.intrinsics(), &e.body, xy, yaw)?);
-        }
-        let k = observations
-            .first()
-            .map_or((0, 0), |o| (o.height as usize, o.width as usize));
-        Ok(Tensor::from_vec(
-            depth,
-            (env.len(), 1, k.0, k.1),
-            self.policy.device(),
-        )?)
     }
 
     /// The same planner with RTC guidance.
@@ -346,8 +307,8 @@ impl Planner for PolicyPlanner {
 
     fn plan(&mut self, env: &VecEnv) -> Result<Vec<Vec<[f64; 2]>>, EnvError> {
         let (mut depth, goals, ids) = observation_batch(&self.policy, env)?;
-        if !self.virtual_forward.is_empty() {
-            depth = self.virtual_depth(env)?;
+        if !self.views.mounts().is_empty() {
+            depth = self.views.depth(env, self.policy.device())?;
         }
         let c = self.policy.config();
         let device = self.policy.device().clone();
@@ -485,6 +446,7 @@ impl Planner for PolicyPlanner {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::virtual_camera::VirtualCamera;
     use xnavdp_env::embodiment::Embodiment;
     use xnavdp_env::vec_env::EnvConfig;
     use xnavdp_policy::config::PolicyConfig;
@@ -647,17 +609,11 @@ mod tests {
         assert_ne!(chosen, planner.fork_with(Pick::Filter).plan(&env).unwrap());
         // One kept image per decision, until an env's episode ends.
         seeing.plan(&env).unwrap();
-        let kept = |p: &PolicyPlanner| -> Vec<usize> {
-            p.virtual_cameras
-                .iter()
-                .map(|s| s.as_ref().map_or(0, |(_, c)| c.kept()))
-                .collect()
-        };
-        assert_eq!(kept(&seeing), [2, 2]);
+        assert_eq!(seeing.views.kept(), [2, 2]);
         env.reset(0).unwrap();
         env.refresh_observations();
         seeing.plan(&env).unwrap();
-        assert_eq!(kept(&seeing), [1, 3]);
+        assert_eq!(seeing.views.kept(), [1, 3]);
     }
 
     #[test]

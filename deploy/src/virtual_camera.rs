@@ -9,6 +9,9 @@
 use std::collections::VecDeque;
 use std::str::FromStr;
 
+use candle_core::{Device, Tensor};
+use serde::Serialize;
+use xnavdp_env::vec_env::{EnvError, VecEnv};
 use xnavdp_scenes::camera::{CameraPose, DEFAULT_MAX_DEPTH, DEFAULT_MIN_DEPTH, Intrinsics};
 use xnavdp_scenes::{RobotBody, RobotId};
 
@@ -22,7 +25,7 @@ const MAX_OFFSET_M: f64 = 2.0;
 
 /// A robot whose policy sees through a virtual camera at `forward_m` (m) forward of its base:
 /// `ROBOT=M` on the command line (`--virtual-camera dingo=0.0`).
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct VirtualMount {
     pub robot: RobotId,
     pub forward_m: f64,
@@ -120,6 +123,70 @@ impl VirtualCamera {
             k,
             &CameraPose::mounted(&moved, xy[0], xy[1], yaw),
         ))
+    }
+}
+
+/// The virtual cameras of a batch of envs: per robot a mount, per env the kept images of
+/// the episode it is in (a new episode starts them afresh).
+#[derive(Debug, Default)]
+pub struct VirtualViews {
+    mounts: Vec<VirtualMount>,
+    cameras: Vec<Option<(Episode, VirtualCamera)>>,
+}
+
+/// An episode as its start and goal.
+type Episode = ([f64; 2], [f64; 2]);
+
+impl VirtualViews {
+    /// One mount per robot (a later one for the same robot replaces an earlier).
+    pub fn new(mounts: &[VirtualMount]) -> VirtualViews {
+        let mut views = VirtualViews::default();
+        for &m in mounts {
+            views.mounts.retain(|o| o.robot != m.robot);
+            views.mounts.push(m);
+        }
+        views
+    }
+
+    pub fn mounts(&self) -> &[VirtualMount] {
+        &self.mounts
+    }
+
+    /// How many images each env keeps now (0 for an env whose robot has no virtual camera).
+    pub fn kept(&self) -> Vec<usize> {
+        let kept = |s: &Option<(_, VirtualCamera)>| s.as_ref().map_or(0, |(_, c)| c.kept());
+        self.cameras.iter().map(kept).collect()
+    }
+
+    /// The envs' images as the policy sees them, [B, 1, h, w]: through their robot's
+    /// virtual camera, or the real image for a robot without one.
+    pub fn depth(&mut self, env: &VecEnv, device: &Device) -> Result<Tensor, EnvError> {
+        let observations = env.observations();
+        self.cameras.resize_with(env.len(), || None);
+        let mut depth = Vec::new();
+        for (i, slot) in self.cameras.iter_mut().enumerate() {
+            let (o, e) = (observations[i], env.embodiment(i));
+            let Some(forward_m) = self
+                .mounts
+                .iter()
+                .find_map(|m| (m.robot == e.id).then_some(m.forward_m))
+            else {
+                depth.extend_from_slice(&o.depth);
+                continue;
+            };
+            let episode = env.episode(i);
+            let key = (episode.start, episode.goal);
+            if slot.as_ref().is_some_and(|(k, _)| *k != key) {
+                *slot = None;
+            }
+            let (_, camera) = slot.get_or_insert_with(|| (key, VirtualCamera::new(forward_m)));
+            let (xy, yaw) = env.pose(i);
+            depth.extend(camera.observe(&o.depth, e.intrinsics(), &e.body, xy, yaw)?);
+        }
+        let (h, w) = observations
+            .first()
+            .map_or((0, 0), |o| (o.height as usize, o.width as usize));
+        Ok(Tensor::from_vec(depth, (env.len(), 1, h, w), device)?)
     }
 }
 
