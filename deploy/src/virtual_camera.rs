@@ -42,9 +42,17 @@ impl FromStr for VirtualMount {
             _ => return Err(usage()),
         };
         let forward_m: f64 = m.trim().parse().map_err(|_| usage())?;
+        VirtualMount::new(robot, forward_m).map_err(|e| format!("`{arg}`: {e}"))
+    }
+}
+
+impl VirtualMount {
+    /// A mount within ±2 m of the base.
+    pub fn new(robot: RobotId, forward_m: f64) -> Result<VirtualMount, String> {
         if !(forward_m.is_finite() && forward_m.abs() <= MAX_OFFSET_M) {
             return Err(format!(
-                "`{arg}`: the offset must be within ±{MAX_OFFSET_M} m of the base"
+                "the virtual camera of {} must be within ±{MAX_OFFSET_M} m of the base, got {forward_m}",
+                robot.as_str()
             ));
         }
         Ok(VirtualMount { robot, forward_m })

@@ -12,7 +12,7 @@ use serde_json::{Value, json};
 use xnavdp_deploy::plan::plan;
 use xnavdp_deploy::server::client::{Frame, NavdpClient, Reply, step_parts};
 use xnavdp_deploy::server::{Server, ServerConfig, serve};
-use xnavdp_deploy::virtual_camera::VirtualCamera;
+use xnavdp_deploy::virtual_camera::{VirtualCamera, VirtualMount};
 use xnavdp_env::embodiment::Embodiment;
 use xnavdp_env::vec_env::{EnvConfig, VecEnv};
 use xnavdp_policy::load::load_policy;
@@ -622,4 +622,14 @@ fn a_virtual_camera_is_what_the_policy_sees_through_the_server() {
         .pointgoal_step(&frames, &goals, Some(&[at(1.5), at(1.5)]))
         .unwrap());
     assert!(!close(&all(&second), &alone(&second, Some(0.0))));
+    // A mount built in code is held to the rule a parsed one is.
+    let far = ServerConfig {
+        virtual_camera: vec![VirtualMount {
+            robot: RobotId::Dingo,
+            forward_m: 3.0,
+        }],
+        ..quiet()
+    };
+    let e = Server::new(policy, far).err().unwrap().to_string();
+    assert!(e.contains("within ±2 m"), "{e}");
 }

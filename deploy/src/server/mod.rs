@@ -35,8 +35,8 @@ use serde_json::{Value, json};
 use xnavdp_env::embodiment::Embodiment;
 use xnavdp_policy::config::ConfigError;
 use xnavdp_policy::model::Policy;
-use xnavdp_scenes::RobotId;
 use xnavdp_scenes::camera::{DEFAULT_MIN_DEPTH, Intrinsics, remap_depth};
+use xnavdp_scenes::{RobotBody, RobotId};
 
 use crate::plan::plan;
 use crate::rtc::{ChunkMemory, Pose2, RtcConfig, guidance};
@@ -112,9 +112,17 @@ struct Navigator {
     envs: Vec<(ChunkMemory, u64)>,
     /// Counts navigator resets, for the same reason.
     generation: u64,
-    /// With a virtual camera for this embodiment: its forward offset and each env's kept
-    /// images (shared by the clones a step plans with).
-    views: Option<(f64, Arc<Mutex<Vec<VirtualCamera>>>)>,
+    /// With a virtual camera for this embodiment: each env's kept images.
+    views: Option<ServedViews>,
+}
+
+/// The virtual cameras of a navigator's envs (shared by the clones a step plans with).
+#[derive(Debug, Clone)]
+struct ServedViews {
+    forward_m: f64,
+    /// The embodiment's body, whose camera mount took the images.
+    body: RobotBody,
+    cameras: Arc<Mutex<Vec<VirtualCamera>>>,
 }
 
 /// The shared state behind every route.
@@ -172,16 +180,8 @@ impl Server {
         if let Some(rtc) = &config.rtc {
             rtc.validate()?;
         }
-        if let Some(m) = config
-            .virtual_camera
-            .iter()
-            .find(|m| !(m.forward_m.is_finite() && m.forward_m.abs() <= 2.0))
-        {
-            return Err(ServerError::Config(format!(
-                "the virtual camera of {} must be within ±2 m of the base, got {}",
-                m.robot.as_str(),
-                m.forward_m
-            )));
+        for m in &config.virtual_camera {
+            VirtualMount::new(m.robot, m.forward_m).map_err(ServerError::Config)?;
         }
         let c = policy.config();
         for robot in RobotId::ALL {
@@ -216,9 +216,12 @@ impl Server {
             .virtual_camera
             .iter()
             .find(|m| m.robot == embodiment)
-            .map(|&VirtualMount { forward_m, .. }| {
-                let cameras = (0..batch).map(|_| VirtualCamera::new(forward_m)).collect();
-                (forward_m, Arc::new(Mutex::new(cameras)))
+            .map(|&VirtualMount { forward_m, .. }| ServedViews {
+                forward_m,
+                body: Embodiment::builtin(embodiment).body,
+                cameras: Arc::new(Mutex::new(
+                    (0..batch).map(|_| VirtualCamera::new(forward_m)).collect(),
+                )),
             });
         *lock(&self.navigator) = Some(Navigator {
             views,
@@ -250,8 +253,8 @@ impl Server {
         })?;
         env.0.clear();
         env.1 += 1;
-        if let Some((forward_m, views)) = &nav.views {
-            lock(views)[r.env_id] = VirtualCamera::new(*forward_m);
+        if let Some(views) = &nav.views {
+            lock(&views.cameras)[r.env_id] = VirtualCamera::new(views.forward_m);
         }
         Ok(json!({ "algo": "xnavdp", "env_id": r.env_id }))
     }
@@ -305,17 +308,16 @@ impl Server {
                 DEFAULT_MIN_DEPTH,
                 max_depth,
             );
-            if let Some((forward_m, views)) = &nav.views {
-                let body = Embodiment::builtin(nav.embodiment).body;
+            if let Some(views) = &nav.views {
                 let seen = |camera: &mut VirtualCamera, p: Pose2| {
                     camera
-                        .observe(&image, target, &body, p.xy, p.yaw)
+                        .observe(&image, target, &views.body, p.xy, p.yaw)
                         .map_err(|e| ApiError::internal(e.to_string()))
                 };
                 image = match pose {
-                    Some(p) => seen(&mut lock(views)[i], *p)?,
+                    Some(p) => seen(&mut lock(&views.cameras)[i], *p)?,
                     None => seen(
-                        &mut VirtualCamera::new(*forward_m),
+                        &mut VirtualCamera::new(views.forward_m),
                         Pose2 {
                             xy: [0.0; 2],
                             yaw: 0.0,
