@@ -12,11 +12,11 @@ use xnavdp_deploy::journal::Journal;
 use xnavdp_deploy::policy_planner::{ChunkScorer, Pick, PolicyPlanner};
 use xnavdp_deploy::rtc::RtcConfig;
 use xnavdp_deploy::trace::write_traces;
-use xnavdp_deploy::virtual_camera::VirtualMount;
 use xnavdp_env::dataset::DatasetConfig;
 use xnavdp_env::embodiment::Embodiment;
 use xnavdp_policy::checkpoint::read_meta;
 use xnavdp_policy::load::{load_critic, load_policy};
+use xnavdp_scenes::virtual_camera::VirtualMount;
 use xnavdp_scenes::{RobotId, files::write_file, split::Split};
 
 use crate::progress::Progress;
@@ -87,9 +87,10 @@ pub struct EvalArgs {
     embodiment: Vec<PathBuf>,
     /// `ROBOT=M`: the policy sees through a virtual camera at forward offset M (m) from
     /// ROBOT's base, with the real camera's height and pitch, drawn from the episode's last
-    /// depth images placed by odometry (docs/METHOD.md, "Virtual camera"), e.g.
-    /// `dingo=0.0`. Repeatable, one per robot.
-    #[arg(long, value_name = "ROBOT=M", conflicts_with = "oracle")]
+    /// depth images placed by odometry (docs/METHOD.md, "Virtual camera"); `ROBOT=off`:
+    /// through the robot's own camera. Overrides the embodiment's `camera.virtual_forward_m`
+    /// (Dingo's is 0.0). Repeatable, one per robot.
+    #[arg(long, value_name = "ROBOT=M|off", conflicts_with = "oracle")]
     virtual_camera: Vec<VirtualMount>,
 }
 
@@ -121,6 +122,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         latency_s: args.latency,
         seed: args.seed,
         embodiments,
+        virtual_camera: args.virtual_camera.clone(),
     };
     let (planner, method): (Box<dyn Planner>, String) = match &args.checkpoint {
         Some(path) => {
@@ -144,13 +146,10 @@ pub fn run(args: EvalArgs) -> Result<()> {
                 planner = planner.with_rtc(RtcConfig::default());
             }
             let mut view = String::new();
-            for &mount in &args.virtual_camera {
-                let VirtualMount { robot, forward_m } = mount;
-                planner = planner.with_virtual_camera(mount);
-                view += &format!(
-                    ", {} sees a virtual camera {forward_m} m forward",
-                    robot.as_str()
-                );
+            for &robot in &config.robots {
+                if let Some(m) = config.embodiment(robot).camera.virtual_forward_m {
+                    view += &format!(", {} sees a virtual camera {m} m forward", robot.as_str());
+                }
             }
             let selection = pick.describe(args.candidates);
             let method = format!(
@@ -266,9 +265,9 @@ pub struct ProbeArgs {
     seed: u64,
     #[arg(long)]
     json: Option<PathBuf>,
-    /// `ROBOT=M`: that robot's policy sees through a virtual camera M m forward of its base,
-    /// as `eval --virtual-camera` (the depth score still reads the real image).
-    #[arg(long, value_name = "ROBOT=M")]
+    /// `ROBOT=M`: that robot's policy sees through a virtual camera M m forward of its base;
+    /// `ROBOT=off`: through its own camera (as `eval --virtual-camera`).
+    #[arg(long, value_name = "ROBOT=M|off")]
     virtual_camera: Vec<VirtualMount>,
 }
 

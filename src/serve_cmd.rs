@@ -8,9 +8,10 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use xnavdp_deploy::rtc::RtcConfig;
 use xnavdp_deploy::server::{Server, ServerConfig, serve};
-use xnavdp_deploy::virtual_camera::VirtualMount;
+use xnavdp_env::embodiment::Embodiment;
 use xnavdp_policy::load::load_policy;
 use xnavdp_scenes::RobotId;
+use xnavdp_scenes::virtual_camera::VirtualMount;
 
 #[derive(Args)]
 pub struct ServeArgs {
@@ -33,9 +34,10 @@ pub struct ServeArgs {
     no_rtc: bool,
     /// `ROBOT=M`: that robot's policy sees through a virtual camera M m forward of its base
     /// (the real camera's height and pitch), drawn from its recent depth images placed by
-    /// the requests' `state_data` (docs/METHOD.md, "Virtual camera"), e.g. `dingo=0.0`.
-    /// Repeatable, one per robot.
-    #[arg(long, value_name = "ROBOT=M")]
+    /// the requests' `state_data` (docs/METHOD.md, "Virtual camera"), e.g. `dingo=0.0`;
+    /// `ROBOT=off`: through the robot's own camera. Overrides the embodiment's
+    /// `camera.virtual_forward_m` (Dingo's is 0.0). Repeatable, one per robot.
+    #[arg(long, value_name = "ROBOT=M|off")]
     virtual_camera: Vec<VirtualMount>,
     /// Largest request body (MiB).
     #[arg(long, default_value_t = 32)]
@@ -87,12 +89,14 @@ pub fn run(args: ServeArgs) -> Result<()> {
                 ", RTC guidance where state_data is sent"
             }
         );
-        for m in &args.virtual_camera {
-            eprintln!(
-                "{}'s policy sees a virtual camera {} m forward of its base",
-                m.robot.as_str(),
-                m.forward_m
-            );
+        for robot in RobotId::ALL {
+            let e = Embodiment::builtin(robot).seen_through(&args.virtual_camera);
+            if let Some(m) = e.camera.virtual_forward_m {
+                eprintln!(
+                    "{}'s policy sees a virtual camera {m} m forward of its base",
+                    robot.as_str()
+                );
+            }
         }
         serve(listener, server, shutdown_signal()).await?;
         eprintln!("server stopped");

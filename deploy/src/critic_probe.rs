@@ -21,11 +21,11 @@ use xnavdp_policy::rank::spearman;
 use xnavdp_policy::sample::sample;
 use xnavdp_scenes::RobotId;
 use xnavdp_scenes::split::Split;
+use xnavdp_scenes::virtual_camera::VirtualMount;
 
 use crate::depth_score::DepthView;
 use crate::eval::first_scenes;
 use crate::policy_planner::{ChunkScorer, observation_batch, scorer_values};
-use crate::virtual_camera::{VirtualMount, VirtualViews};
 
 const H: usize = xnavdp_env::oracle::CHUNK_LEN;
 
@@ -42,8 +42,8 @@ pub struct ProbeConfig {
     /// Policy candidates per state.
     pub candidates: usize,
     pub seed: u64,
-    /// Robots whose policy sees through a virtual camera (docs/METHOD.md, "Virtual camera");
-    /// the depth score still reads the real image.
+    /// Per robot, the camera its policy sees through where it is not its embodiment's
+    /// (docs/METHOD.md, "Virtual camera"); the depth score reads the same image.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub virtual_camera: Vec<VirtualMount>,
 }
@@ -257,7 +257,7 @@ pub fn probe(
                 seed: config.seed.wrapping_mul(7919).wrapping_add(k as u64),
                 ..EnvConfig::default()
             };
-            let embodiment = Embodiment::builtin(robot);
+            let embodiment = Embodiment::builtin(robot).seen_through(&config.virtual_camera);
             let mut env = VecEnv::new(scenes[k].generate(), env_config, &[embodiment])?;
             let stats = probe_env(policy, critic, config, &mut env, k as u64);
             counter.finished_one();
@@ -281,12 +281,8 @@ fn probe_env(
     let device = policy.device().clone();
     let mut oracle = Oracle::new();
     let mut stats = Vec::new();
-    let mut views = VirtualViews::new(&config.virtual_camera);
     for decision in 0..config.decisions {
-        let (mut depth, goals, ids) = observation_batch(policy, env)?;
-        if !views.mounts().is_empty() {
-            depth = views.depth(env, &device)?;
-        }
+        let (depth, goals, ids) = observation_batch(policy, env)?;
         let b = ids.len();
         let seed = config.seed ^ (job << 32) ^ decision as u64;
         // The candidates `plan` would choose among (same seed, same samples), with the
@@ -364,7 +360,7 @@ fn probe_env(
             };
             let (labels, labels_reach) = (labels_at(None), labels_at(Some(reach)));
             let (o, e) = (observations[i], env.embodiment(i));
-            let view = DepthView::new(&o.depth, e.intrinsics(), &e.body)?;
+            let view = DepthView::new(&o.depth, e.intrinsics(), &e.policy_body())?;
             let depth_scores: Vec<f64> = chunks[i][..n]
                 .iter()
                 .map(|ch| f64::from(view.score(o.goal.map(f64::from), ch, None)))
@@ -459,7 +455,8 @@ mod tests {
             decisions: 4,
             candidates: 12,
             seed: 7,
-            virtual_camera: Vec::new(),
+            // Dingo's own camera: the figures below were measured there.
+            virtual_camera: vec!["dingo=off".parse().unwrap()],
         };
         let reach = EnvConfig::default().macro_reach_m();
         let by_patch = ByPatch {
@@ -483,10 +480,10 @@ mod tests {
         // Without a scorer only the filtering score is reported, on the same states.
         let r = probe(&policy, None, &config, &quiet).unwrap();
         assert!(r.rho_q.is_none() && r.q_spread.is_none());
-        // Through a virtual camera the oracle drives the same states, and the policy samples
-        // other candidates from what it sees there.
+        // Through the virtual camera of Dingo's definition the oracle drives the same states,
+        // and the policy samples other candidates from what it sees there.
         let seeing = ProbeConfig {
-            virtual_camera: vec!["dingo=0.0".parse().unwrap()],
+            virtual_camera: Vec::new(),
             ..config.clone()
         };
         let v = probe(&policy, None, &seeing, &quiet).unwrap();

@@ -388,14 +388,21 @@ mod tests {
         assert_eq!(wider.validate().unwrap_err().key, "candidates");
     }
 
-    /// The nearest valid depth reading of sample `i` (m).
-    fn nearest(data: &Dataset, i: usize) -> f32 {
+    /// Sample `i`'s depth image (m).
+    fn image(data: &Dataset, i: usize) -> Vec<f32> {
         let n = (data.width * data.height) as usize;
         data.depth_mm[i * n..(i + 1) * n]
             .iter()
-            .filter(|&&d| d > 0)
             .map(|&d| f32::from(d) / 1000.0)
-            .fold(f32::INFINITY, f32::min)
+            .collect()
+    }
+
+    /// The nearest valid reading of a depth image (m).
+    fn nearest(image: &[f32]) -> f32 {
+        image
+            .iter()
+            .filter(|&&d| d > 0.0)
+            .fold(f32::INFINITY, |a, &b| a.min(b))
     }
 
     #[test]
@@ -440,17 +447,27 @@ mod tests {
             data.len()
         );
         // The expert's data on the same scene keeps to the passages; the untrained policy
-        // drives where it never goes.
+        // drives where it never goes. The rollouts show Dingo's policy its virtual camera,
+        // so the expert's images are seen through it too (each alone).
         let expert = generate(&DatasetConfig {
             max_scenes: Some(1),
             ..DatasetConfig::default()
         })
         .unwrap();
+        let dingo = Embodiment::builtin(RobotId::Dingo);
         let closest = (0..expert.len())
-            .map(|i| nearest(&expert, i))
+            .map(|i| {
+                let mut camera = dingo.virtual_camera().unwrap();
+                let (k, body) = (dingo.intrinsics(), &dingo.body);
+                nearest(
+                    &camera
+                        .observe(&image(&expert, i), k, body, [0.0; 2], 0.0)
+                        .unwrap(),
+                )
+            })
             .fold(f32::INFINITY, f32::min);
         let closer = (0..data.len())
-            .filter(|&i| nearest(&data, i) < closest)
+            .filter(|&i| nearest(&image(&data, i)) < closest)
             .count();
         assert!(
             closer > 0,

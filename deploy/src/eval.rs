@@ -14,6 +14,7 @@ use xnavdp_env::reward::RewardConfig;
 use xnavdp_env::rollout::{EpisodeOutcome, run_first_episodes};
 use xnavdp_env::vec_env::{EnvConfig, EnvError, VecEnv};
 use xnavdp_scenes::split::{self, Split};
+use xnavdp_scenes::virtual_camera::VirtualMount;
 use xnavdp_scenes::{RobotId, SceneKind};
 
 /// What plans the chunks: the oracle here, the diffusion policy in the policy crate.
@@ -70,6 +71,11 @@ pub struct EvalConfig {
     /// a definition comes only from a file [`Embodiment::load`] checks.
     #[serde(skip_serializing_if = "Vec::is_empty", skip_deserializing)]
     pub embodiments: Vec<Embodiment>,
+    /// Per robot, the camera its policy sees through where it is not its definition's
+    /// `camera.virtual_forward_m` (`eval --virtual-camera ROBOT=M|off`; docs/METHOD.md,
+    /// "Virtual camera"). Written like `embodiments`, never read back.
+    #[serde(skip_serializing_if = "Vec::is_empty", skip_deserializing)]
+    pub virtual_camera: Vec<VirtualMount>,
 }
 
 impl Default for EvalConfig {
@@ -82,22 +88,36 @@ impl Default for EvalConfig {
             latency_s: 0.4,
             seed: 0,
             embodiments: Vec::new(),
+            virtual_camera: Vec::new(),
         }
     }
 }
 
 impl EvalConfig {
-    /// The definition `robot` is simulated with: the user's file, or the shipped one.
+    /// The definition `robot` is simulated with: the user's file, or the shipped one, seen
+    /// through the camera `virtual_camera` names for it.
     pub fn embodiment(&self, robot: RobotId) -> Embodiment {
         self.embodiments
             .iter()
             .find(|e| e.id == robot)
             .cloned()
             .unwrap_or_else(|| Embodiment::builtin(robot))
+            .seen_through(&self.virtual_camera)
     }
 
-    /// Refuses two definitions of one robot, and a definition of a robot not evaluated.
+    /// Refuses two definitions of one robot, and a definition or a camera of a robot not
+    /// evaluated.
     fn check_embodiments(&self) -> Result<(), EnvError> {
+        if let Some(m) = self
+            .virtual_camera
+            .iter()
+            .find(|m| !self.robots.contains(&m.robot))
+        {
+            return Err(EnvError::Config(format!(
+                "a virtual camera for {}, which is not among the robots evaluated",
+                m.robot.as_str()
+            )));
+        }
         for (i, e) in self.embodiments.iter().enumerate() {
             if self.embodiments[..i].iter().any(|o| o.id == e.id) {
                 return Err(EnvError::Config(format!(

@@ -11,4 +11,3 @@ pub mod policy_planner;
 pub mod rtc;
 pub mod server;
 pub mod trace;
-pub mod virtual_camera;

@@ -17,7 +17,6 @@ use crate::depth_score::{DepthView, SeenMap};
 use crate::eval::Planner;
 use crate::plan::plan;
 use crate::rtc::{ChunkMemory, Pose2, RtcConfig, guidance};
-use crate::virtual_camera::{VirtualMount, VirtualViews};
 
 /// Which of a decision's candidates is executed.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -118,8 +117,6 @@ pub struct PolicyPlanner {
     memories: Vec<([f64; 2], [f64; 2], ChunkMemory)>,
     /// Per env: the episode it is in and what its depth images showed ([`Pick::SeenMap`]).
     seen: Vec<Option<(EpisodeKey, SeenMap)>>,
-    /// The cameras the policy sees through where they are not the robots' own.
-    views: VirtualViews,
 }
 
 impl PolicyPlanner {
@@ -135,7 +132,6 @@ impl PolicyPlanner {
             oracle: Oracle::new(),
             memories: Vec::new(),
             seen: Vec::new(),
-            views: VirtualViews::default(),
         }
     }
 
@@ -152,7 +148,6 @@ impl PolicyPlanner {
             oracle: Oracle::new(),
             memories: Vec::new(),
             seen: Vec::new(),
-            views: VirtualViews::new(self.views.mounts()),
         }
     }
 
@@ -166,15 +161,6 @@ impl PolicyPlanner {
     pub fn with_critic(mut self, critic: TwinCritic) -> PolicyPlanner {
         self.pick = Pick::Critic;
         self.critic = Some(Arc::new(critic));
-        self
-    }
-
-    /// The same planner with the policy looking through a virtual camera at `mount`'s
-    /// forward offset instead of its robot's camera.
-    pub fn with_virtual_camera(mut self, mount: VirtualMount) -> PolicyPlanner {
-        let mounts: Vec<VirtualMount> =
-            self.views.mounts().iter().copied().chain([mount]).collect();
-        self.views = VirtualViews::new(&mounts);
         self
     }
 
@@ -306,10 +292,7 @@ impl Planner for PolicyPlanner {
     }
 
     fn plan(&mut self, env: &VecEnv) -> Result<Vec<Vec<[f64; 2]>>, EnvError> {
-        let (mut depth, goals, ids) = observation_batch(&self.policy, env)?;
-        if !self.views.mounts().is_empty() {
-            depth = self.views.depth(env, self.policy.device())?;
-        }
+        let (depth, goals, ids) = observation_batch(&self.policy, env)?;
         let c = self.policy.config();
         let device = self.policy.device().clone();
         self.calls += 1;
@@ -366,7 +349,7 @@ impl Planner for PolicyPlanner {
                 (0..env.len())
                     .map(|i| {
                         let (o, e) = (observations[i], env.embodiment(i));
-                        let view = DepthView::new(&o.depth, e.intrinsics(), &e.body)?;
+                        let view = DepthView::new(&o.depth, e.intrinsics(), &e.policy_body())?;
                         let goal = o.goal.map(f64::from);
                         let values: Vec<f32> = (0..self.candidates)
                             .map(|j| {
@@ -392,9 +375,9 @@ impl Planner for PolicyPlanner {
                     if slot.as_ref().is_some_and(|(k, _)| *k != key) {
                         *slot = None;
                     }
-                    let (_, map) =
-                        slot.get_or_insert_with(|| (key, SeenMap::around(p, goal, e.body)));
-                    let view = DepthView::new(&o.depth, e.intrinsics(), &e.body)?;
+                    let (_, map) = slot
+                        .get_or_insert_with(|| (key, SeenMap::around(p, goal, e.policy_body())));
+                    let view = DepthView::new(&o.depth, e.intrinsics(), &e.policy_body())?;
                     map.observe(&view, p, yaw);
                     let candidates: Vec<Vec<[f64; 2]>> = (0..self.candidates)
                         .map(|j| decision.candidate(i, j))
@@ -446,7 +429,6 @@ impl Planner for PolicyPlanner {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::virtual_camera::VirtualCamera;
     use xnavdp_env::embodiment::Embodiment;
     use xnavdp_env::vec_env::EnvConfig;
     use xnavdp_policy::config::PolicyConfig;
@@ -472,22 +454,12 @@ mod tests {
     /// The decision a fresh fork of `planner` makes on its first call on `env` (the same
     /// call seed, the same samples).
     fn first_decision(planner: &PolicyPlanner, env: &VecEnv) -> crate::plan::Plan {
-        let (depth, _, _) = observation_batch(&planner.policy, env).unwrap();
-        first_decision_seeing(planner, env, &depth)
-    }
-
-    /// [`first_decision`] with the policy given `depth` instead of the envs' images.
-    fn first_decision_seeing(
-        planner: &PolicyPlanner,
-        env: &VecEnv,
-        depth: &Tensor,
-    ) -> crate::plan::Plan {
-        let (_, goals, ids) = observation_batch(&planner.policy, env).unwrap();
+        let (depth, goals, ids) = observation_batch(&planner.policy, env).unwrap();
         let call_seed = planner.seed.wrapping_mul(1_000_003).wrapping_add(1);
         let n = planner.candidates;
         plan(
             &planner.policy,
-            depth,
+            &depth,
             Some(&goals),
             &ids,
             n,
@@ -537,7 +509,7 @@ mod tests {
             let chosen = planner.fork_with(pick).plan(&env).unwrap();
             for (i, chunk) in chosen.iter().enumerate() {
                 let (o, e) = (env.observations()[i], env.embodiment(i));
-                let view = DepthView::new(&o.depth, e.intrinsics(), &e.body).unwrap();
+                let view = DepthView::new(&o.depth, e.intrinsics(), &e.policy_body()).unwrap();
                 let goal = o.goal.map(f64::from);
                 let candidates: Vec<Vec<[f64; 2]>> =
                     (0..n).map(|j| decision.candidate(i, j)).collect();
@@ -545,7 +517,7 @@ mod tests {
                     Pick::SeenMap => {
                         let (p, yaw) = env.pose(i);
                         let world_goal = Frame::new(p, yaw).to_world(goal);
-                        let mut map = SeenMap::around(p, world_goal, e.body);
+                        let mut map = SeenMap::around(p, world_goal, e.policy_body());
                         map.observe(&view, p, yaw);
                         map.labels(p, yaw, world_goal, &candidates).unwrap()
                     }
@@ -569,51 +541,6 @@ mod tests {
         ] {
             assert_eq!(name.parse::<Pick>(), Ok(pick));
         }
-    }
-
-    #[test]
-    fn the_policy_sees_the_virtual_camera_and_a_new_episode_starts_it_afresh() {
-        let policy = Policy::new(PolicyConfig::tiny(), &candle_core::Device::Cpu).unwrap();
-        let mut env = dingo_env(EnvConfig {
-            render_depth: true,
-            ..EnvConfig::default()
-        });
-        let planner = PolicyPlanner::new(policy, 4, 11);
-        let mut seeing = planner
-            .fork_with(Pick::Filter)
-            .with_virtual_camera("go2=0.0".parse().unwrap())
-            .with_virtual_camera("dingo=0.08".parse().unwrap());
-        let chosen = seeing.plan(&env).unwrap();
-        // The decision of the policy given each env's virtual image.
-        let mut depth = Vec::new();
-        for i in 0..env.len() {
-            let (o, e) = (env.observations()[i], env.embodiment(i));
-            let (xy, yaw) = env.pose(i);
-            let image = VirtualCamera::new(0.08)
-                .observe(&o.depth, e.intrinsics(), &e.body, xy, yaw)
-                .unwrap();
-            assert_ne!(image, o.depth);
-            depth.extend(image);
-        }
-        let c = planner.policy.config();
-        let depth = Tensor::from_vec(
-            depth,
-            (env.len(), 1, c.depth_height, c.depth_width),
-            planner.policy.device(),
-        )
-        .unwrap();
-        assert_eq!(
-            chosen,
-            first_decision_seeing(&planner, &env, &depth).chosen()
-        );
-        assert_ne!(chosen, planner.fork_with(Pick::Filter).plan(&env).unwrap());
-        // One kept image per decision, until an env's episode ends.
-        seeing.plan(&env).unwrap();
-        assert_eq!(seeing.views.kept(), [2, 2]);
-        env.reset(0).unwrap();
-        env.refresh_observations();
-        seeing.plan(&env).unwrap();
-        assert_eq!(seeing.views.kept(), [1, 3]);
     }
 
     #[test]

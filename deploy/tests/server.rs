@@ -12,7 +12,6 @@ use serde_json::{Value, json};
 use xnavdp_deploy::plan::plan;
 use xnavdp_deploy::server::client::{Frame, NavdpClient, Reply, step_parts};
 use xnavdp_deploy::server::{Server, ServerConfig, serve};
-use xnavdp_deploy::virtual_camera::{VirtualCamera, VirtualMount};
 use xnavdp_env::embodiment::Embodiment;
 use xnavdp_env::vec_env::{EnvConfig, VecEnv};
 use xnavdp_policy::load::load_policy;
@@ -20,6 +19,7 @@ use xnavdp_policy::model::Policy;
 use xnavdp_scenes::RobotId;
 use xnavdp_scenes::camera::{DEFAULT_MIN_DEPTH, remap_depth};
 use xnavdp_scenes::split::{self, Split};
+use xnavdp_scenes::virtual_camera::{VirtualCamera, VirtualMount};
 
 fn checkpoint() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../checkpoints/navdp-tiny.safetensors")
@@ -77,7 +77,8 @@ fn quiet() -> ServerConfig {
     }
 }
 
-/// Two observations as the evaluator renders them (dingo, first test scene), as frames.
+/// Two images as Dingo's own camera takes them (first test scene), as frames: what a
+/// robot sends.
 fn observations() -> (Vec<Frame>, Vec<[f64; 2]>) {
     let spec = split::entries(Split::Test)[0].generate();
     let config = EnvConfig {
@@ -86,7 +87,8 @@ fn observations() -> (Vec<Frame>, Vec<[f64; 2]>) {
         seed: 3,
         ..EnvConfig::default()
     };
-    let env = VecEnv::new(spec, config, &[Embodiment::builtin(RobotId::Dingo)]).unwrap();
+    let camera = Embodiment::builtin(RobotId::Dingo).seen_through(&["dingo=off".parse().unwrap()]);
+    let env = VecEnv::new(spec, config, &[camera]).unwrap();
     let frames = env
         .observations()
         .iter()
@@ -133,14 +135,16 @@ fn floats(v: &Value) -> Vec<f32> {
     }
 }
 
-/// The decision `eval` makes on the frames as the server received them.
+/// The decision `eval` makes on the frames as the server received them, each seen alone
+/// through Dingo's camera as its embodiment defines it (a virtual one).
 fn expected(
     policy: &Policy,
     frames: &[Frame],
     goals: &[[f64; 2]],
     seed: u64,
 ) -> (Vec<f32>, Vec<f32>, Vec<usize>) {
-    expected_through(policy, frames, goals, seed, None)
+    let dingo = Embodiment::builtin(RobotId::Dingo);
+    expected_through(policy, frames, goals, seed, dingo.camera.virtual_forward_m)
 }
 
 /// [`expected`], with the policy seeing each frame alone through a virtual camera at
@@ -589,8 +593,8 @@ fn guidance_state_is_kept_between_calls_and_cleared_on_reset() {
 
 #[test]
 fn a_virtual_camera_is_what_the_policy_sees_through_the_server() {
+    // Dingo's policy sees through the virtual camera its embodiment names, 0.0 m forward.
     let s = start(ServerConfig {
-        virtual_camera: vec!["dingo=0.0".parse().unwrap()],
         rtc: None,
         ..quiet()
     });
@@ -622,11 +626,23 @@ fn a_virtual_camera_is_what_the_policy_sees_through_the_server() {
         .pointgoal_step(&frames, &goals, Some(&[at(1.5), at(1.5)]))
         .unwrap());
     assert!(!close(&all(&second), &alone(&second, Some(0.0))));
+    // `dingo=off`: the policy sees the robot's own image.
+    let own = start(ServerConfig {
+        virtual_camera: vec!["dingo=off".parse().unwrap()],
+        rtc: None,
+        ..quiet()
+    });
+    let client = NavdpClient::new(own.addr);
+    ok(client.reset(policy_intrinsic(), 2).unwrap());
+    let real = ok(client
+        .pointgoal_step(&frames, &goals, Some(&[at(1.0), at(1.0)]))
+        .unwrap());
+    assert!(close(&all(&real), &alone(&real, None)));
     // A mount built in code is held to the rule a parsed one is.
     let far = ServerConfig {
         virtual_camera: vec![VirtualMount {
             robot: RobotId::Dingo,
-            forward_m: 3.0,
+            forward_m: Some(3.0),
         }],
         ..quiet()
     };

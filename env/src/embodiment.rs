@@ -6,6 +6,7 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 use xnavdp_policy::config::ConfigError;
 use xnavdp_scenes::camera::Intrinsics;
+use xnavdp_scenes::virtual_camera::{VirtualCamera, VirtualMount, check_offset};
 use xnavdp_scenes::{RobotBody, RobotId};
 
 use crate::locomotion::LocomotionParams;
@@ -34,6 +35,10 @@ pub struct CameraConfig {
     pub height: u32,
     /// Horizontal field of view (degrees); square pixels.
     pub hfov_deg: f64,
+    /// The policy sees through a virtual camera this far forward of the base (m) instead of
+    /// this one (docs/METHOD.md, "Virtual camera"); absent: through this camera.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub virtual_forward_m: Option<f64>,
 }
 
 /// Optional overrides of the world's body geometry of a robot ([`RobotBody::of`]).
@@ -126,6 +131,29 @@ impl Embodiment {
         Embodiment::from_toml(&text)
     }
 
+    /// The virtual camera the policy sees through, fresh for an episode; `None` for the
+    /// robot's own camera.
+    pub fn virtual_camera(&self) -> Option<VirtualCamera> {
+        self.camera.virtual_forward_m.map(VirtualCamera::new)
+    }
+
+    /// The body whose camera mount the policy's images are seen from: the robot's, with
+    /// the camera moved to the virtual camera where there is one.
+    pub fn policy_body(&self) -> RobotBody {
+        match self.virtual_camera() {
+            Some(v) => v.body(&self.body),
+            None => self.body,
+        }
+    }
+
+    /// The same robot with the camera `mounts` name for it (unchanged if they name none).
+    pub fn seen_through(mut self, mounts: &[VirtualMount]) -> Embodiment {
+        if let Some(m) = VirtualMount::find(mounts, self.id) {
+            self.camera.virtual_forward_m = m;
+        }
+        self
+    }
+
     /// The camera intrinsics at the configured resolution.
     pub fn intrinsics(&self) -> Intrinsics {
         // Validated in `validate`, so this cannot fail.
@@ -179,6 +207,9 @@ impl Embodiment {
                 "camera {:?} is not a valid pinhole camera",
                 self.camera
             )));
+        }
+        if let Some(m) = self.camera.virtual_forward_m {
+            check_offset(m).map_err(|e| bad(format!("camera.virtual_forward_m: {e}")))?;
         }
         if self.camera.width * self.camera.height > 1 << 22 {
             return Err(bad("camera has more than 4 M pixels".into()));

@@ -21,6 +21,7 @@ use xnavdp_scenes::astar::{CostGrid, CostToGo, MOVES};
 use xnavdp_scenes::camera::{CameraPose, DepthCamera};
 use xnavdp_scenes::episode::{Episode, EpisodeConfig, sample_episodes};
 use xnavdp_scenes::raycast::SceneRaycaster;
+use xnavdp_scenes::virtual_camera::VirtualCamera;
 use xnavdp_scenes::world::SceneWorld;
 use xnavdp_scenes::{Cell, RobotId, RobotMap, SceneError, SceneSpec};
 
@@ -111,7 +112,8 @@ impl From<candle_core::Error> for EnvError {
 #[derive(Clone, Debug, PartialEq)]
 pub struct Observation {
     /// Planar depth (m), row-major, top row first; 0 = no reading. Empty when the env
-    /// does not render.
+    /// does not render. Seen from [`Embodiment::policy_body`]'s mount: through the
+    /// embodiment's virtual camera where it has one (docs/METHOD.md, "Virtual camera").
     pub depth: Vec<f32>,
     pub width: u32,
     pub height: u32,
@@ -214,6 +216,8 @@ struct Slot {
     /// The planar contact force on the robot in the last physics step (N).
     contact: [f64; 2],
     observation: Option<Observation>,
+    /// The virtual camera the policy sees through this episode, if the embodiment has one.
+    view: Option<VirtualCamera>,
     rng: ChaCha8Rng,
 }
 
@@ -302,6 +306,7 @@ impl VecEnv {
                 path_length: 0.0,
                 contact: [0.0; 2],
                 observation: None,
+                view: None,
                 rng,
             });
             env.reset(i)?;
@@ -430,6 +435,7 @@ impl VecEnv {
         slot.path_length = 0.0;
         slot.contact = [0.0; 2];
         slot.observation = None;
+        slot.view = slot.robot.embodiment.virtual_camera();
         let z = body_z(&slot.robot.embodiment);
         let body = &mut self.world.physics.bodies[slot.robot.body];
         body.set_position(
@@ -650,6 +656,11 @@ impl VecEnv {
                     camera
                         .render(caster, &pose, &mut depth)
                         .expect("depth buffer sized for the camera");
+                    if let Some(view) = &mut slot.view {
+                        depth = view
+                            .observe(&depth, camera.intrinsics, &e.body, p, yaw)
+                            .expect("depth buffer sized for the camera");
+                    }
                 }
                 let goal = Frame::new(p, yaw).to_robot(slot.episode.goal);
                 let cost_to_go = if patch {

@@ -6,6 +6,7 @@ use xnavdp_env::oracle::Oracle;
 use xnavdp_env::reward::Termination;
 use xnavdp_env::vec_env::{EnvConfig, StepResult, VecEnv};
 use xnavdp_scenes::episode::{Episode, EpisodeConfig};
+use xnavdp_scenes::virtual_camera::VirtualCamera;
 use xnavdp_scenes::{RobotId, SceneSpec};
 
 /// A 12 x 6 m room with a wall across it at x = 6.
@@ -276,6 +277,13 @@ fn bad_chunks_and_embodiment_files_are_clear_errors() {
             .to_string()
             .contains("control_dt")
     );
+    let far = include_str!("../embodiments/dingo.toml")
+        .replace("virtual_forward_m = 0.0", "virtual_forward_m = 2.5");
+    let e = Embodiment::from_toml(&far).unwrap_err().to_string();
+    assert!(
+        e.contains("camera.virtual_forward_m") && e.contains("±2 m"),
+        "{e}"
+    );
     for id in RobotId::ALL {
         let e = Embodiment::builtin(id);
         assert_eq!(
@@ -406,4 +414,58 @@ fn the_privileged_patch_reads_the_cost_to_go_around_the_robot_only_when_asked() 
     let on_axis = |row: usize| patch[row * SIDE + SIDE / 2];
     assert_eq!(on_axis(12), LIMIT_M, "{}", on_axis(12));
     assert!(on_axis(11) < 2.0, "{}", on_axis(11));
+}
+
+#[test]
+fn dingos_policy_sees_through_its_virtual_camera_and_a_reset_starts_it_afresh() {
+    let dingo = Embodiment::builtin(RobotId::Dingo);
+    assert_eq!(dingo.camera.virtual_forward_m, Some(0.0));
+    assert_eq!(dingo.policy_body().camera_forward, 0.0);
+    // The same robot looking through its own camera.
+    let mut own = dingo.clone();
+    own.camera.virtual_forward_m = None;
+    assert_eq!(own.policy_body(), own.body);
+    let go2 = Embodiment::builtin(RobotId::Go2);
+    assert_eq!(go2.camera.virtual_forward_m, None);
+    // Facing the wall at x = 6 from 1.2 m, with the goal beside it.
+    let start = episode([4.8, 2.0], 0.3, [4.0, 4.5]);
+    let make = |e: &Embodiment| {
+        let mut env =
+            VecEnv::new(room_with_wall(), room_config(1), std::slice::from_ref(e)).unwrap();
+        env.reset_with(0, Some(start.clone())).unwrap();
+        env.refresh_observations();
+        env
+    };
+    let (mut seen, mut real) = (make(&dingo), make(&own));
+    let k = dingo.intrinsics();
+    // The env's image is a virtual camera's view of the real images of this episode.
+    let mut camera = VirtualCamera::new(0.0);
+    for step in 0..3 {
+        let (xy, yaw) = real.pose(0);
+        assert_eq!(
+            seen.pose(0),
+            (xy, yaw),
+            "step {step}: the view changes nothing else"
+        );
+        let real_image = &real.observations()[0].depth;
+        let want = camera.observe(real_image, k, &dingo.body, xy, yaw).unwrap();
+        assert_eq!(seen.observations()[0].depth, want, "step {step}");
+        assert_ne!(&want, real_image);
+        let turn: Vec<[f64; 2]> = (1..=24)
+            .map(|i| [0.01 * i as f64, 0.015 * i as f64])
+            .collect();
+        step1(&mut seen, turn.clone());
+        step1(&mut real, turn);
+    }
+    assert_eq!(camera.kept(), 3);
+    // A new episode keeps nothing of the last one.
+    seen.reset_with(0, Some(start.clone())).unwrap();
+    real.reset_with(0, Some(start)).unwrap();
+    seen.refresh_observations();
+    real.refresh_observations();
+    let (xy, yaw) = real.pose(0);
+    let fresh = VirtualCamera::new(0.0)
+        .observe(&real.observations()[0].depth, k, &dingo.body, xy, yaw)
+        .unwrap();
+    assert_eq!(seen.observations()[0].depth, fresh);
 }

@@ -19,6 +19,7 @@ pub mod robot;
 pub mod rosmap;
 pub mod spec;
 pub mod split;
+pub mod virtual_camera;
 pub mod world;
 
 use std::path::PathBuf;

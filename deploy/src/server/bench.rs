@@ -14,7 +14,7 @@ use super::client::{Frame, NavdpClient, step_parts};
 use super::metrics::quantile;
 use super::{Server, ServerConfig, ServerError, serve};
 use crate::plan::plan;
-use crate::virtual_camera::{KEPT_FRAMES, VirtualCamera};
+use xnavdp_scenes::virtual_camera::{KEPT_FRAMES, VirtualCamera};
 
 /// Requests per second and latency percentiles of one way of planning.
 #[derive(Debug, Clone, Copy, PartialEq)]

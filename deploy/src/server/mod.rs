@@ -36,11 +36,11 @@ use xnavdp_env::embodiment::Embodiment;
 use xnavdp_policy::config::ConfigError;
 use xnavdp_policy::model::Policy;
 use xnavdp_scenes::camera::{DEFAULT_MIN_DEPTH, Intrinsics, remap_depth};
+use xnavdp_scenes::virtual_camera::{VirtualCamera, VirtualMount};
 use xnavdp_scenes::{RobotBody, RobotId};
 
 use crate::plan::plan;
 use crate::rtc::{ChunkMemory, Pose2, RtcConfig, guidance};
-use crate::virtual_camera::{VirtualCamera, VirtualMount};
 use metrics::Metrics;
 use request::{
     ApiError, Reset, ResetEnvRequest, ResetRequest, decode_depth_png, decode_jpeg, parse_goals,
@@ -57,10 +57,10 @@ pub struct ServerConfig {
     pub seed: u64,
     /// RTC guidance where a request carries `state_data`; `None` = never.
     pub rtc: Option<RtcConfig>,
-    /// Per robot: the forward offset (m) of the [`VirtualCamera`] the policy sees through
-    /// instead of the robot's camera (docs/METHOD.md, "Virtual camera"). Its images are
-    /// kept across steps where requests carry `state_data` (odometry places them); a step
-    /// without it is seen from its own image alone.
+    /// Per robot, the camera its policy sees through where it is not its embodiment's
+    /// `camera.virtual_forward_m` (docs/METHOD.md, "Virtual camera"). A [`VirtualCamera`]'s
+    /// images are kept across steps where requests carry `state_data` (odometry places
+    /// them); a step without it is seen from its own image alone.
     pub virtual_camera: Vec<VirtualMount>,
     pub max_body_bytes: usize,
     /// Pixels of one stacked image.
@@ -181,7 +181,8 @@ impl Server {
             rtc.validate()?;
         }
         for m in &config.virtual_camera {
-            VirtualMount::new(m.robot, m.forward_m).map_err(ServerError::Config)?;
+            VirtualMount::new(m.robot, m.forward_m)
+                .map_err(|e| ServerError::Config(format!("{}: {e}", m.robot.as_str())))?;
         }
         let c = policy.config();
         for robot in RobotId::ALL {
@@ -211,23 +212,19 @@ impl Server {
         let reset = ResetRequest::parse(body, self.config.max_batch)?;
         let embodiment = reset.embodiment.unwrap_or(self.config.robot);
         let batch = reset.batch;
-        let views = self
-            .config
-            .virtual_camera
-            .iter()
-            .find(|m| m.robot == embodiment)
-            .map(|&VirtualMount { forward_m, .. }| ServedViews {
-                forward_m,
-                body: Embodiment::builtin(embodiment).body,
-                cameras: Arc::new(Mutex::new(
-                    (0..batch).map(|_| VirtualCamera::new(forward_m)).collect(),
-                )),
-            });
+        let body = Embodiment::builtin(embodiment).seen_through(&self.config.virtual_camera);
+        let views = body.camera.virtual_forward_m.map(|forward_m| ServedViews {
+            forward_m,
+            body: body.body,
+            cameras: Arc::new(Mutex::new(
+                (0..batch).map(|_| VirtualCamera::new(forward_m)).collect(),
+            )),
+        });
         *lock(&self.navigator) = Some(Navigator {
             views,
             reset,
             embodiment,
-            camera: Embodiment::builtin(embodiment).intrinsics(),
+            camera: body.intrinsics(),
             envs: vec![(ChunkMemory::default(), 0); batch],
             generation: self.resets.fetch_add(1, Ordering::Relaxed) + 1,
         });

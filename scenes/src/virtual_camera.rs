@@ -4,18 +4,15 @@
 //! the front of a wide body does not see the space beside its own front corners; the same
 //! camera further back does, and the images taken on the way there hold most of that space.
 //! What no kept image saw reads as floor where the ray meets the floor within range (unseen
-//! space is free, as on [`crate::depth_score::SeenMap`]), else as no reading.
+//! space is free), else as no reading.
 
 use std::collections::VecDeque;
 use std::str::FromStr;
 
-use candle_core::{Device, Tensor};
 use serde::Serialize;
-use xnavdp_env::vec_env::{EnvError, VecEnv};
-use xnavdp_scenes::camera::{CameraPose, DEFAULT_MAX_DEPTH, DEFAULT_MIN_DEPTH, Intrinsics};
-use xnavdp_scenes::{RobotBody, RobotId};
 
-use crate::depth_score::DepthScoreError;
+use crate::camera::{CameraPose, DEFAULT_MAX_DEPTH, DEFAULT_MIN_DEPTH, Intrinsics};
+use crate::{RobotBody, RobotId};
 
 /// Depth images kept per episode: 4 s of decisions at the evaluator's 0.4 s latency.
 pub const KEPT_FRAMES: usize = 10;
@@ -23,39 +20,72 @@ pub const KEPT_FRAMES: usize = 10;
 /// Farthest (m) a virtual camera may sit from the base.
 const MAX_OFFSET_M: f64 = 2.0;
 
-/// A robot whose policy sees through a virtual camera at `forward_m` (m) forward of its base:
-/// `ROBOT=M` on the command line (`--virtual-camera dingo=0.0`).
+/// Why a virtual camera was refused, or could not take an image.
+#[derive(Debug, PartialEq, thiserror::Error)]
+pub enum VirtualCameraError {
+    #[error("a virtual camera must be within ±{MAX_OFFSET_M} m of the base, got {0}")]
+    Offset(f64),
+    #[error("depth image has {got} values, the camera {width}x{height} has {want}")]
+    Size {
+        got: usize,
+        want: usize,
+        width: u32,
+        height: u32,
+    },
+}
+
+/// Checks a virtual camera's forward offset (m from the base).
+pub fn check_offset(forward_m: f64) -> Result<(), VirtualCameraError> {
+    if forward_m.is_finite() && forward_m.abs() <= MAX_OFFSET_M {
+        Ok(())
+    } else {
+        Err(VirtualCameraError::Offset(forward_m))
+    }
+}
+
+/// Which camera a robot's policy sees through: `ROBOT=M` on the command line, a virtual
+/// camera M m forward of its base (`dingo=0.0`), or `ROBOT=off`, the robot's own camera.
+/// It overrides the embodiment's `camera.virtual_forward_m`.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct VirtualMount {
     pub robot: RobotId,
-    pub forward_m: f64,
+    /// `None`: the robot's own camera.
+    pub forward_m: Option<f64>,
 }
 
 impl FromStr for VirtualMount {
     type Err = String;
 
     fn from_str(arg: &str) -> Result<VirtualMount, String> {
-        let usage = || format!("takes ROBOT=M (metres forward of the base), got `{arg}`");
+        let usage =
+            || format!("takes ROBOT=M (metres forward of the base) or ROBOT=off, got `{arg}`");
         let (robot, m) = arg.split_once('=').ok_or_else(usage)?;
         let robot = match RobotId::parse_list(robot).map_err(|e| e.to_string())?[..] {
             [one] => one,
             _ => return Err(usage()),
         };
-        let forward_m: f64 = m.trim().parse().map_err(|_| usage())?;
+        let forward_m = match m.trim() {
+            "off" => None,
+            m => Some(m.parse::<f64>().map_err(|_| usage())?),
+        };
         VirtualMount::new(robot, forward_m).map_err(|e| format!("`{arg}`: {e}"))
     }
 }
 
 impl VirtualMount {
-    /// A mount within ±2 m of the base.
-    pub fn new(robot: RobotId, forward_m: f64) -> Result<VirtualMount, String> {
-        if !(forward_m.is_finite() && forward_m.abs() <= MAX_OFFSET_M) {
-            return Err(format!(
-                "the virtual camera of {} must be within ±{MAX_OFFSET_M} m of the base, got {forward_m}",
-                robot.as_str()
-            ));
-        }
+    /// A mount within ±2 m of the base, or the robot's own camera.
+    pub fn new(robot: RobotId, forward_m: Option<f64>) -> Result<VirtualMount, VirtualCameraError> {
+        forward_m.map(check_offset).transpose()?;
         Ok(VirtualMount { robot, forward_m })
+    }
+
+    /// What `mounts` say of `robot`'s camera, the last word winning; `None` if nothing.
+    pub fn find(mounts: &[VirtualMount], robot: RobotId) -> Option<Option<f64>> {
+        mounts
+            .iter()
+            .rev()
+            .find(|m| m.robot == robot)
+            .map(|m| m.forward_m)
     }
 }
 
@@ -70,6 +100,7 @@ struct Point {
 }
 
 /// One env's kept images, as world points.
+#[derive(Clone)]
 pub struct VirtualCamera {
     /// The virtual camera's forward offset from the base (m); height and pitch are the real
     /// mount's.
@@ -108,9 +139,9 @@ impl VirtualCamera {
         body: &RobotBody,
         xy: [f64; 2],
         yaw: f64,
-    ) -> Result<Vec<f32>, DepthScoreError> {
+    ) -> Result<Vec<f32>, VirtualCameraError> {
         if depth.len() != k.pixel_count() {
-            return Err(DepthScoreError::Size {
+            return Err(VirtualCameraError::Size {
                 got: depth.len(),
                 want: k.pixel_count(),
                 width: k.width,
@@ -122,79 +153,20 @@ impl VirtualCamera {
             self.frames.pop_front();
         }
         self.frames.push_back(points(depth, k, &real));
-        let moved = RobotBody {
-            camera_forward: self.forward_m,
-            ..*body
-        };
         Ok(render(
             self.frames.iter().flatten(),
             k,
-            &CameraPose::mounted(&moved, xy[0], xy[1], yaw),
+            &CameraPose::mounted(&self.body(body), xy[0], xy[1], yaw),
         ))
     }
-}
 
-/// The virtual cameras of a batch of envs: per robot a mount, per env the kept images of
-/// the episode it is in (a new episode starts them afresh).
-#[derive(Debug, Default)]
-pub struct VirtualViews {
-    mounts: Vec<VirtualMount>,
-    cameras: Vec<Option<(Episode, VirtualCamera)>>,
-}
-
-/// An episode as its start and goal.
-type Episode = ([f64; 2], [f64; 2]);
-
-impl VirtualViews {
-    /// One mount per robot (a later one for the same robot replaces an earlier).
-    pub fn new(mounts: &[VirtualMount]) -> VirtualViews {
-        let mut views = VirtualViews::default();
-        for &m in mounts {
-            views.mounts.retain(|o| o.robot != m.robot);
-            views.mounts.push(m);
+    /// `body` with its camera where this virtual camera is: the mount its images are seen
+    /// from.
+    pub fn body(&self, body: &RobotBody) -> RobotBody {
+        RobotBody {
+            camera_forward: self.forward_m,
+            ..*body
         }
-        views
-    }
-
-    pub fn mounts(&self) -> &[VirtualMount] {
-        &self.mounts
-    }
-
-    /// How many images each env keeps now (0 for an env whose robot has no virtual camera).
-    pub fn kept(&self) -> Vec<usize> {
-        let kept = |s: &Option<(_, VirtualCamera)>| s.as_ref().map_or(0, |(_, c)| c.kept());
-        self.cameras.iter().map(kept).collect()
-    }
-
-    /// The envs' images as the policy sees them, [B, 1, h, w]: through their robot's
-    /// virtual camera, or the real image for a robot without one.
-    pub fn depth(&mut self, env: &VecEnv, device: &Device) -> Result<Tensor, EnvError> {
-        let observations = env.observations();
-        self.cameras.resize_with(env.len(), || None);
-        let mut depth = Vec::new();
-        for (i, slot) in self.cameras.iter_mut().enumerate() {
-            let (o, e) = (observations[i], env.embodiment(i));
-            let Some(forward_m) = self
-                .mounts
-                .iter()
-                .find_map(|m| (m.robot == e.id).then_some(m.forward_m))
-            else {
-                depth.extend_from_slice(&o.depth);
-                continue;
-            };
-            let episode = env.episode(i);
-            let key = (episode.start, episode.goal);
-            if slot.as_ref().is_some_and(|(k, _)| *k != key) {
-                *slot = None;
-            }
-            let (_, camera) = slot.get_or_insert_with(|| (key, VirtualCamera::new(forward_m)));
-            let (xy, yaw) = env.pose(i);
-            depth.extend(camera.observe(&o.depth, e.intrinsics(), &e.body, xy, yaw)?);
-        }
-        let (h, w) = observations
-            .first()
-            .map_or((0, 0), |o| (o.height as usize, o.width as usize));
-        Ok(Tensor::from_vec(depth, (env.len(), 1, h, w), device)?)
     }
 }
 
@@ -276,11 +248,50 @@ fn render<'a>(
 
 #[cfg(test)]
 mod tests {
-    use xnavdp_env::embodiment::Embodiment;
-    use xnavdp_scenes::RobotId;
-
     use super::*;
-    use crate::depth_score::tests::image_in;
+    use crate::camera::DepthCamera;
+    use crate::raycast::SceneRaycaster;
+    use crate::spec::{
+        Floor, Primitive, SCENE_FORMAT_VERSION, SceneKind, SceneSpec, SemanticClass, Shape,
+    };
+
+    /// Dingo's camera: 64 x 48, 89° wide.
+    fn dingo_camera() -> Intrinsics {
+        Intrinsics::from_hfov(64, 48, 89f64.to_radians()).unwrap()
+    }
+
+    /// The image `body`'s camera takes at `xy`, `yaw` in a room of axis-aligned `walls`.
+    fn image_in(
+        walls: &[([f64; 3], [f64; 3])],
+        body: &RobotBody,
+        xy: [f64; 2],
+        yaw: f64,
+    ) -> Vec<f32> {
+        let spec = SceneSpec {
+            format_version: SCENE_FORMAT_VERSION,
+            id: "virtual-camera-test".into(),
+            kind: SceneKind::Imported,
+            seed: 0,
+            floor: Floor {
+                min: [-10.0, -10.0],
+                max: [10.0, 10.0],
+            },
+            primitives: walls
+                .iter()
+                .map(|&(min, max)| Primitive::new(SemanticClass::Wall, Shape::aabb(min, max)))
+                .collect(),
+        };
+        let camera = DepthCamera::new(dingo_camera());
+        let mut image = vec![0.0; camera.intrinsics.pixel_count()];
+        camera
+            .render(
+                &SceneRaycaster::new(&spec).unwrap(),
+                &CameraPose::mounted(body, xy[0], xy[1], yaw),
+                &mut image,
+            )
+            .unwrap();
+        image
+    }
 
     /// A wall 1.2 m ahead and a box to the right of the robot's front corner.
     const ROOM: [([f64; 3], [f64; 3]); 2] = [
@@ -303,42 +314,40 @@ mod tests {
 
     #[test]
     fn the_virtual_camera_sees_what_a_real_camera_there_sees() {
-        let dingo = Embodiment::builtin(RobotId::Dingo);
-        let k = dingo.intrinsics();
+        let (dingo, k) = (RobotId::Dingo.body(), dingo_camera());
         let back = RobotBody {
             camera_forward: 0.08,
-            ..dingo.body
+            ..dingo
         };
         let truth = image_in(&ROOM, &back, [0.0, 0.0], 0.0);
-        let real = image_in(&ROOM, &dingo.body, [0.0, 0.0], 0.0);
+        let real = image_in(&ROOM, &dingo, [0.0, 0.0], 0.0);
         // What the real camera misses of the view from behind it.
         let missed = agreement(&real, &truth);
         let mut one = VirtualCamera::new(0.08);
         let from_one = agreement(
-            &one.observe(&real, k, &dingo.body, [0.0, 0.0], 0.0).unwrap(),
+            &one.observe(&real, k, &dingo, [0.0, 0.0], 0.0).unwrap(),
             &truth,
         );
         // The robot drove up from 0.6 m behind: that image saw the box beside the front.
         let mut two = VirtualCamera::new(0.08);
-        let earlier = image_in(&ROOM, &dingo.body, [-0.6, 0.0], 0.0);
-        two.observe(&earlier, k, &dingo.body, [-0.6, 0.0], 0.0)
-            .unwrap();
-        let virtual_two = two.observe(&real, k, &dingo.body, [0.0, 0.0], 0.0).unwrap();
+        let earlier = image_in(&ROOM, &dingo, [-0.6, 0.0], 0.0);
+        two.observe(&earlier, k, &dingo, [-0.6, 0.0], 0.0).unwrap();
+        let virtual_two = two.observe(&real, k, &dingo, [0.0, 0.0], 0.0).unwrap();
         let from_two = agreement(&virtual_two, &truth);
         assert!(
             missed < 0.6 && from_one > 0.7 && from_two > from_one + 0.1 && from_two > 0.95,
             "real {missed:.3}, virtual from one image {from_one:.3}, from two {from_two:.3}"
         );
         // In the open every pixel below the horizon is floor, seen or not.
-        let open = image_in(&[], &dingo.body, [0.0, 0.0], 0.0);
+        let open = image_in(&[], &dingo, [0.0, 0.0], 0.0);
         let floor = VirtualCamera::new(0.08)
-            .observe(&open, k, &dingo.body, [0.0, 0.0], 0.0)
+            .observe(&open, k, &dingo, [0.0, 0.0], 0.0)
             .unwrap();
         let open_truth = image_in(&[], &back, [0.0, 0.0], 0.0);
         assert!(agreement(&floor, &open_truth) > 0.99);
         // At its own mount the virtual camera gives back the image.
-        let same = VirtualCamera::new(dingo.body.camera_forward)
-            .observe(&real, k, &dingo.body, [0.0, 0.0], 0.0)
+        let same = VirtualCamera::new(dingo.camera_forward)
+            .observe(&real, k, &dingo, [0.0, 0.0], 0.0)
             .unwrap();
         assert!(agreement(&same, &real) > 0.99);
     }
@@ -349,8 +358,18 @@ mod tests {
             "dingo=0.0".parse(),
             Ok(VirtualMount {
                 robot: RobotId::Dingo,
-                forward_m: 0.0
+                forward_m: Some(0.0)
             })
+        );
+        let off: VirtualMount = "dingo=off".parse().unwrap();
+        assert_eq!(off.forward_m, None);
+        // The last word on a robot wins; a robot not named is left to its embodiment.
+        let mounts = [VirtualMount::new(RobotId::Dingo, Some(0.1)).unwrap(), off];
+        assert_eq!(VirtualMount::find(&mounts, RobotId::Dingo), Some(None));
+        assert_eq!(VirtualMount::find(&mounts, RobotId::G1), None);
+        assert_eq!(
+            VirtualMount::new(RobotId::G1, Some(2.5)),
+            Err(VirtualCameraError::Offset(2.5))
         );
         assert_eq!(
             "quadruped=-0.1".parse::<VirtualMount>().map(|m| m.robot),
@@ -371,18 +390,15 @@ mod tests {
 
     #[test]
     fn an_image_of_another_size_is_refused_and_old_images_are_dropped() {
-        let dingo = Embodiment::builtin(RobotId::Dingo);
-        let k = dingo.intrinsics();
+        let (dingo, k) = (RobotId::Dingo.body(), dingo_camera());
         let mut camera = VirtualCamera::new(0.08);
         let e = camera
-            .observe(&[1.0; 10], k, &dingo.body, [0.0, 0.0], 0.0)
+            .observe(&[1.0; 10], k, &dingo, [0.0, 0.0], 0.0)
             .unwrap_err();
-        assert!(matches!(e, DepthScoreError::Size { got: 10, .. }), "{e}");
-        let open = image_in(&[], &dingo.body, [0.0, 0.0], 0.0);
+        assert!(matches!(e, VirtualCameraError::Size { got: 10, .. }), "{e}");
+        let open = image_in(&[], &dingo, [0.0, 0.0], 0.0);
         for _ in 0..KEPT_FRAMES + 3 {
-            camera
-                .observe(&open, k, &dingo.body, [0.0, 0.0], 0.0)
-                .unwrap();
+            camera.observe(&open, k, &dingo, [0.0, 0.0], 0.0).unwrap();
         }
         assert_eq!(camera.kept(), KEPT_FRAMES);
     }
