@@ -11,7 +11,8 @@ use xnavdp_scenes::files::write_file;
 pub struct BenchArgs {
     /// `ipc`: only the transport figures (iceoryx2 against memcpy and a Unix socket);
     /// `serve`: only the inference server's (HTTP against the same decision in-process);
-    /// `network`: only the networks' (sampling and training against a matmul).
+    /// `network`: only the networks' (sampling and training against a matmul); `env`: only
+    /// the control stack's and the environment's (MPC, physics, depth, virtual camera).
     what: Option<String>,
     /// The checkpoint the `serve` figures load.
     #[arg(long, default_value = "checkpoints/navdp-tiny.safetensors")]
@@ -35,8 +36,9 @@ pub fn bench(args: BenchArgs) -> Result<()> {
         Some("serve") => xnavdp_deploy::server::bench::figures(&args.checkpoint, args.seconds)
             .map_err(anyhow::Error::msg)?,
         Some("network") => single_thread(|| xnavdp_learner::bench::network_figures(args.seconds))?,
+        Some("env") => xnavdp_env::bench::run(args.seconds),
         Some(what) => bail!(
-            "unknown benchmark `{what}` (expected ipc, serve, network, or nothing for all figures)"
+            "unknown benchmark `{what}` (expected ipc, serve, network, env, or nothing for all figures)"
         ),
         None => {
             eprintln!("measuring, about {:.0} s per figure…", args.seconds);

@@ -43,16 +43,20 @@ fn env(seconds: f64) -> Vec<Figure> {
         .expect("split id")
         .generate();
     let envs = 8;
-    let dingo = Embodiment::builtin(RobotId::Dingo);
-    let make = |render_depth: bool| {
+    // Dingo's policy sees through a virtual camera: timed apart, against its own camera.
+    let seeing_through = Embodiment::builtin(RobotId::Dingo);
+    let mut dingo = seeing_through.clone();
+    dingo.camera.virtual_forward_m = None;
+    let make_for = |render_depth: bool, embodiment: &Embodiment| {
         let config = EnvConfig {
             envs,
             render_depth,
             seed: 1,
             ..EnvConfig::default()
         };
-        VecEnv::new(spec.clone(), config, std::slice::from_ref(&dingo)).expect("valid scene")
+        VecEnv::new(spec.clone(), config, std::slice::from_ref(embodiment)).expect("valid scene")
     };
+    let make = |render_depth: bool| make_for(render_depth, &dingo);
     let macro_rate = |env: &mut VecEnv| {
         let mut oracle = Oracle::new();
         rate(seconds, || {
@@ -62,6 +66,7 @@ fn env(seconds: f64) -> Vec<Figure> {
     };
     let blind = macro_rate(&mut make(false));
     let seeing = macro_rate(&mut make(true));
+    let virtual_view = macro_rate(&mut make_for(true, &seeing_through));
     let control_steps = (envs * dingo.steps_per_macro(3.0)) as f64;
     let physics = bare_physics_rate(&spec, envs, seconds);
     vec![
@@ -78,6 +83,13 @@ fn env(seconds: f64) -> Vec<Figure> {
             "env macro steps/s",
             "the same without depth",
             blind * envs as f64,
+        ),
+        Figure::new(
+            "env macro steps/s per core, 8 dingo envs, each frame drawn again through the virtual camera from the last 10 (Dingo's default)",
+            virtual_view * envs as f64,
+            "env macro steps/s",
+            "the same with the real camera's frame",
+            seeing * envs as f64,
         ),
     ]
 }
