@@ -82,7 +82,9 @@ pub struct EvalArgs {
     trace: Option<PathBuf>,
     /// Simulate a robot from this embodiment file (the format of `env/embodiments/*.toml`;
     /// its `id` names the robot) instead of its shipped definition: a variant of a body,
-    /// camera mount, control step or drive. Repeatable, one file per robot.
+    /// camera mount, control step or drive; its `camera.virtual_forward_m`, or its absence,
+    /// decides whether the policy sees through a virtual camera. Repeatable, one file per
+    /// robot.
     #[arg(long, value_name = "FILE")]
     embodiment: Vec<PathBuf>,
     /// `ROBOT=M`: the policy sees through a virtual camera at forward offset M (m) from

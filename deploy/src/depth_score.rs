@@ -10,7 +10,7 @@ use xnavdp_env::frame::Frame;
 use xnavdp_env::oracle::expert_grid;
 use xnavdp_env::vec_env::EnvError;
 use xnavdp_scenes::astar::CostToGo;
-use xnavdp_scenes::camera::Intrinsics;
+use xnavdp_scenes::camera::{ImageSizeError, Intrinsics};
 use xnavdp_scenes::grid::RESOLUTION_M;
 use xnavdp_scenes::{GridGeometry, OccupancyGrid, RobotBody, RobotMap};
 
@@ -25,13 +25,8 @@ const OCCLUSION_SHARE: f64 = 0.05;
 /// Why a depth image cannot be read.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum DepthScoreError {
-    #[error("depth image has {got} values, the camera {width}x{height} has {want}")]
-    Size {
-        got: usize,
-        want: usize,
-        width: u32,
-        height: u32,
-    },
+    #[error(transparent)]
+    Size(#[from] ImageSizeError),
 }
 
 impl From<DepthScoreError> for EnvError {
@@ -61,15 +56,7 @@ impl<'a> DepthView<'a> {
         intrinsics: Intrinsics,
         body: &RobotBody,
     ) -> Result<DepthView<'a>, DepthScoreError> {
-        let want = intrinsics.pixel_count();
-        if depth.len() != want {
-            return Err(DepthScoreError::Size {
-                got: depth.len(),
-                want,
-                width: intrinsics.width,
-                height: intrinsics.height,
-            });
-        }
+        intrinsics.check_image(depth.len())?;
         let (sp, cp) = body.camera_pitch.sin_cos();
         let axes = [[cp, 0.0, -sp], [0.0, -1.0, 0.0], [-sp, 0.0, -cp]];
         let centre = [body.camera_forward, 0.0, body.camera_height];
@@ -235,13 +222,11 @@ impl SeenMap {
 }
 
 #[cfg(test)]
-pub(crate) mod tests {
+mod tests {
     use super::*;
     use xnavdp_env::embodiment::Embodiment;
-    use xnavdp_scenes::camera::{CameraPose, DepthCamera};
-    use xnavdp_scenes::raycast::SceneRaycaster;
-    use xnavdp_scenes::spec::SCENE_FORMAT_VERSION;
-    use xnavdp_scenes::{Floor, Primitive, RobotId, SceneKind, SceneSpec, SemanticClass, Shape};
+    use xnavdp_scenes::RobotId;
+    use xnavdp_scenes::camera::DepthCamera;
 
     /// Dingo's depth image at the origin facing +x, in a room holding `walls` (min, max).
     fn dingo_image(walls: &[([f64; 3], [f64; 3])]) -> (Vec<f32>, Embodiment) {
@@ -251,33 +236,15 @@ pub(crate) mod tests {
 
     /// The depth image Dingo's camera, mounted as `body` says, takes at `xy`, `yaw` in a
     /// room holding `walls` (min, max).
-    pub(crate) fn image_in(
+    fn image_in(
         walls: &[([f64; 3], [f64; 3])],
         body: &RobotBody,
         xy: [f64; 2],
         yaw: f64,
     ) -> Vec<f32> {
-        let spec = SceneSpec {
-            format_version: SCENE_FORMAT_VERSION,
-            id: "depth-score-test".into(),
-            kind: SceneKind::Imported,
-            seed: 0,
-            floor: Floor {
-                min: [-10.0, -10.0],
-                max: [10.0, 10.0],
-            },
-            primitives: walls
-                .iter()
-                .map(|&(min, max)| Primitive::new(SemanticClass::Wall, Shape::aabb(min, max)))
-                .collect(),
-        };
-        let camera = DepthCamera::new(Embodiment::builtin(RobotId::Dingo).intrinsics());
-        let mut image = vec![0.0; camera.intrinsics.pixel_count()];
-        let pose = CameraPose::mounted(body, xy[0], xy[1], yaw);
-        camera
-            .render(&SceneRaycaster::new(&spec).unwrap(), &pose, &mut image)
-            .unwrap();
-        image
+        DepthCamera::new(Embodiment::builtin(RobotId::Dingo).intrinsics())
+            .image_in_walls(walls, body, xy, yaw)
+            .unwrap()
     }
 
     /// A straight chunk of 24 waypoints 0.1 m apart heading `angle` rad from the robot's x.
@@ -404,12 +371,12 @@ pub(crate) mod tests {
         let err = DepthView::new(&[1.0; 10], dingo.intrinsics(), &dingo.body).err();
         assert_eq!(
             err,
-            Some(DepthScoreError::Size {
+            Some(DepthScoreError::Size(ImageSizeError {
                 got: 10,
                 want: 64 * 48,
                 width: 64,
                 height: 48
-            })
+            }))
         );
     }
 }

@@ -9,6 +9,7 @@ use rayon::prelude::*;
 use crate::SceneError;
 use crate::raycast::SceneRaycaster;
 use crate::robot::RobotBody;
+use crate::spec::SceneSpec;
 use crate::world::SceneWorld;
 
 /// The reference robots' camera: 640 x 360 pixels with fx = fy = 326.4 px (about 89° of
@@ -20,6 +21,16 @@ pub const REFERENCE_FOCAL_PX: f64 = 326.4;
 /// Default valid depth range (m), that of the reference camera.
 pub const DEFAULT_MIN_DEPTH: f32 = 0.1;
 pub const DEFAULT_MAX_DEPTH: f32 = 5.0;
+
+/// A depth image that is not the camera's size.
+#[derive(Clone, Copy, Debug, PartialEq, thiserror::Error)]
+#[error("depth image has {got} values, the camera {width}x{height} has {want}")]
+pub struct ImageSizeError {
+    pub got: usize,
+    pub want: usize,
+    pub width: u32,
+    pub height: u32,
+}
 
 /// Pinhole intrinsics in pixels.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -87,6 +98,20 @@ impl Intrinsics {
     /// Pixels per image.
     pub fn pixel_count(&self) -> usize {
         self.width as usize * self.height as usize
+    }
+
+    /// Refuses an image of `len` values that is not one of this camera's.
+    pub fn check_image(&self, len: usize) -> Result<(), ImageSizeError> {
+        if len == self.pixel_count() {
+            Ok(())
+        } else {
+            Err(ImageSizeError {
+                got: len,
+                want: self.pixel_count(),
+                width: self.width,
+                height: self.height,
+            })
+        }
     }
 
     /// Horizontal field of view (rad).
@@ -162,6 +187,31 @@ impl DepthCamera {
         self.render_with(std::slice::from_ref(pose), out, false, |o, d, max_t| {
             caster.cast(o, d, max_t)
         })
+    }
+
+    /// [`DepthCamera::render`] into a new image.
+    pub fn image(
+        &self,
+        caster: &SceneRaycaster,
+        pose: &CameraPose,
+    ) -> Result<Vec<f32>, SceneError> {
+        let mut image = vec![0.0; self.intrinsics.pixel_count()];
+        self.render(caster, pose, &mut image)?;
+        Ok(image)
+    }
+
+    /// The image this camera, mounted as `body` says on a robot at `xy`, `yaw`, takes in a
+    /// room of axis-aligned `walls` ([`SceneSpec::walls`]): a view built in code.
+    pub fn image_in_walls(
+        &self,
+        walls: &[([f64; 3], [f64; 3])],
+        body: &RobotBody,
+        xy: [f64; 2],
+        yaw: f64,
+    ) -> Result<Vec<f32>, SceneError> {
+        let spec = SceneSpec::walls("walls", walls);
+        let pose = CameraPose::mounted(body, xy[0], xy[1], yaw);
+        self.image(&SceneRaycaster::new(&spec)?, &pose)
     }
 
     /// Renders one image per pose, one after the other in `out`, in parallel over cameras.

@@ -248,6 +248,25 @@ pub struct SceneSpec {
 pub const MAX_FLOOR_SIDE_M: f64 = 200.0;
 
 impl SceneSpec {
+    /// An imported scene of axis-aligned walls (`(min, max)` corners, m) on a 20 m floor
+    /// centred on the origin: a room built in code.
+    pub fn walls(id: &str, walls: &[([f64; 3], [f64; 3])]) -> SceneSpec {
+        SceneSpec {
+            format_version: SCENE_FORMAT_VERSION,
+            id: id.into(),
+            kind: SceneKind::Imported,
+            seed: 0,
+            floor: Floor {
+                min: [-10.0, -10.0],
+                max: [10.0, 10.0],
+            },
+            primitives: walls
+                .iter()
+                .map(|&(min, max)| Primitive::new(SemanticClass::Wall, Shape::aabb(min, max)))
+                .collect(),
+        }
+    }
+
     /// Parses and validates a scene from JSON text.
     pub fn from_json(text: &str) -> Result<SceneSpec, SceneError> {
         #[derive(Deserialize)]

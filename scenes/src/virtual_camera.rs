@@ -11,7 +11,7 @@ use std::str::FromStr;
 
 use serde::Serialize;
 
-use crate::camera::{CameraPose, DEFAULT_MAX_DEPTH, DEFAULT_MIN_DEPTH, Intrinsics};
+use crate::camera::{CameraPose, DEFAULT_MAX_DEPTH, DEFAULT_MIN_DEPTH, ImageSizeError, Intrinsics};
 use crate::{RobotBody, RobotId};
 
 /// Depth images kept per episode: 4 s of decisions at the evaluator's 0.4 s latency.
@@ -25,13 +25,8 @@ const MAX_OFFSET_M: f64 = 2.0;
 pub enum VirtualCameraError {
     #[error("a virtual camera must be within ±{MAX_OFFSET_M} m of the base, got {0}")]
     Offset(f64),
-    #[error("depth image has {got} values, the camera {width}x{height} has {want}")]
-    Size {
-        got: usize,
-        want: usize,
-        width: u32,
-        height: u32,
-    },
+    #[error(transparent)]
+    Size(#[from] ImageSizeError),
 }
 
 /// Checks a virtual camera's forward offset (m from the base).
@@ -140,14 +135,7 @@ impl VirtualCamera {
         xy: [f64; 2],
         yaw: f64,
     ) -> Result<Vec<f32>, VirtualCameraError> {
-        if depth.len() != k.pixel_count() {
-            return Err(VirtualCameraError::Size {
-                got: depth.len(),
-                want: k.pixel_count(),
-                width: k.width,
-                height: k.height,
-            });
-        }
+        k.check_image(depth.len())?;
         let real = CameraPose::mounted(body, xy[0], xy[1], yaw);
         if self.frames.len() == KEPT_FRAMES {
             self.frames.pop_front();
@@ -250,10 +238,6 @@ fn render<'a>(
 mod tests {
     use super::*;
     use crate::camera::DepthCamera;
-    use crate::raycast::SceneRaycaster;
-    use crate::spec::{
-        Floor, Primitive, SCENE_FORMAT_VERSION, SceneKind, SceneSpec, SemanticClass, Shape,
-    };
 
     /// Dingo's camera: 64 x 48, 89° wide.
     fn dingo_camera() -> Intrinsics {
@@ -267,30 +251,9 @@ mod tests {
         xy: [f64; 2],
         yaw: f64,
     ) -> Vec<f32> {
-        let spec = SceneSpec {
-            format_version: SCENE_FORMAT_VERSION,
-            id: "virtual-camera-test".into(),
-            kind: SceneKind::Imported,
-            seed: 0,
-            floor: Floor {
-                min: [-10.0, -10.0],
-                max: [10.0, 10.0],
-            },
-            primitives: walls
-                .iter()
-                .map(|&(min, max)| Primitive::new(SemanticClass::Wall, Shape::aabb(min, max)))
-                .collect(),
-        };
-        let camera = DepthCamera::new(dingo_camera());
-        let mut image = vec![0.0; camera.intrinsics.pixel_count()];
-        camera
-            .render(
-                &SceneRaycaster::new(&spec).unwrap(),
-                &CameraPose::mounted(body, xy[0], xy[1], yaw),
-                &mut image,
-            )
-            .unwrap();
-        image
+        DepthCamera::new(dingo_camera())
+            .image_in_walls(walls, body, xy, yaw)
+            .unwrap()
     }
 
     /// A wall 1.2 m ahead and a box to the right of the robot's front corner.
@@ -395,7 +358,10 @@ mod tests {
         let e = camera
             .observe(&[1.0; 10], k, &dingo, [0.0, 0.0], 0.0)
             .unwrap_err();
-        assert!(matches!(e, VirtualCameraError::Size { got: 10, .. }), "{e}");
+        assert!(
+            matches!(e, VirtualCameraError::Size(ImageSizeError { got: 10, .. })),
+            "{e}"
+        );
         let open = image_in(&[], &dingo, [0.0, 0.0], 0.0);
         for _ in 0..KEPT_FRAMES + 3 {
             camera.observe(&open, k, &dingo, [0.0, 0.0], 0.0).unwrap();
