@@ -1078,7 +1078,7 @@ fn pretrain_killed_within_a_round_resumes_to_the_weights_and_losses_of_a_run_tha
 #[test]
 fn probe_critic_reports_a_deterministic_ranking_and_the_filtering_score_alone_of_a_base() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let trained = root.join("checkpoints/xnavdp-tiny-gqrm.safetensors");
+    let trained = root.join("checkpoints/xnavdp-tiny-2x-quick.safetensors");
     let dir = tempfile::tempdir().unwrap();
     // One home and one commercial scene, Dingo, one env.
     let probe = |checkpoint: &Path, decisions: &str, json: &Path| {
