@@ -119,7 +119,8 @@ struct Navigator {
 /// The virtual cameras of a navigator's envs (shared by the clones a step plans with).
 #[derive(Debug, Clone)]
 struct ServedViews {
-    forward_m: f64,
+    /// The embodiment's virtual camera with nothing kept: what a reset starts from.
+    fresh: VirtualCamera,
     /// The embodiment's body, whose camera mount took the images.
     body: RobotBody,
     cameras: Arc<Mutex<Vec<VirtualCamera>>>,
@@ -213,12 +214,10 @@ impl Server {
         let embodiment = reset.embodiment.unwrap_or(self.config.robot);
         let batch = reset.batch;
         let body = Embodiment::builtin(embodiment).seen_through(&self.config.virtual_camera);
-        let views = body.camera.virtual_forward_m.map(|forward_m| ServedViews {
-            forward_m,
+        let views = body.virtual_camera().map(|fresh| ServedViews {
+            cameras: Arc::new(Mutex::new(vec![fresh.clone(); batch])),
+            fresh,
             body: body.body,
-            cameras: Arc::new(Mutex::new(
-                (0..batch).map(|_| VirtualCamera::new(forward_m)).collect(),
-            )),
         });
         *lock(&self.navigator) = Some(Navigator {
             views,
@@ -251,7 +250,7 @@ impl Server {
         env.0.clear();
         env.1 += 1;
         if let Some(views) = &nav.views {
-            lock(&views.cameras)[r.env_id] = VirtualCamera::new(views.forward_m);
+            lock(&views.cameras)[r.env_id] = views.fresh.clone();
         }
         Ok(json!({ "algo": "xnavdp", "env_id": r.env_id }))
     }
@@ -314,7 +313,7 @@ impl Server {
                 image = match pose {
                     Some(p) => seen(&mut lock(&views.cameras)[i], *p)?,
                     None => seen(
-                        &mut VirtualCamera::new(views.forward_m),
+                        &mut views.fresh.clone(),
                         Pose2 {
                             xy: [0.0; 2],
                             yaw: 0.0,
