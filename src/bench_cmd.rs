@@ -12,7 +12,8 @@ pub struct BenchArgs {
     /// `ipc`: only the transport figures (iceoryx2 against memcpy and a Unix socket);
     /// `serve`: only the inference server's (HTTP against the same decision in-process);
     /// `network`: only the networks' (sampling and training against a matmul); `env`: only
-    /// the control stack's and the environment's (MPC, physics, depth, virtual camera).
+    /// the control stack's and the environment's (MPC, physics, depth, virtual camera);
+    /// `gateway`: transitions through a host's gateway over Zenoh against iceoryx2 alone.
     what: Option<String>,
     /// The checkpoint the `serve` figures load.
     #[arg(long, default_value = "checkpoints/navdp-tiny.safetensors")]
@@ -37,8 +38,21 @@ pub fn bench(args: BenchArgs) -> Result<()> {
             .map_err(anyhow::Error::msg)?,
         Some("network") => single_thread(|| xnavdp_learner::bench::network_figures(args.seconds))?,
         Some("env") => xnavdp_env::bench::run(args.seconds),
+        Some("gateway") => {
+            let t = xnavdp_fleet::gateway_bench::throughput(args.seconds)?;
+            vec![xnavdp_scenes::bench::Figure::new(
+                &format!(
+                    "transitions through the gateway (Zenoh, loopback TCP, {} B each)",
+                    t.wire_bytes
+                ),
+                t.gateway,
+                "/s",
+                "iceoryx2 alone",
+                t.iceoryx2,
+            )]
+        }
         Some(what) => bail!(
-            "unknown benchmark `{what}` (expected ipc, serve, network, env, or nothing for all figures)"
+            "unknown benchmark `{what}` (expected ipc, serve, network, env, gateway, or nothing for all figures)"
         ),
         None => {
             eprintln!("measuring, about {:.0} s per figure…", args.seconds);

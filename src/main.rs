@@ -42,8 +42,14 @@ enum Command {
     Pretrain(pretrain_cmd::PretrainArgs),
     /// The RL post-training run: a learner and a fleet of actor processes.
     Train(train_cmd::TrainArgs),
+    /// Actor processes on another host that join a `train --listen` run over the network.
+    Actors(train_cmd::ActorsArgs),
     /// One actor process (normally started by `train`).
     Actor(train_cmd::ActorArgs),
+    /// A host's gateway between its shared memory and the network (started by `train
+    /// --listen` and by `actors`).
+    #[command(hide = true)]
+    Gateway(train_cmd::GatewayArgs),
     /// The learner process (normally started by `train`).
     Learner(train_cmd::LearnerArgs),
     /// Closed-loop SR/SPL on held-out scenes for all three robots.
@@ -73,7 +79,9 @@ fn main() -> ExitCode {
         Command::Mpc(args) => env_cmd::mpc(args),
         Command::Pretrain(args) => pretrain_cmd::run(args),
         Command::Train(args) => train_cmd::train(args),
+        Command::Actors(args) => train_cmd::actors(args),
         Command::Actor(args) => train_cmd::actor(args),
+        Command::Gateway(args) => train_cmd::gateway(args),
         Command::Learner(args) => train_cmd::learner(args),
         Command::Eval(args) => eval_cmd::run(args),
         Command::ProbeCritic(args) => eval_cmd::probe(args),
@@ -90,15 +98,20 @@ fn main() -> ExitCode {
     }
 }
 
+/// Our crates at `info`, the libraries (Zenoh's sessions and links among them) at `warn`.
+const DEFAULT_LOG: &str = "warn,xnavdp=info,xnavdp_actor=info,xnavdp_deploy=info,\
+xnavdp_env=info,xnavdp_fleet=info,xnavdp_gateway=info,xnavdp_learner=info,xnavdp_plots=info,\
+xnavdp_policy=info,xnavdp_pretrain=info,xnavdp_scenes=info,xnavdp_shm_protocol=info";
+
 /// Diagnostics go through `tracing` to stderr, which the launcher points at one file per
 /// process under `RUN/logs/`. `XNAVDP_LOG` sets the filter (`debug`, `warn`,
-/// `xnavdp_learner=debug`, …); the default is `info`.
+/// `xnavdp_learner=debug`, …); the default is [`DEFAULT_LOG`].
 fn init_logging() {
     let filter = match std::env::var("XNAVDP_LOG") {
-        Err(_) => EnvFilter::new("info"),
+        Err(_) => EnvFilter::new(DEFAULT_LOG),
         Ok(spec) => EnvFilter::try_new(&spec).unwrap_or_else(|e| {
-            eprintln!("warning: XNAVDP_LOG={spec:?} is not a log filter ({e}); using info");
-            EnvFilter::new("info")
+            eprintln!("warning: XNAVDP_LOG={spec:?} is not a log filter ({e}); using the default");
+            EnvFilter::new(DEFAULT_LOG)
         }),
     };
     tracing_subscriber::fmt()

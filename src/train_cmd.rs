@@ -1,5 +1,6 @@
-//! `xnavdp train` (the launcher), `xnavdp actor` and `xnavdp learner`: arguments only; the
-//! run, its folder and its processes are `xnavdp_fleet`.
+//! `xnavdp train` (the launcher), `xnavdp actors` (an actor host's launcher), `xnavdp actor`,
+//! `xnavdp learner` and `xnavdp gateway`: arguments only; the run, its folder and its
+//! processes are `xnavdp_fleet`.
 
 use std::path::PathBuf;
 
@@ -15,9 +16,16 @@ pub struct TrainArgs {
     /// Built-in preset: quick (minutes on a laptop) or paper.
     #[arg(long, default_value = "quick")]
     preset: String,
-    /// Actor processes (default: the preset's).
+    /// Actor processes on this host (default: the preset's).
     #[arg(long)]
     actors: Option<u32>,
+    /// Also take actors from other hosts: listen at this Zenoh endpoint (e.g.
+    /// tcp/0.0.0.0:7447) for `xnavdp actors --connect` (README, "Many machines").
+    #[arg(long, requires = "remote_actors")]
+    listen: Option<String>,
+    /// How many actors the other hosts run together (with --listen).
+    #[arg(long, requires = "listen")]
+    remote_actors: Option<u32>,
     /// The run folder to create.
     #[arg(long, required_unless_present = "resume", conflicts_with = "resume")]
     out: Option<PathBuf>,
@@ -67,6 +75,36 @@ pub struct ActorArgs {
 }
 
 #[derive(Args)]
+pub struct ActorsArgs {
+    /// The learner host's endpoint (its `train --listen`), e.g. tcp/192.168.1.10:7447.
+    #[arg(long)]
+    connect: String,
+    /// Actor processes on this host.
+    #[arg(long, default_value_t = 1)]
+    count: u32,
+    /// This host's folder for the run (logs, the config and checkpoint it receives).
+    #[arg(long)]
+    out: PathBuf,
+    /// The name the learner knows this host by (default: the host name); a host that
+    /// joins again under the same name gets the same actor ids.
+    #[arg(long)]
+    host: Option<String>,
+    /// Seconds to wait for the learner to answer.
+    #[arg(long, default_value_t = 120.0)]
+    join_timeout: f64,
+}
+
+#[derive(Args)]
+pub struct GatewayArgs {
+    #[arg(long)]
+    run_dir: PathBuf,
+    /// An actor host's gateway, reaching the learner's host here (without: the learner
+    /// host's, listening where the run's config says).
+    #[arg(long)]
+    connect: Option<String>,
+}
+
+#[derive(Args)]
 pub struct LearnerArgs {
     #[arg(long)]
     run_dir: PathBuf,
@@ -84,6 +122,41 @@ pub fn actor(args: ActorArgs) -> Result<()> {
     Ok(())
 }
 
+pub fn gateway(args: GatewayArgs) -> Result<()> {
+    xnavdp_fleet::process::gateway(&args.run_dir, args.connect.as_deref())?;
+    Ok(())
+}
+
+pub fn actors(args: ActorsArgs) -> Result<()> {
+    anyhow::ensure!(
+        args.join_timeout.is_finite() && args.join_timeout > 0.0,
+        "--join-timeout must be a positive number of seconds, got {}",
+        args.join_timeout
+    );
+    let host = match args.host {
+        Some(h) => h,
+        None => std::fs::read_to_string("/etc/hostname")
+            .map(|h| h.trim().to_string())
+            .unwrap_or_else(|_| "actor-host".into()),
+    };
+    let exe = std::env::current_exe().context("cannot find the xnavdp executable")?;
+    let n = xnavdp_fleet::run_actor_host(
+        &xnavdp_fleet::ActorHost {
+            connect: &args.connect,
+            count: args.count,
+            dir: &args.out,
+            host: &host,
+            join_timeout: std::time::Duration::from_secs_f64(args.join_timeout),
+        },
+        &exe,
+    )?;
+    println!(
+        "{n} actors finished; logs in {}",
+        args.out.join("logs").display()
+    );
+    Ok(())
+}
+
 pub fn learner(args: LearnerArgs) -> Result<()> {
     xnavdp_fleet::process::learner(&args.run_dir, args.resume)?;
     Ok(())
@@ -94,6 +167,13 @@ fn new_config(args: &TrainArgs) -> Result<TrainConfig> {
     let mut config = TrainConfig::preset(&args.preset)?;
     if let Some(n) = args.actors {
         config.actors = n;
+    }
+    if let (Some(listen), Some(k)) = (&args.listen, args.remote_actors) {
+        config.actors += k;
+        config.remote = Some(xnavdp_fleet::config::RemoteConfig {
+            listen: listen.clone(),
+            actors: k,
+        });
     }
     if let Some(p) = &args.checkpoint {
         config.pretrained = p.clone();

@@ -675,3 +675,99 @@ fn a_killed_learner_stops_the_run_and_resume_continues_from_its_last_checkpoint(
     // Rounds after the last checkpoint may repeat; they never go backwards past it.
     assert!(rounds.last().unwrap() > &before, "{rounds:?}");
 }
+
+/// `xnavdp` with this "host"'s own iceoryx2 namespace: processes of two namespaces share no
+/// memory, as on two machines.
+fn on_host(namespace: &str) -> Command {
+    let mut c = Command::new(exe());
+    c.env("XNAVDP_IPC_NAMESPACE", namespace);
+    c
+}
+
+#[test]
+fn actors_on_a_second_host_join_over_zenoh_and_survive_a_restart_of_their_gateway() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (dir, remote) = (
+        tmp.path().join("learner-host"),
+        tmp.path().join("actor-host"),
+    );
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let pid = std::process::id();
+    let learner_host = on_host(&format!("xnl{pid}_"))
+        .arg("train")
+        .args(["--checkpoint", shipped().to_str().unwrap()])
+        .args([
+            "--out",
+            dir.to_str().unwrap(),
+            "--updates",
+            "64",
+            "--actors",
+            "1",
+        ])
+        .args(["--listen", &endpoint, "--remote-actors", "1"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let actor_host = on_host(&format!("xna{pid}_"))
+        .args([
+            "actors",
+            "--connect",
+            &endpoint,
+            "--count",
+            "1",
+            "--host",
+            "second",
+        ])
+        .args(["--out", remote.to_str().unwrap()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Rounds wait for the remote actor as for a local one; then its gateway is killed.
+    wait_for_rounds(&dir, 3);
+    let gateway: i32 = std::fs::read_to_string(remote.join("gateway.pid"))
+        .unwrap()
+        .trim()
+        .parse()
+        .unwrap();
+    kill9(gateway);
+    let o = learner_host.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let a = actor_host.wait_with_output().unwrap();
+    assert!(a.status.success(), "{}", stderr(&a));
+    assert!(stderr(&a).contains("the gateway died"), "{}", stderr(&a));
+
+    let learner = json(&dir.join("learner.json"));
+    assert_eq!(learner["rejected"], 0, "{learner}");
+    assert!(learner["updates"].as_u64().unwrap() >= 64, "{learner}");
+    // Every record the remote actor sent arrived or is counted as lost in flight; the
+    // learner's shutdown reached it through both gateways.
+    let lives = jsonl(&remote.join("actors/actor-1.jsonl"));
+    assert_eq!(lives.len(), 1, "{lives:?}");
+    assert_eq!(lives[0]["stop"], "shutdown");
+    let sent = lives[0]["sent"].as_u64().unwrap();
+    let shard = &learner["shards"][1];
+    let got = shard["received"].as_u64().unwrap();
+    assert!(
+        got > 0 && got + shard["dropped"].as_u64().unwrap() == sent,
+        "{shard} vs {sent}"
+    );
+    assert!(shard["dropped"].as_u64().unwrap() < sent / 2, "{shard}");
+    let versions = lives[0]["versions"].as_array().unwrap();
+    assert!(versions.len() > 3, "the remote actor adopted {versions:?}");
+    // Its two gateway lives: the killed one wrote nothing, the restarted one its counters.
+    let lives = jsonl(&remote.join("gateway.jsonl"));
+    assert_eq!(lives.len(), 1);
+    assert!(lives[0]["sent"]["transitions"].as_u64().unwrap() > 0);
+    assert_eq!(lives[0]["rejected"], 0);
+    assert!(
+        !dir.join("actors/actor-1.pid").exists(),
+        "no local process ran actor 1"
+    );
+}

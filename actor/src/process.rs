@@ -225,12 +225,7 @@ impl Ports {
         let c = &run.config;
         let limits =
             ServiceLimits::for_fleet(run.actors as usize, c.env.envs, c.round_steps as usize);
-        let node_name = NodeName::new(&format!("xnavdp-actor-{}", run.actor_id))
-            .map_err(ipc("name the actor node"))?;
-        let node = NodeBuilder::new()
-            .name(&node_name)
-            .create::<Ipc>()
-            .map_err(ipc("create the actor node"))?;
+        let node = services::node(&format!("xnavdp-actor-{}", run.actor_id))?;
         let service = services::transitions(&node, &names, &limits)?;
         // Records sent before the learner subscribes are lost without a trace (no history, no
         // sequence gap the learner could count): wait for it first.

@@ -34,8 +34,22 @@ pub struct TrainConfig {
     pub max_minutes: Option<f64>,
     /// Restarts of one actor before the launcher gives up on the run.
     pub max_restarts: u32,
+    /// Actors on other hosts (docs/ARCHITECTURE.md, "Many machines"): the last
+    /// `remote.actors` of the `actors` ids, which this host's launcher does not start.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub remote: Option<RemoteConfig>,
     pub actor: ActorConfig,
     pub learner: LearnerConfig,
+}
+
+/// Where the learner's host meets the actor hosts.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RemoteConfig {
+    /// The Zenoh endpoint the learner's gateway listens at, e.g. `tcp/0.0.0.0:7447`.
+    pub listen: String,
+    /// How many of the run's actors run on other hosts (`xnavdp actors --connect`).
+    pub actors: u32,
 }
 
 /// The embodiment conditioning of the ft path that RL trains.
@@ -89,6 +103,7 @@ impl TrainConfig {
             max_updates: Some(10_000),
             max_minutes: None,
             max_restarts: 10,
+            remote: None,
             actor: ActorConfig::default(),
             learner: LearnerConfig::default(),
         };
@@ -150,11 +165,30 @@ impl TrainConfig {
         if self.actors == 0 {
             return Err(ConfigError::new("--actors", "must be at least 1").into());
         }
+        if let Some(r) = self
+            .remote
+            .as_ref()
+            .filter(|r| r.actors == 0 || r.actors > self.actors)
+        {
+            return Err(ConfigError::new(
+                "--remote-actors",
+                format!(
+                    "must be 1 to the run's {} actors, got {}",
+                    self.actors, r.actors
+                ),
+            )
+            .into());
+        }
         if let Some(m) = self.max_minutes.filter(|m| !(m.is_finite() && *m > 0.0)) {
             return Err(ConfigError::new("--minutes", format!("must be positive, got {m}")).into());
         }
         self.learner.validate()?;
         Ok(self.actor.validate()?)
+    }
+
+    /// The actors this host's launcher starts: ids `0..local_actors()`.
+    pub fn local_actors(&self) -> u32 {
+        self.actors - self.remote.as_ref().map_or(0, |r| r.actors)
     }
 
     /// The train scene actor `a` owns ([`SceneOrder`]).

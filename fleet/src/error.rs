@@ -73,6 +73,18 @@ pub enum FleetError {
         dir: PathBuf,
     },
     #[error(transparent)]
+    Gateway(#[from] xnavdp_gateway::GatewayError),
+    #[error("the run in {} takes no actors from other hosts: start it with --listen and --remote-actors", .0.display())]
+    NotListening(PathBuf),
+    #[error("the learner's host sent a run config this host cannot read")]
+    JoinedConfig(#[source] toml::de::Error),
+    #[error("the gateway died {times} times (last: {status}); see {}", log.display())]
+    GatewayDied {
+        times: u32,
+        status: ExitStatus,
+        log: PathBuf,
+    },
+    #[error(transparent)]
     Actor(#[from] ActorError),
     #[error(transparent)]
     Learner(#[from] LearnerError),

@@ -1,21 +1,26 @@
 //! One post-training run (docs/ARCHITECTURE.md): its config and presets ([`config`]), the
 //! run folder ([`folder`]), its training curves ([`curves`]), the two process entry points ([`process`]) and the launcher
-//! that starts and supervises them ([`supervisor`]). The `xnavdp` binary only parses
+//! that starts and supervises them ([`supervisor`]), and the launcher of an actor host that
+//! joins a run on another machine ([`remote`]). The `xnavdp` binary only parses
 //! arguments and calls these.
 //!
 //! Run folder `runs/NAME/`: `config.toml` (everything, editable before `--resume`),
 //! `run.json` (the run id), `metrics.jsonl` (one line per round), `checkpoints/`, `logs/`
 //! (one file per process), `actors/actor-I.jsonl` (each incarnation's summary),
-//! `learner.json` and `plots/` (training curves, written when the run ends).
+//! `learner.json` and `plots/` (training curves, written when the run ends); with actors on
+//! other hosts, `gateway.jsonl` (each gateway life's counters).
 
 pub mod config;
 pub mod curves;
 pub mod error;
 pub mod folder;
 pub mod process;
+pub mod remote;
 pub mod supervisor;
 
 pub use config::{Conditioning, SHIPPED_CHECKPOINT, SceneOrder, TrainConfig};
 pub use error::FleetError;
 pub use folder::RunFolder;
+pub use remote::{ActorHost, run_actor_host};
 pub use supervisor::{Finished, supervise};
+pub use xnavdp_gateway::bench as gateway_bench;

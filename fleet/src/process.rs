@@ -6,7 +6,9 @@ use std::path::Path;
 use xnavdp_actor::process::{ActorRun, run_actor};
 use xnavdp_learner::process::{LearnerRun, run_learner};
 
+use xnavdp_gateway::{GatewayRun, JoinServer, Side, run_gateway};
 use xnavdp_scenes::files::{FileError, write_file};
+use xnavdp_shm_protocol::{Expect, ServiceLimits};
 
 use crate::error::FleetError;
 use crate::folder::{read_config, read_run_id, start_checkpoint};
@@ -53,15 +55,11 @@ pub fn actor(
         max_steps,
         config: config.actor_config(),
     })?;
-    let path = actors_dir.join(format!("actor-{actor_id}.jsonl"));
-    let line = serde_json::to_string(&summary)
-        .map_err(|e| FleetError::Encode("actor summary", e.into()))?;
-    std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&path)
-        .and_then(|mut file| writeln!(file, "{line}"))
-        .map_err(FileError::on("append to", &path))?;
+    append_line(
+        &actors_dir.join(format!("actor-{actor_id}.jsonl")),
+        &summary,
+        "actor summary",
+    )?;
     tracing::info!(
         "actor {actor_id}: {} steps, {} transitions sent, stopped ({})",
         summary.steps,
@@ -117,4 +115,75 @@ pub fn learner(run_dir: &Path, resume: bool) -> Result<(), FleetError> {
         summary.stop
     );
     Ok(())
+}
+
+/// The run's gateway on this host (docs/ARCHITECTURE.md, "Many machines"): with `connect`,
+/// an actor host's, reaching the learner's host there; without, the learner host's,
+/// listening where the run's config says and handing the remote actor ids to the hosts
+/// that join.
+pub fn gateway(run_dir: &Path, connect: Option<&str>) -> Result<(), FleetError> {
+    let config = read_config(run_dir)?;
+    let run_id = read_run_id(run_dir)?;
+    let side = match connect {
+        Some(endpoint) => Side::Actors {
+            connect: endpoint.into(),
+        },
+        None => {
+            let remote = config
+                .remote
+                .as_ref()
+                .ok_or_else(|| FleetError::NotListening(run_dir.into()))?;
+            let path = run_dir.join("config.toml");
+            let text = std::fs::read_to_string(&path).map_err(FileError::on("read", &path))?;
+            let start = start_checkpoint(run_dir, &config);
+            let checkpoint = std::fs::read(&start).map_err(FileError::on("read", &start))?;
+            Side::Learner {
+                listen: remote.listen.clone(),
+                join: JoinServer::new(
+                    run_id,
+                    text,
+                    checkpoint,
+                    config.local_actors()..config.actors,
+                ),
+            }
+        }
+    };
+    // The pid lets operators (and the restart test) find the gateway.
+    write_file(
+        &run_dir.join("gateway.pid"),
+        &std::process::id().to_string(),
+    )?;
+    let envs = config.actor.env.envs;
+    let stats = run_gateway(GatewayRun {
+        run_id,
+        side,
+        expect: Expect {
+            run_id,
+            actors: config.actors,
+            envs: envs as u32,
+        },
+        limits: ServiceLimits::for_fleet(
+            config.actors as usize,
+            envs,
+            config.actor.round_steps as usize,
+        ),
+        max_seconds: None,
+    })?;
+    append_line(&run_dir.join("gateway.jsonl"), &stats, "gateway summary")
+}
+
+/// One JSON line appended to `path` (each process life adds its summary).
+fn append_line(
+    path: &Path,
+    value: &impl serde::Serialize,
+    what: &'static str,
+) -> Result<(), FleetError> {
+    let line = serde_json::to_string(value).map_err(|e| FleetError::Encode(what, e.into()))?;
+    std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .and_then(|mut file| writeln!(file, "{line}"))
+        .map_err(FileError::on("append to", path))
+        .map_err(FleetError::from)
 }

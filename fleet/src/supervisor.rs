@@ -17,7 +17,7 @@ use iceoryx2::service::ipc::Service as Ipc;
 use xnavdp_learner::critic_update::TdStats;
 use xnavdp_learner::gqrm::ActorStats;
 use xnavdp_learner::process::RoundMetrics;
-use xnavdp_shm_protocol::services::{self, ipc};
+use xnavdp_shm_protocol::services;
 
 use xnavdp_scenes::files::FileError;
 
@@ -35,10 +35,7 @@ pub fn supervise(run: &RunFolder, exe: &Path) -> Result<Finished, FleetError> {
     let config = &run.config;
     let dir = &run.dir;
     let dir_s = dir.to_string_lossy().into_owned();
-    let node = NodeBuilder::new()
-        .name(&NodeName::new("xnavdp-train").map_err(ipc("name the launcher's node"))?)
-        .create::<Ipc>()
-        .map_err(ipc("create the launcher's node"))?;
+    let node = services::node("xnavdp-train")?;
     clean_stale(&node);
     let logs = dir.join("logs");
     std::fs::create_dir_all(&logs).map_err(FileError::on("create", &logs))?;
@@ -59,25 +56,13 @@ pub fn supervise(run: &RunFolder, exe: &Path) -> Result<Finished, FleetError> {
     let learner_log = logs.join("learner.log");
     let mut log_offset = std::fs::metadata(&learner_log).map_or(0, |m| m.len());
     let mut learner = spawn(exe, learner_args, learner_log, config.learner.threads)?;
-    let actor_args = |i: u32, incarnation: u64| {
-        vec![
-            "actor".to_string(),
-            "--run-dir".into(),
-            dir_s.clone(),
-            "--actor-id".into(),
-            i.to_string(),
-            "--incarnation".into(),
-            incarnation.to_string(),
-        ]
-    };
-    let mut incarnation: Vec<u64> = vec![0; config.actors as usize];
-    let mut restarts = vec![0u32; config.actors as usize];
-    let mut actors: Vec<Option<Proc>> = (0..config.actors)
-        .map(|i| {
-            let log = logs.join(format!("actor-{i}.log"));
-            spawn(exe, actor_args(i, 0), log, config.actor.threads).map(Some)
-        })
+    let mut actors: Vec<Restarting> = (0..config.local_actors())
+        .map(|i| Restarting::actor(exe, dir, i, 0, config.actor.threads))
         .collect::<Result<_, _>>()?;
+    let mut gateway = match &config.remote {
+        Some(_) => Some(Restarting::gateway(exe, dir, None)?),
+        None => None,
+    };
 
     let tty = std::io::stderr().is_terminal();
     let metrics = run.metrics();
@@ -90,44 +75,43 @@ pub fn supervise(run: &RunFolder, exe: &Path) -> Result<Finished, FleetError> {
             leave_status_line(tty);
             tracing::info!("stopping: asking the learner and actors to finish…");
             terminate(&learner.child);
-            for p in actors.iter().flatten() {
-                terminate(&p.child);
-            }
+            actors.iter().for_each(Restarting::stop);
         }
         if let Some(status) = learner.try_wait()? {
             break status;
         }
-        for i in 0..actors.len() {
-            let Some(p) = actors[i].as_mut() else {
-                continue;
-            };
-            let Some(status) = p.try_wait()? else {
-                continue;
-            };
-            if interrupted || status.success() {
-                actors[i] = None;
-                continue;
-            }
+        let restarts = |what: &str, n: u32, status: std::process::ExitStatus| {
             clean_stale(&node);
-            restarts[i] += 1;
-            if restarts[i] > config.max_restarts {
+            leave_status_line(tty);
+            tracing::warn!("{what} died ({status}); restarting it (restart {n})");
+        };
+        for (i, a) in actors.iter_mut().enumerate() {
+            if let Some((status, times)) =
+                a.poll(exe, config.max_restarts, interrupted, |n, st| {
+                    restarts(&format!("actor {i}"), n, st)
+                })?
+            {
                 terminate(&learner.child);
                 return Err(FleetError::ActorDied {
                     actor: i,
-                    times: restarts[i],
+                    times,
                     status,
-                    log: p.log.clone(),
+                    log: a.log.clone(),
                 });
             }
-            incarnation[i] += 1;
-            leave_status_line(tty);
-            tracing::warn!(
-                "actor {i} died ({status}); restarting it (restart {})",
-                restarts[i]
-            );
-            let args = actor_args(i as u32, incarnation[i]);
-            let log = p.log.clone();
-            actors[i] = Some(spawn(exe, args, log, config.actor.threads)?);
+        }
+        if let Some(g) = gateway.as_mut()
+            && let Some((status, times)) =
+                g.poll(exe, config.max_restarts, interrupted, |n, st| {
+                    restarts("the gateway", n, st)
+                })?
+        {
+            terminate(&learner.child);
+            return Err(FleetError::GatewayDied {
+                times,
+                status,
+                log: g.log.clone(),
+            });
         }
         forward_warnings(&learner.log, &mut log_offset, tty);
         if let Some(m) = newest_metrics(&metrics, &mut offset) {
@@ -142,20 +126,16 @@ pub fn supervise(run: &RunFolder, exe: &Path) -> Result<Finished, FleetError> {
     forward_warnings(&learner.log, &mut log_offset, tty);
     // A learner that finished sent the actors their shutdown; one that died did not.
     if !learner_status.success() {
-        for p in actors.iter().flatten() {
-            terminate(&p.child);
-        }
+        actors.iter().for_each(Restarting::stop);
     }
     let deadline = Instant::now() + Duration::from_secs(20);
-    for p in actors.iter_mut().flatten() {
-        while p.try_wait()?.is_none() {
-            if Instant::now() > deadline {
-                let _ = p.child.kill();
-                let _ = p.child.wait();
-                break;
-            }
-            std::thread::sleep(Duration::from_millis(50));
-        }
+    for a in &mut actors {
+        a.wait_until(deadline)?;
+    }
+    // Stopped last: it carries the learner's shutdown to the remote actors before it exits.
+    if let Some(g) = &mut gateway {
+        g.stop();
+        g.wait_until(Instant::now() + Duration::from_secs(5))?;
     }
     clean_stale(&node);
     if tty {
@@ -182,6 +162,145 @@ struct Proc {
 impl Proc {
     fn try_wait(&mut self) -> Result<Option<std::process::ExitStatus>, FleetError> {
         self.child.try_wait().map_err(FleetError::Wait)
+    }
+}
+
+/// A child the launcher restarts when it dies (an actor, a gateway): each start is a new
+/// incarnation, and after `max_restarts` restarts the launcher gives up.
+pub(crate) struct Restarting {
+    args: Vec<String>,
+    /// Actors number their records by incarnation; `None` for a child without one.
+    incarnation: Option<u64>,
+    restarts: u32,
+    threads: usize,
+    pub(crate) log: PathBuf,
+    proc: Option<Proc>,
+}
+
+impl Restarting {
+    /// Actor `id` of the run in `dir`, from `incarnation` on.
+    pub(crate) fn actor(
+        exe: &Path,
+        dir: &Path,
+        id: u32,
+        incarnation: u64,
+        threads: usize,
+    ) -> Result<Restarting, FleetError> {
+        let args = [
+            "actor",
+            "--run-dir",
+            &dir.to_string_lossy(),
+            "--actor-id",
+            &id.to_string(),
+        ];
+        let log = dir.join("logs").join(format!("actor-{id}.log"));
+        Restarting::start(
+            exe,
+            args.map(String::from).to_vec(),
+            Some(incarnation),
+            threads,
+            log,
+        )
+    }
+
+    /// The run's gateway on this host (`connect`: an actor host's).
+    pub(crate) fn gateway(
+        exe: &Path,
+        dir: &Path,
+        connect: Option<&str>,
+    ) -> Result<Restarting, FleetError> {
+        let mut args: Vec<String> = ["gateway", "--run-dir", &dir.to_string_lossy()]
+            .map(String::from)
+            .to_vec();
+        if let Some(e) = connect {
+            args.extend(["--connect".to_string(), e.to_string()]);
+        }
+        Restarting::start(exe, args, None, 1, dir.join("logs/gateway.log"))
+    }
+
+    fn start(
+        exe: &Path,
+        args: Vec<String>,
+        incarnation: Option<u64>,
+        threads: usize,
+        log: PathBuf,
+    ) -> Result<Restarting, FleetError> {
+        let mut r = Restarting {
+            args,
+            incarnation,
+            restarts: 0,
+            threads,
+            log,
+            proc: None,
+        };
+        r.proc = Some(spawn(exe, r.command(), r.log.clone(), threads)?);
+        Ok(r)
+    }
+
+    fn command(&self) -> Vec<String> {
+        let mut args = self.args.clone();
+        if let Some(k) = self.incarnation {
+            args.extend(["--incarnation".to_string(), k.to_string()]);
+        }
+        args
+    }
+
+    /// Whether it has exited for good (finished, or stopped after an interrupt).
+    pub(crate) fn done(&self) -> bool {
+        self.proc.is_none()
+    }
+
+    /// Reaps it if it exited: a clean exit (or any exit after an interrupt) is the end; a
+    /// failure starts the next incarnation, `on_restart(n, status)` told first. The exit status and
+    /// the restarts when it died once too often.
+    pub(crate) fn poll(
+        &mut self,
+        exe: &Path,
+        max_restarts: u32,
+        interrupted: bool,
+        on_restart: impl FnOnce(u32, std::process::ExitStatus),
+    ) -> Result<Option<(std::process::ExitStatus, u32)>, FleetError> {
+        let Some(p) = self.proc.as_mut() else {
+            return Ok(None);
+        };
+        let Some(status) = p.try_wait()? else {
+            return Ok(None);
+        };
+        self.proc = None;
+        if interrupted || status.success() {
+            return Ok(None);
+        }
+        self.restarts += 1;
+        if self.restarts > max_restarts {
+            return Ok(Some((status, self.restarts)));
+        }
+        self.incarnation = self.incarnation.map(|k| k + 1);
+        on_restart(self.restarts, status);
+        self.proc = Some(spawn(exe, self.command(), self.log.clone(), self.threads)?);
+        Ok(None)
+    }
+
+    /// Asks it to stop (SIGTERM).
+    pub(crate) fn stop(&self) {
+        if let Some(p) = &self.proc {
+            terminate(&p.child);
+        }
+    }
+
+    /// Waits for it to exit until `deadline`, then kills it.
+    pub(crate) fn wait_until(&mut self, deadline: Instant) -> Result<(), FleetError> {
+        if let Some(p) = self.proc.as_mut() {
+            while p.try_wait()?.is_none() {
+                if Instant::now() > deadline {
+                    let _ = p.child.kill();
+                    let _ = p.child.wait();
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(50));
+            }
+        }
+        self.proc = None;
+        Ok(())
     }
 }
 
@@ -246,7 +365,7 @@ fn terminate(child: &Child) {
 }
 
 /// Removes the iceoryx2 resources of dead processes (a killed earlier run, a crashed actor).
-fn clean_stale(node: &Node<Ipc>) {
+pub(crate) fn clean_stale(node: &Node<Ipc>) {
     let state = node.try_cleanup_dead_nodes();
     if state.cleanups > 0 || state.failed_cleanups > 0 {
         tracing::info!(

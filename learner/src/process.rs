@@ -383,10 +383,7 @@ fn open_ports(run: &LearnerRun<'_>, blob_len: usize) -> Result<Ports, LearnerErr
         run.envs_per_actor as usize,
         run.round_steps as usize,
     );
-    let node = NodeBuilder::new()
-        .name(&NodeName::new("xnavdp-learner").map_err(ipc("name the learner node"))?)
-        .create::<Ipc>()
-        .map_err(ipc("create the learner node"))?;
+    let node = services::node("xnavdp-learner")?;
     let transitions = services::transitions(&node, &names, &limits)?
         .subscriber_builder()
         .buffer_size(limits.transition_buffer)

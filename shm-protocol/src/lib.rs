@@ -16,6 +16,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 pub mod services;
+pub mod wire;
 
 /// "XNAV", little endian: the first four bytes of every record.
 pub const MAGIC: u32 = u32::from_le_bytes(*b"XNAV");
@@ -163,37 +164,15 @@ pub struct Transition {
 /// independent of the in-memory layout, and decoding checks the length.
 pub mod file_format {
     use super::*;
+    use crate::wire::{Reader, put_header, read_header};
 
     /// Encoded size of one transition.
-    pub const TRANSITION_BYTES: usize = 4
-        + 4
-        + 8
-        + 4
-        + 4
-        + 8
-        + 8
-        + 4
-        + 4
-        + 8
+    pub const TRANSITION_BYTES: usize = crate::wire::HEADER_BYTES
         + 4 * (2 + 3 + DEPTH_PIXELS + 2 * CHUNK_LEN + 1 + 6 + 1 + COST_PATCH_CELLS);
 
     pub fn encode(t: &Transition) -> Vec<u8> {
         let mut out = Vec::with_capacity(TRANSITION_BYTES);
-        let h = &t.header;
-        for v in [h.magic, h.version] {
-            out.extend(v.to_le_bytes());
-        }
-        out.extend(h.run_id.to_le_bytes());
-        for v in [h.actor_id, h.env_id] {
-            out.extend(v.to_le_bytes());
-        }
-        for v in [h.sequence, h.policy_version] {
-            out.extend(v.to_le_bytes());
-        }
-        for v in [h.embodiment, h.flags] {
-            out.extend(v.to_le_bytes());
-        }
-        out.extend(h.actor_steps.to_le_bytes());
+        put_header(&mut out, &t.header);
         let terms = t.terms.values();
         let floats = t
             .goal
@@ -213,26 +192,6 @@ pub mod file_format {
         out
     }
 
-    struct Reader<'a> {
-        bytes: &'a [u8],
-        at: usize,
-    }
-
-    impl Reader<'_> {
-        fn take<const N: usize>(&mut self) -> [u8; N] {
-            let mut a = [0u8; N];
-            a.copy_from_slice(&self.bytes[self.at..self.at + N]);
-            self.at += N;
-            a
-        }
-        fn u32(&mut self) -> u32 {
-            u32::from_le_bytes(self.take())
-        }
-        fn u64(&mut self) -> u64 {
-            u64::from_le_bytes(self.take())
-        }
-    }
-
     /// Decodes [`encode`]'s bytes; the caller validates the values.
     pub fn decode(bytes: &[u8]) -> Result<Transition, RecordError> {
         if bytes.len() != TRANSITION_BYTES {
@@ -241,19 +200,8 @@ pub mod file_format {
                 expected: TRANSITION_BYTES as u64,
             });
         }
-        let mut r = Reader { bytes, at: 0 };
-        let header = RecordHeader {
-            magic: r.u32(),
-            version: r.u32(),
-            run_id: r.u64(),
-            actor_id: r.u32(),
-            env_id: r.u32(),
-            sequence: r.u64(),
-            policy_version: r.u64(),
-            embodiment: r.u32(),
-            flags: r.u32(),
-            actor_steps: r.u64(),
-        };
+        let mut r = Reader::new(bytes);
+        let header = read_header(&mut r);
         let mut f = || f32::from_bits(r.u32());
         let goal = [f(), f()];
         let pose = [f(), f(), f()];
@@ -382,6 +330,12 @@ pub enum RecordError {
     Length { found: u64, expected: u64 },
     #[error("weight blob checksum {found:#018x}, header says {expected:#018x}")]
     Checksum { found: u64, expected: u64 },
+    #[error("{record} of {found} bytes, expected {expected}")]
+    Size {
+        record: &'static str,
+        found: usize,
+        expected: usize,
+    },
 }
 
 /// What a receiver expects of the records of its run.

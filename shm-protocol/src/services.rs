@@ -2,7 +2,7 @@
 //! service only opens when the opener's settings fit the creator's).
 
 use iceoryx2::node::Node;
-use iceoryx2::prelude::ServiceName;
+use iceoryx2::prelude::{Config, FileName, NodeBuilder, NodeName, SemanticString, ServiceName};
 use iceoryx2::service::ipc::Service as Ipc;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 
@@ -37,6 +37,28 @@ pub fn ipc<E: std::error::Error + Send + Sync + 'static>(
         what,
         source: Box::new(e),
     }
+}
+
+/// The environment variable that names this host's iceoryx2 namespace (a file-name prefix,
+/// iceoryx2's own default `iox2_` when unset). Processes meet only within one namespace, so
+/// two namespaces on one machine behave as two hosts (the gateway's tests; docs/ARCHITECTURE.md,
+/// "Many machines").
+pub const NAMESPACE_VAR: &str = "XNAVDP_IPC_NAMESPACE";
+
+/// A node named `name` in this host's namespace ([`NAMESPACE_VAR`]).
+pub fn node(name: &str) -> Result<Node<Ipc>, IpcError> {
+    let node_name = NodeName::new(name).map_err(ipc(format!("name the node {name}")))?;
+    let mut builder = NodeBuilder::new().name(&node_name);
+    if let Ok(namespace) = std::env::var(NAMESPACE_VAR) {
+        let mut config = Config::global_config().clone();
+        config.global.prefix = FileName::new(namespace.as_bytes()).map_err(ipc(format!(
+            "use {NAMESPACE_VAR}={namespace:?} as an iceoryx2 file-name prefix"
+        )))?;
+        builder = builder.config(&config);
+    }
+    builder
+        .create::<Ipc>()
+        .map_err(ipc(format!("create the node {name}")))
 }
 
 fn name(s: &str) -> Result<ServiceName, IpcError> {
