@@ -128,6 +128,7 @@ pub fn gateway(args: GatewayArgs) -> Result<()> {
 }
 
 pub fn actors(args: ActorsArgs) -> Result<()> {
+    anyhow::ensure!(args.count > 0, "--count must be at least 1");
     anyhow::ensure!(
         args.join_timeout.is_finite() && args.join_timeout > 0.0,
         "--join-timeout must be a positive number of seconds, got {}",

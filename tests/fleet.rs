@@ -771,3 +771,56 @@ fn actors_on_a_second_host_join_over_zenoh_and_survive_a_restart_of_their_gatewa
         "no local process ran actor 1"
     );
 }
+
+#[test]
+fn a_host_that_cannot_join_is_told_why_and_writes_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("host");
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let nobody = format!("tcp/127.0.0.1:{port}");
+    let actors = |connect: &str, extra: &[&str]| {
+        Command::new(exe())
+            .args([
+                "actors",
+                "--connect",
+                connect,
+                "--out",
+                out.to_str().unwrap(),
+            ])
+            .args(["--join-timeout", "2"])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    for (connect, extra, says) in [
+        (nobody.as_str(), &[][..], "no learner answered"),
+        ("not-an-endpoint", &[][..], "is not a Zenoh endpoint"),
+        (
+            nobody.as_str(),
+            &["--count", "0"][..],
+            "--count must be at least 1",
+        ),
+    ] {
+        let o = actors(connect, extra);
+        assert!(!o.status.success());
+        assert!(stderr(&o).contains(says), "{connect}: {}", stderr(&o));
+        assert!(!out.exists(), "a failed join wrote {}", out.display());
+    }
+    let dir = tmp.path().join("run");
+    for (args, says) in [
+        (&["--remote-actors", "1"][..], "--listen"),
+        (
+            &["--listen", &nobody, "--remote-actors", "0"][..],
+            "--remote-actors",
+        ),
+    ] {
+        let o = train(&[&["--out", dir.to_str().unwrap()][..], args].concat());
+        assert!(!o.status.success());
+        assert!(stderr(&o).contains(says), "{args:?}: {}", stderr(&o));
+        assert!(!dir.join("config.toml").exists());
+    }
+}

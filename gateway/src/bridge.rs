@@ -52,6 +52,9 @@ pub struct GatewayStats {
     pub received: Counts,
     /// Records dropped because they did not validate (corrupt, another run, out of range).
     pub rejected: u64,
+    /// Payload bytes put on and taken off the network (Zenoh's framing not counted).
+    pub bytes_sent: u64,
+    pub bytes_received: u64,
     pub joins: u64,
     pub seconds: f64,
 }
@@ -165,6 +168,7 @@ pub fn run_gateway(run: GatewayRun) -> Result<GatewayStats, GatewayError> {
                     continue;
                 }
                 let bytes = wire::encode_weights(&h, s.payload());
+                stats.bytes_sent += bytes.len() as u64;
                 weights_net
                     .put(bytes.clone())
                     .wait()
@@ -177,6 +181,7 @@ pub fn run_gateway(run: GatewayRun) -> Result<GatewayStats, GatewayError> {
                     stats.rejected += 1;
                     continue;
                 }
+                stats.bytes_sent += wire::CONTROL_BYTES as u64;
                 control_net
                     .put(wire::encode_control(s.payload()))
                     .wait()
@@ -185,6 +190,7 @@ pub fn run_gateway(run: GatewayRun) -> Result<GatewayStats, GatewayError> {
                 stats.sent.controls += 1;
             }
             while let Some(bytes) = next(&transitions_net)? {
+                stats.bytes_received += bytes.len() as u64;
                 match file_format::decode(&bytes)
                     .and_then(|t| validate_transition(&t, &run.expect).map(|()| t))
                 {
@@ -202,6 +208,7 @@ pub fn run_gateway(run: GatewayRun) -> Result<GatewayStats, GatewayError> {
                 }
             }
             while let Some(bytes) = next(&heartbeat_net)? {
+                stats.bytes_received += bytes.len() as u64;
                 match wire::decode_heartbeat(&bytes)
                     .and_then(|b| validate_heartbeat(&b, &run.expect).map(|()| b))
                 {
@@ -249,8 +256,10 @@ pub fn run_gateway(run: GatewayRun) -> Result<GatewayStats, GatewayError> {
         let control_net = subscriber(&names.control)?;
         // Created at the first blob, whose size the publisher's slice is made for.
         let mut weights_out: Option<(Pub<[u8], WeightHeader>, usize)> = None;
-        let mut newest = 0u64;
-        let mut asked = None::<Instant>;
+        // The version republished last (the learner's first broadcast is version 0).
+        let mut newest: Option<u64> = None;
+        let mut pending = None;
+        let mut asked: Option<Instant> = None;
         let mut connections = Instant::now();
         while !stop(&node) {
             while let Some(s) = transitions_in
@@ -261,8 +270,10 @@ pub fn run_gateway(run: GatewayRun) -> Result<GatewayStats, GatewayError> {
                     stats.rejected += 1;
                     continue;
                 }
+                let bytes = file_format::encode(s.payload());
+                stats.bytes_sent += bytes.len() as u64;
                 transitions_net
-                    .put(file_format::encode(s.payload()))
+                    .put(bytes)
                     .wait()
                     .map_err(zenoh("send a transition"))?;
                 stats.sent.transitions += 1;
@@ -272,32 +283,51 @@ pub fn run_gateway(run: GatewayRun) -> Result<GatewayStats, GatewayError> {
                     stats.rejected += 1;
                     continue;
                 }
+                let bytes = wire::encode_heartbeat(s.payload());
+                stats.bytes_sent += bytes.len() as u64;
                 heartbeat_net
-                    .put(wire::encode_heartbeat(s.payload()))
+                    .put(bytes)
                     .wait()
                     .map_err(zenoh("send a heartbeat"))?;
                 stats.sent.heartbeats += 1;
             }
             // Until a first blob arrives, ask the learner's host for its newest (this gateway
-            // may have started after the last broadcast).
+            // may have started after the last broadcast); the answer is read as it comes.
             let mut blobs: Vec<Vec<u8>> = Vec::new();
-            if newest == 0 && asked.is_none_or(|t| t.elapsed() > Duration::from_secs(1)) {
+            if newest.is_none()
+                && pending.is_none()
+                && asked.is_none_or(|t| t.elapsed() > Duration::from_secs(1))
+            {
                 asked = Some(Instant::now());
-                let replies = session
-                    .get(names.weights.clone())
-                    .timeout(Duration::from_millis(500))
-                    .wait()
-                    .map_err(zenoh("ask for the newest weights"))?;
-                while let Ok(Some(r)) = replies.try_recv() {
-                    if let Ok(sample) = r.into_result() {
-                        blobs.push(sample.payload().to_bytes().into_owned());
+                pending = Some(
+                    session
+                        .get(names.weights.clone())
+                        .timeout(Duration::from_secs(2))
+                        .wait()
+                        .map_err(zenoh("ask for the newest weights"))?,
+                );
+            }
+            if let Some(replies) = &pending {
+                let finished = loop {
+                    match replies.try_recv() {
+                        Ok(Some(r)) => {
+                            if let Ok(sample) = r.into_result() {
+                                blobs.push(sample.payload().to_bytes().into_owned());
+                            }
+                        }
+                        Ok(None) => break false,
+                        Err(_) => break true,
                     }
+                };
+                if finished {
+                    pending = None;
                 }
             }
             while let Some(bytes) = next(&weights_net)? {
                 blobs.push(bytes);
             }
             for bytes in blobs {
+                stats.bytes_received += bytes.len() as u64;
                 let Ok((h, payload)) = wire::decode_weights(&bytes) else {
                     stats.rejected += 1;
                     continue;
@@ -306,7 +336,7 @@ pub fn run_gateway(run: GatewayRun) -> Result<GatewayStats, GatewayError> {
                     stats.rejected += 1;
                     continue;
                 }
-                if h.policy_version <= newest {
+                if newest.is_some_and(|v| h.policy_version <= v) {
                     continue;
                 }
                 if weights_out
@@ -331,10 +361,11 @@ pub fn run_gateway(run: GatewayRun) -> Result<GatewayStats, GatewayError> {
                         .send()
                         .map_err(ipc("publish weights"))?;
                 }
-                newest = h.policy_version;
+                newest = Some(h.policy_version);
                 stats.received.weights += 1;
             }
             while let Some(bytes) = next(&control_net)? {
+                stats.bytes_received += bytes.len() as u64;
                 match wire::decode_control(&bytes)
                     .and_then(|c| check_control(&c, run.run_id).map(|()| c))
                 {
@@ -391,15 +422,17 @@ fn check_control(c: &Control, run_id: u64) -> Result<(), RecordError> {
 
 fn summary(s: &GatewayStats) -> String {
     format!(
-        "sent {} transitions, {} heartbeats, {} weight blobs, {} control records; received {}, {}, {}, {}; {} rejected",
+        "sent {} transitions, {} heartbeats, {} weight blobs, {} control records ({} B); received {}, {}, {}, {} ({} B); {} rejected",
         s.sent.transitions,
         s.sent.heartbeats,
         s.sent.weights,
         s.sent.controls,
+        s.bytes_sent,
         s.received.transitions,
         s.received.heartbeats,
         s.received.weights,
         s.received.controls,
+        s.bytes_received,
         s.rejected
     )
 }

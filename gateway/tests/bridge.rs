@@ -11,9 +11,8 @@ use zenoh::Wait;
 use xnavdp_gateway::{GatewayRun, JoinServer, Side, join_run, run_gateway};
 use xnavdp_shm_protocol::services;
 use xnavdp_shm_protocol::{
-    CHUNK_LEN, COST_PATCH_CELLS, DEPTH_PIXELS, Expect, MAGIC, PROTOCOL_VERSION, RecordHeader,
-    RewardTerms, ServiceLimits, ServiceNames, Transition, WeightHeader, blob_checksum, file_format,
-    validate_weights, wire,
+    CHUNK_LEN, COST_PATCH_CELLS, DEPTH_PIXELS, Expect, RecordHeader, RewardTerms, ServiceLimits,
+    ServiceNames, Transition, WeightHeader, file_format, validate_weights, wire,
 };
 
 fn free_port() -> u16 {
@@ -127,17 +126,7 @@ fn the_learner_hosts_gateway_carries_valid_records_and_drops_the_rest() {
         .unwrap();
 
     // The learner publishes weights: they reach the network, checksum intact.
-    let header = WeightHeader {
-        magic: MAGIC,
-        version: PROTOCOL_VERSION,
-        run_id,
-        policy_version: 3,
-        updates: 24,
-        byte_len: blob.len() as u64,
-        checksum: blob_checksum(&blob),
-        actor_updates: 0,
-        _pad: 0,
-    };
+    let header = WeightHeader::of_blob(run_id, 3, 24, &blob);
     let mut sample = weights.loan_slice_uninit(blob.len()).unwrap();
     *sample.user_header_mut() = header;
     sample.write_from_slice(&blob).send().unwrap();

@@ -258,6 +258,24 @@ pub struct WeightHeader {
     pub _pad: u32,
 }
 
+impl WeightHeader {
+    /// The header of `blob` as version `policy_version` after `updates` updates (its length
+    /// and checksum taken here; the learner takes the checksum as it writes the blob).
+    pub fn of_blob(run_id: u64, policy_version: u64, updates: u64, blob: &[u8]) -> WeightHeader {
+        WeightHeader {
+            magic: MAGIC,
+            version: PROTOCOL_VERSION,
+            run_id,
+            policy_version,
+            updates,
+            byte_len: blob.len() as u64,
+            checksum: blob_checksum(blob),
+            actor_updates: 0,
+            _pad: 0,
+        }
+    }
+}
+
 /// What the learner or launcher tells the actors.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
@@ -705,17 +723,7 @@ mod tests {
     #[test]
     fn weight_blobs_are_checked_for_length_and_checksum() {
         let payload: Vec<u8> = (0..1001u32).map(|i| (i * 7) as u8).collect();
-        let header = WeightHeader {
-            magic: MAGIC,
-            version: PROTOCOL_VERSION,
-            run_id: 3,
-            policy_version: 1,
-            updates: 8,
-            byte_len: payload.len() as u64,
-            checksum: blob_checksum(&payload),
-            actor_updates: 0,
-            _pad: 0,
-        };
+        let header = WeightHeader::of_blob(3, 1, 8, &payload);
         validate_weights(&header, &payload, 3, 1001).unwrap();
         assert!(matches!(
             validate_weights(&header, &payload[..1000], 3, 1001),

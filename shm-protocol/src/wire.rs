@@ -194,7 +194,7 @@ pub fn decode_weights(bytes: &[u8]) -> Result<(WeightHeader, &[u8]), RecordError
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::{CONTROL_SHUTDOWN, MAGIC, PROTOCOL_VERSION, blob_checksum, validate_weights};
+    use crate::{CONTROL_SHUTDOWN, validate_weights};
 
     #[test]
     fn every_record_round_trips_and_a_wrong_size_is_refused() {
@@ -226,15 +226,8 @@ mod tests {
 
         let blob: Vec<u8> = (0..1001u32).map(|i| (i * 7) as u8).collect();
         let h = WeightHeader {
-            magic: MAGIC,
-            version: PROTOCOL_VERSION,
-            run_id: 9,
-            policy_version: 4,
-            updates: 32,
-            byte_len: blob.len() as u64,
-            checksum: blob_checksum(&blob),
             actor_updates: 2,
-            _pad: 0,
+            ..WeightHeader::of_blob(9, 4, 32, &blob)
         };
         let bytes = encode_weights(&h, &blob);
         let (back, payload) = decode_weights(&bytes).unwrap();
