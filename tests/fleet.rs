@@ -685,7 +685,7 @@ fn on_host(namespace: &str) -> Command {
 }
 
 #[test]
-fn actors_on_a_second_host_join_over_zenoh_and_survive_a_restart_of_their_gateway() {
+fn actors_on_a_second_host_join_over_zenoh_survive_a_restart_of_their_gateway_and_rejoin() {
     let tmp = tempfile::tempdir().unwrap();
     let (dir, remote) = (
         tmp.path().join("learner-host"),
@@ -705,31 +705,42 @@ fn actors_on_a_second_host_join_over_zenoh_and_survive_a_restart_of_their_gatewa
             "--out",
             dir.to_str().unwrap(),
             "--updates",
-            "64",
+            "160",
             "--actors",
             "1",
         ])
         .args(["--listen", &endpoint, "--remote-actors", "1"])
+        // A host that is gone holds the rounds up for 3 s, not the default 10.
+        .args(["--set", "learner.stale_actor_s=3"])
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    let actor_host = on_host(&format!("xna{pid}_"))
-        .args([
-            "actors",
-            "--connect",
-            &endpoint,
-            "--count",
-            "1",
-            "--host",
-            "second",
-        ])
-        .args(["--out", remote.to_str().unwrap()])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let actor_host = || {
+        on_host(&format!("xna{pid}_"))
+            .args([
+                "actors",
+                "--connect",
+                &endpoint,
+                "--count",
+                "1",
+                "--host",
+                "second",
+            ])
+            .args(["--out", remote.to_str().unwrap()])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let rounds = || {
+        std::fs::read_to_string(dir.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .count()
+    };
     // Rounds wait for the remote actor as for a local one; then its gateway is killed.
+    let mut first = actor_host();
     wait_for_rounds(&dir, 3);
     let gateway: i32 = std::fs::read_to_string(remote.join("gateway.pid"))
         .unwrap()
@@ -737,35 +748,42 @@ fn actors_on_a_second_host_join_over_zenoh_and_survive_a_restart_of_their_gatewa
         .parse()
         .unwrap();
     kill9(gateway);
+    wait_for_rounds(&dir, rounds() + 3);
+    // The whole host goes (its launcher killed, which takes its children with it) and
+    // comes back under the same name: the same actor id, a new incarnation.
+    kill9(first.id() as i32);
+    let a = first.wait_with_output().unwrap();
+    assert!(stderr(&a).contains("the gateway died"), "{}", stderr(&a));
+    let second = actor_host();
     let o = learner_host.wait_with_output().unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
-    let a = actor_host.wait_with_output().unwrap();
+    let a = second.wait_with_output().unwrap();
     assert!(a.status.success(), "{}", stderr(&a));
-    assert!(stderr(&a).contains("the gateway died"), "{}", stderr(&a));
+    assert!(stderr(&a).contains("actors 1..2"), "{}", stderr(&a));
 
     let learner = json(&dir.join("learner.json"));
     assert_eq!(learner["rejected"], 0, "{learner}");
-    assert!(learner["updates"].as_u64().unwrap() >= 64, "{learner}");
-    // Every record the remote actor sent arrived or is counted as lost in flight; the
-    // learner's shutdown reached it through both gateways.
+    assert!(learner["updates"].as_u64().unwrap() >= 160, "{learner}");
+    // Every record the remote actor sent in its two lives arrived or is counted as lost in
+    // flight; the learner's shutdown reached the second life through both gateways.
     let lives = jsonl(&remote.join("actors/actor-1.jsonl"));
-    assert_eq!(lives.len(), 1, "{lives:?}");
-    assert_eq!(lives[0]["stop"], "shutdown");
-    let sent = lives[0]["sent"].as_u64().unwrap();
+    assert_eq!(lives.len(), 2, "{lives:?}");
+    assert_eq!(lives[1]["stop"], "shutdown");
+    let sent: u64 = lives.iter().map(|l| l["sent"].as_u64().unwrap()).sum();
     let shard = &learner["shards"][1];
-    let got = shard["received"].as_u64().unwrap();
-    assert!(
-        got > 0 && got + shard["dropped"].as_u64().unwrap() == sent,
-        "{shard} vs {sent}"
+    let (got, dropped) = (
+        shard["received"].as_u64().unwrap(),
+        shard["dropped"].as_u64().unwrap(),
     );
-    assert!(shard["dropped"].as_u64().unwrap() < sent / 2, "{shard}");
-    let versions = lives[0]["versions"].as_array().unwrap();
-    assert!(versions.len() > 3, "the remote actor adopted {versions:?}");
-    // Its two gateway lives: the killed one wrote nothing, the restarted one its counters.
-    let lives = jsonl(&remote.join("gateway.jsonl"));
-    assert_eq!(lives.len(), 1);
-    assert!(lives[0]["sent"]["transitions"].as_u64().unwrap() > 0);
-    assert_eq!(lives[0]["rejected"], 0);
+    assert!(got > 0 && got + dropped == sent, "{shard} vs {sent}");
+    assert!(dropped < sent / 2, "{shard}");
+    for life in &lives {
+        assert!(!life["versions"].as_array().unwrap().is_empty(), "{life}");
+    }
+    // The restarted gateway of the first life and the second life's wrote their counters.
+    let gateways = jsonl(&remote.join("gateway.jsonl"));
+    assert!(!gateways.is_empty());
+    assert!(gateways.iter().all(|g| g["rejected"] == 0), "{gateways:?}");
     assert!(
         !dir.join("actors/actor-1.pid").exists(),
         "no local process ran actor 1"
