@@ -740,7 +740,7 @@ fn actors_on_a_second_host_join_over_zenoh_survive_a_restart_of_their_gateway_an
             .count()
     };
     // Rounds wait for the remote actor as for a local one; then its gateway is killed.
-    let mut first = actor_host();
+    let first = actor_host();
     wait_for_rounds(&dir, 3);
     let gateway: i32 = std::fs::read_to_string(remote.join("gateway.pid"))
         .unwrap()
