@@ -684,13 +684,19 @@ fn on_host(namespace: &str) -> Command {
     c
 }
 
-#[test]
-fn actors_on_a_second_host_join_over_zenoh_survive_a_restart_of_their_gateway_and_rejoin() {
-    let tmp = tempfile::tempdir().unwrap();
-    let (dir, remote) = (
-        tmp.path().join("learner-host"),
-        tmp.path().join("actor-host"),
-    );
+/// A learner host with one local actor and a second "host" with one actor, over loopback
+/// TCP, each with its own iceoryx2 namespace: the learner host's `train` and a function that
+/// starts the second host's `actors` (the same name and folder each time).
+fn two_hosts(
+    tmp: &Path,
+    updates: &str,
+) -> (
+    PathBuf,
+    PathBuf,
+    std::process::Child,
+    impl Fn() -> std::process::Child,
+) {
+    let (dir, remote) = (tmp.join("learner-host"), tmp.join("actor-host"));
     let port = std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()
@@ -698,14 +704,14 @@ fn actors_on_a_second_host_join_over_zenoh_survive_a_restart_of_their_gateway_an
         .port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let pid = std::process::id();
-    let learner_host = on_host(&format!("xnl{pid}_"))
+    let learner_host = on_host(&format!("xnl{pid}{updates}_"))
         .arg("train")
         .args(["--checkpoint", shipped().to_str().unwrap()])
         .args([
             "--out",
             dir.to_str().unwrap(),
             "--updates",
-            "160",
+            updates,
             "--actors",
             "1",
         ])
@@ -716,8 +722,9 @@ fn actors_on_a_second_host_join_over_zenoh_survive_a_restart_of_their_gateway_an
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    let actor_host = || {
-        on_host(&format!("xna{pid}_"))
+    let remote_dir = remote.clone();
+    let actor_host = move || {
+        on_host(&format!("xna{pid}{updates}_"))
             .args([
                 "actors",
                 "--connect",
@@ -727,20 +734,25 @@ fn actors_on_a_second_host_join_over_zenoh_survive_a_restart_of_their_gateway_an
                 "--host",
                 "second",
             ])
-            .args(["--out", remote.to_str().unwrap()])
+            .args(["--out", remote_dir.to_str().unwrap()])
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
             .spawn()
             .unwrap()
     };
-    let rounds = || {
-        std::fs::read_to_string(dir.join("metrics.jsonl"))
-            .unwrap()
-            .lines()
-            .count()
-    };
+    (dir, remote, learner_host, actor_host)
+}
+
+fn rounds_so_far(dir: &Path) -> usize {
+    std::fs::read_to_string(dir.join("metrics.jsonl")).map_or(0, |t| t.lines().count())
+}
+
+#[test]
+fn actors_on_a_second_host_join_over_zenoh_and_survive_a_restart_of_their_gateway() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (dir, remote, learner_host, actor_host) = two_hosts(tmp.path(), "64");
+    let host = actor_host();
     // Rounds wait for the remote actor as for a local one; then its gateway is killed.
-    let first = actor_host();
     wait_for_rounds(&dir, 3);
     let gateway: i32 = std::fs::read_to_string(remote.join("gateway.pid"))
         .unwrap()
@@ -748,12 +760,52 @@ fn actors_on_a_second_host_join_over_zenoh_survive_a_restart_of_their_gateway_an
         .parse()
         .unwrap();
     kill9(gateway);
-    wait_for_rounds(&dir, rounds() + 3);
-    // The whole host goes (its launcher killed, which takes its children with it) and
-    // comes back under the same name: the same actor id, a new incarnation.
-    kill9(first.id() as i32);
-    let a = first.wait_with_output().unwrap();
+    let o = learner_host.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let a = host.wait_with_output().unwrap();
+    assert!(a.status.success(), "{}", stderr(&a));
     assert!(stderr(&a).contains("the gateway died"), "{}", stderr(&a));
+
+    let learner = json(&dir.join("learner.json"));
+    assert_eq!(learner["rejected"], 0, "{learner}");
+    assert!(learner["updates"].as_u64().unwrap() >= 64, "{learner}");
+    // Every record the remote actor sent arrived or is counted as lost in flight; the
+    // learner's shutdown reached it through both gateways.
+    let lives = jsonl(&remote.join("actors/actor-1.jsonl"));
+    assert_eq!(lives.len(), 1, "{lives:?}");
+    assert_eq!(lives[0]["stop"], "shutdown");
+    let sent = lives[0]["sent"].as_u64().unwrap();
+    let shard = &learner["shards"][1];
+    let got = shard["received"].as_u64().unwrap();
+    assert!(
+        got > 0 && got + shard["dropped"].as_u64().unwrap() == sent,
+        "{shard} vs {sent}"
+    );
+    assert!(shard["dropped"].as_u64().unwrap() < sent / 2, "{shard}");
+    let versions = lives[0]["versions"].as_array().unwrap();
+    assert!(versions.len() > 3, "the remote actor adopted {versions:?}");
+    // The killed gateway life wrote nothing, the restarted one its counters.
+    let gateways = jsonl(&remote.join("gateway.jsonl"));
+    assert_eq!(gateways.len(), 1);
+    assert!(gateways[0]["sent"]["transitions"].as_u64().unwrap() > 0);
+    assert_eq!(gateways[0]["rejected"], 0);
+    assert!(
+        !dir.join("actors/actor-1.pid").exists(),
+        "no local process ran actor 1"
+    );
+}
+
+#[test]
+fn a_second_host_that_goes_and_comes_back_gets_its_actor_ids_again() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (dir, remote, learner_host, actor_host) = two_hosts(tmp.path(), "96");
+    let first = actor_host();
+    wait_for_rounds(&dir, 3);
+    // The whole host goes (its launcher killed, which takes its children with it) and
+    // comes back under the same name.
+    kill9(first.id() as i32);
+    let _ = first.wait_with_output().unwrap();
+    wait_for_rounds(&dir, rounds_so_far(&dir) + 2);
     let second = actor_host();
     let o = learner_host.wait_with_output().unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
@@ -763,30 +815,26 @@ fn actors_on_a_second_host_join_over_zenoh_survive_a_restart_of_their_gateway_an
 
     let learner = json(&dir.join("learner.json"));
     assert_eq!(learner["rejected"], 0, "{learner}");
-    assert!(learner["updates"].as_u64().unwrap() >= 160, "{learner}");
-    // Every record the remote actor sent in its two lives arrived or is counted as lost in
-    // flight; the learner's shutdown reached the second life through both gateways.
+    assert!(learner["updates"].as_u64().unwrap() >= 96, "{learner}");
+    // Two lives of actor 1, the second a new incarnation that the learner's shutdown
+    // stopped. What the first had in flight when its host died is lost without a complete
+    // count (a few records either way, docs/ARCHITECTURE.md, "Many machines").
     let lives = jsonl(&remote.join("actors/actor-1.jsonl"));
     assert_eq!(lives.len(), 2, "{lives:?}");
     assert_eq!(lives[1]["stop"], "shutdown");
+    let log = std::fs::read_to_string(remote.join("logs/actor-1.log")).unwrap();
+    assert!(log.contains("incarnation 11"), "{log}");
     let sent: u64 = lives.iter().map(|l| l["sent"].as_u64().unwrap()).sum();
-    let shard = &learner["shards"][1];
-    let (got, dropped) = (
-        shard["received"].as_u64().unwrap(),
-        shard["dropped"].as_u64().unwrap(),
-    );
-    assert!(got > 0 && got + dropped == sent, "{shard} vs {sent}");
-    assert!(dropped < sent / 2, "{shard}");
-    for life in &lives {
-        assert!(!life["versions"].as_array().unwrap().is_empty(), "{life}");
-    }
-    // The restarted gateway of the first life and the second life's wrote their counters.
-    let gateways = jsonl(&remote.join("gateway.jsonl"));
-    assert!(!gateways.is_empty());
-    assert!(gateways.iter().all(|g| g["rejected"] == 0), "{gateways:?}");
+    let got = learner["shards"][1]["received"].as_u64().unwrap();
     assert!(
-        !dir.join("actors/actor-1.pid").exists(),
-        "no local process ran actor 1"
+        got.abs_diff(sent) <= 8,
+        "{} vs {sent}",
+        learner["shards"][1]
+    );
+    assert!(
+        lives
+            .iter()
+            .all(|l| !l["versions"].as_array().unwrap().is_empty())
     );
 }
 

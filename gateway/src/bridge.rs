@@ -67,6 +67,9 @@ pub struct Counts {
     pub controls: u64,
 }
 
+/// The longest a stopping gateway stays to carry the last records out.
+const LINGER: Duration = Duration::from_secs(5);
+
 type Sub<T, H = ()> = iceoryx2::port::subscriber::Subscriber<Ipc, T, H>;
 type Pub<T, H = ()> = iceoryx2::port::publisher::Publisher<Ipc, T, H>;
 type ZSub = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
@@ -156,7 +159,7 @@ pub fn run_gateway(run: GatewayRun) -> Result<GatewayStats, GatewayError> {
                 stopping = Some(Instant::now());
             }
             if let Some(t) = stopping {
-                if shutdown_sent || t.elapsed() > Duration::from_secs(5) {
+                if shutdown_sent || t.elapsed() > LINGER {
                     break;
                 }
                 std::thread::sleep(Duration::from_millis(1));
@@ -261,11 +264,26 @@ pub fn run_gateway(run: GatewayRun) -> Result<GatewayStats, GatewayError> {
         let mut pending = None;
         let mut asked: Option<Instant> = None;
         let mut connections = Instant::now();
-        while !stop(&node) {
+        // Stopping with the host (its launcher gone, a Ctrl-C), the gateway drains what the
+        // host's actors still send as they stop, until they have been quiet a moment.
+        let mut stopping: Option<Instant> = None;
+        let mut heard = Instant::now();
+        loop {
+            if stopping.is_none() && stop(&node) {
+                stopping = Some(Instant::now());
+                heard = Instant::now();
+            }
+            if let Some(t) = stopping {
+                if heard.elapsed() > Duration::from_millis(500) || t.elapsed() > LINGER {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(1));
+            }
             while let Some(s) = transitions_in
                 .receive()
                 .map_err(ipc("receive transitions"))?
             {
+                heard = Instant::now();
                 if validate_transition(s.payload(), &run.expect).is_err() {
                     stats.rejected += 1;
                     continue;
@@ -279,6 +297,7 @@ pub fn run_gateway(run: GatewayRun) -> Result<GatewayStats, GatewayError> {
                 stats.sent.transitions += 1;
             }
             while let Some(s) = heartbeat_in.receive().map_err(ipc("receive heartbeats"))? {
+                heard = Instant::now();
                 if validate_heartbeat(s.payload(), &run.expect).is_err() {
                     stats.rejected += 1;
                     continue;
