@@ -817,19 +817,21 @@ fn a_second_host_that_goes_and_comes_back_gets_its_actor_ids_again() {
     assert_eq!(learner["rejected"], 0, "{learner}");
     assert!(learner["updates"].as_u64().unwrap() >= 96, "{learner}");
     // Two lives of actor 1, the second a new incarnation that the learner's shutdown
-    // stopped. What the first had in flight when its host died is lost without a complete
-    // count (a few records either way, docs/ARCHITECTURE.md, "Many machines").
+    // stopped. What the first had in flight when its host died may be lost without a count
+    // (docs/ARCHITECTURE.md, "Many machines").
     let lives = jsonl(&remote.join("actors/actor-1.jsonl"));
     assert_eq!(lives.len(), 2, "{lives:?}");
     assert_eq!(lives[1]["stop"], "shutdown");
     let log = std::fs::read_to_string(remote.join("logs/actor-1.log")).unwrap();
     assert!(log.contains("incarnation 11"), "{log}");
+    // Never twice (the new launch waits for the old gateway), and what is lost is at most
+    // about one round's records.
     let sent: u64 = lives.iter().map(|l| l["sent"].as_u64().unwrap()).sum();
-    let got = learner["shards"][1]["received"].as_u64().unwrap();
+    let shard = &learner["shards"][1];
+    let accounted = shard["received"].as_u64().unwrap() + shard["dropped"].as_u64().unwrap();
     assert!(
-        got.abs_diff(sent) <= 8,
-        "{} vs {sent}",
-        learner["shards"][1]
+        accounted <= sent && sent - accounted <= 8,
+        "{shard} vs {sent}"
     );
     assert!(
         lives

@@ -57,6 +57,29 @@ fn mirror(dir: &Path, joined: &Joined) -> Result<TrainConfig, FleetError> {
     Ok(config)
 }
 
+/// A gateway of this host's earlier launch may still be draining its stopping actors (at
+/// most 5 s): two gateways on one host would carry every record twice, so a new launch
+/// waits for it to exit (its pid in `gateway.pid`; a pid that was reused by then only costs
+/// the wait).
+fn wait_for_earlier_gateway(dir: &Path) {
+    let Some(pid) = std::fs::read_to_string(dir.join("gateway.pid"))
+        .ok()
+        .and_then(|t| t.trim().parse::<libc::pid_t>().ok())
+        .filter(|&p| p > 0)
+    else {
+        return;
+    };
+    // SAFETY: kill(2) with signal 0 only checks that the process exists.
+    let alive = || unsafe { libc::kill(pid, 0) } == 0;
+    let deadline = Instant::now() + Duration::from_secs(6);
+    if alive() {
+        tracing::info!("waiting for this host's earlier gateway (pid {pid}) to finish…");
+    }
+    while alive() && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
 fn host_file(dir: &Path) -> PathBuf {
     dir.join("host.json")
 }
@@ -99,6 +122,7 @@ pub fn run_actor_host(host: &ActorHost, exe: &Path) -> Result<u32, FleetError> {
 
     let node = services::node("xnavdp-actors")?;
     clean_stale(&node);
+    wait_for_earlier_gateway(host.dir);
     let mut gateway = Restarting::gateway(exe, host.dir, Some(host.connect))?;
     let mut actors: Vec<(u32, Restarting)> = ids
         .clone()
