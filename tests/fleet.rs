@@ -676,6 +676,11 @@ fn a_killed_learner_stops_the_run_and_resume_continues_from_its_last_checkpoint(
     assert!(rounds.last().unwrap() > &before, "{rounds:?}");
 }
 
+/// The two "hosts" of the tests. iceoryx2 keeps a small file per namespace in /dev/shm, so
+/// the names are fixed (runs never meet anyway: their services carry the run id).
+const LEARNER_HOST: &str = "xnavdp_test_learner_host_";
+const ACTOR_HOST: &str = "xnavdp_test_actor_host_";
+
 /// `xnavdp` with this "host"'s own iceoryx2 namespace: processes of two namespaces share no
 /// memory, as on two machines.
 fn on_host(namespace: &str) -> Command {
@@ -703,8 +708,7 @@ fn two_hosts(
         .unwrap()
         .port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
-    let pid = std::process::id();
-    let learner_host = on_host(&format!("xnl{pid}{updates}_"))
+    let learner_host = on_host(LEARNER_HOST)
         .arg("train")
         .args(["--checkpoint", shipped().to_str().unwrap()])
         .args([
@@ -724,7 +728,7 @@ fn two_hosts(
         .unwrap();
     let remote_dir = remote.clone();
     let actor_host = move || {
-        on_host(&format!("xna{pid}{updates}_"))
+        on_host(ACTOR_HOST)
             .args([
                 "actors",
                 "--connect",
