@@ -676,6 +676,12 @@ fn a_killed_learner_stops_the_run_and_resume_continues_from_its_last_checkpoint(
     assert!(rounds.last().unwrap() > &before, "{rounds:?}");
 }
 
+/// A TCP port nothing listens on now.
+fn free_port() -> u16 {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    listener.local_addr().unwrap().port()
+}
+
 /// The two "hosts" of the tests. iceoryx2 keeps a small file per namespace in /dev/shm, so
 /// the names are fixed (runs never meet anyway: their services carry the run id).
 const LEARNER_HOST: &str = "xnavdp_test_learner_host_";
@@ -702,11 +708,7 @@ fn two_hosts(
     impl Fn() -> std::process::Child,
 ) {
     let (dir, remote) = (tmp.join("learner-host"), tmp.join("actor-host"));
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
+    let port = free_port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let learner_host = on_host(LEARNER_HOST)
         .arg("train")
@@ -848,11 +850,7 @@ fn a_second_host_that_goes_and_comes_back_gets_its_actor_ids_again() {
 fn a_host_that_cannot_join_is_told_why_and_writes_nothing() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("host");
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
+    let port = free_port();
     let nobody = format!("tcp/127.0.0.1:{port}");
     let actors = |connect: &str, extra: &[&str]| {
         Command::new(exe())

@@ -67,9 +67,7 @@ impl RunFolder {
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.as_nanos() as u64)
             ^ u64::from(std::process::id()) << 32;
-        let info = serde_json::to_string(&RunInfo { run_id })
-            .map_err(|e| FleetError::Encode("run id", e.into()))?;
-        write_file(&dir.join("run.json"), &info)?;
+        write_run_id(dir, run_id)?;
         Ok(RunFolder {
             dir: dir.into(),
             config,
@@ -127,9 +125,16 @@ pub fn read_config(dir: &Path) -> Result<TrainConfig, FleetError> {
     toml::from_str(&text).map_err(|source| FleetError::Config { path, source })
 }
 
-fn write_config(dir: &Path, config: &TrainConfig) -> Result<(), FleetError> {
+pub(crate) fn write_config(dir: &Path, config: &TrainConfig) -> Result<(), FleetError> {
     let text = toml::to_string(config).map_err(|e| FleetError::Encode("config", e.into()))?;
     Ok(write_file(&dir.join("config.toml"), &text)?)
+}
+
+/// Writes `run.json` (a new run's, or an actor host's copy of the run it joined).
+pub(crate) fn write_run_id(dir: &Path, run_id: u64) -> Result<(), FleetError> {
+    let info = serde_json::to_string(&RunInfo { run_id })
+        .map_err(|e| FleetError::Encode("run id", e.into()))?;
+    Ok(write_file(&dir.join("run.json"), &info)?)
 }
 
 /// The run id every process of the run shares (its iceoryx2 services carry it).

@@ -13,7 +13,7 @@ use xnavdp_shm_protocol::services;
 
 use crate::config::TrainConfig;
 use crate::error::FleetError;
-use crate::folder::start_checkpoint;
+use crate::folder::{start_checkpoint, write_config, write_run_id};
 use crate::supervisor::{Restarting, clean_stale};
 
 /// What `xnavdp actors` runs.
@@ -50,10 +50,8 @@ fn mirror(dir: &Path, joined: &Joined) -> Result<TrainConfig, FleetError> {
     let start = start_checkpoint(dir, &config);
     std::fs::create_dir_all(dir.join("logs")).map_err(FileError::on("create", dir))?;
     std::fs::write(&start, &joined.checkpoint).map_err(FileError::on("write", &start))?;
-    let text = toml::to_string(&config).map_err(|e| FleetError::Encode("config", e.into()))?;
-    write_file(&dir.join("config.toml"), &text)?;
-    let info = serde_json::json!({ "run_id": joined.run_id }).to_string();
-    write_file(&dir.join("run.json"), &info)?;
+    write_config(dir, &config)?;
+    write_run_id(dir, joined.run_id)?;
     Ok(config)
 }
 
