@@ -38,31 +38,7 @@ pub fn bench(args: BenchArgs) -> Result<()> {
             .map_err(anyhow::Error::msg)?,
         Some("network") => single_thread(|| xnavdp_learner::bench::network_figures(args.seconds))?,
         Some("env") => xnavdp_env::bench::run(args.seconds),
-        Some("gateway") => {
-            let t = xnavdp_fleet::gateway_bench::throughput(args.seconds)?;
-            vec![
-                xnavdp_scenes::bench::Figure::new(
-                    &format!(
-                        "transitions through the gateway (Zenoh, loopback TCP, {} B each)",
-                        t.wire_bytes
-                    ),
-                    t.gateway,
-                    "/s",
-                    "iceoryx2 alone",
-                    t.iceoryx2,
-                ),
-                xnavdp_scenes::bench::Figure::new(
-                    &format!(
-                        "weight broadcast through the gateway ({} B, publish to a network copy)",
-                        xnavdp_fleet::gateway_bench::BLOB_BYTES
-                    ),
-                    t.broadcast_gateway_s * 1e3,
-                    "ms",
-                    "iceoryx2 alone, publish to a subscriber's copy",
-                    t.broadcast_iceoryx2_s * 1e3,
-                ),
-            ]
-        }
+        Some("gateway") => xnavdp_fleet::gateway_figures(args.seconds)?,
         Some(what) => bail!(
             "unknown benchmark `{what}` (expected ipc, serve, network, env, gateway, or nothing for all figures)"
         ),

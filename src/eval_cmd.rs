@@ -2,22 +2,17 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use clap::Args;
 use xnavdp_deploy::critic_probe::{self, ProbeConfig};
-use xnavdp_deploy::eval::{
-    EVAL_CANDIDATES, EvalConfig, OraclePlanner, Planner, first_scenes, report, run_remaining,
-};
-use xnavdp_deploy::journal::Journal;
-use xnavdp_deploy::policy_planner::{ChunkScorer, Pick, PolicyPlanner};
-use xnavdp_deploy::rtc::RtcConfig;
+use xnavdp_deploy::eval::{EVAL_CANDIDATES, EvalConfig};
+use xnavdp_deploy::evaluation::Evaluation;
+use xnavdp_deploy::policy_planner::ChunkScorer;
 use xnavdp_deploy::trace::write_traces;
-use xnavdp_env::dataset::DatasetConfig;
 use xnavdp_env::embodiment::Embodiment;
-use xnavdp_policy::checkpoint::read_meta;
 use xnavdp_policy::load::{load_critic, load_policy};
 use xnavdp_scenes::virtual_camera::VirtualMount;
-use xnavdp_scenes::{RobotId, files::write_file, split::Split};
+use xnavdp_scenes::{RobotId, files::write_file};
 
 use crate::progress::Progress;
 
@@ -97,13 +92,6 @@ pub struct EvalArgs {
 }
 
 pub fn run(args: EvalArgs) -> Result<()> {
-    let robots = RobotId::parse_list(&args.robots)?;
-    if !(args.latency.is_finite() && args.latency > 0.0) {
-        bail!("--latency must be positive, got {}", args.latency);
-    }
-    if !(1..=256).contains(&args.candidates) {
-        bail!("--candidates must be 1 to 256, got {}", args.candidates);
-    }
     // Before minutes of episodes, not after.
     if let Some(dir) = &args.trace {
         std::fs::create_dir_all(dir)
@@ -116,55 +104,31 @@ pub fn run(args: EvalArgs) -> Result<()> {
             Embodiment::load(path).with_context(|| format!("--embodiment {}", path.display()))
         })
         .collect::<Result<Vec<_>>>()?;
-    let config = EvalConfig {
-        split: args.split.parse().map_err(anyhow::Error::msg)?,
-        robots,
-        episodes_per_scene: args.episodes_per_scene,
-        scenes: args.scenes,
-        latency_s: args.latency,
-        seed: args.seed,
-        embodiments,
-        virtual_camera: args.virtual_camera.clone(),
+    let evaluation = Evaluation {
+        config: EvalConfig {
+            split: args.split.parse().map_err(anyhow::Error::msg)?,
+            robots: RobotId::parse_list(&args.robots)?,
+            episodes_per_scene: args.episodes_per_scene,
+            scenes: args.scenes,
+            latency_s: args.latency,
+            seed: args.seed,
+            embodiments,
+            virtual_camera: args.virtual_camera,
+        },
+        checkpoint: args.checkpoint,
+        pick: args.pick.parse().map_err(anyhow::Error::msg)?,
+        candidates: args.candidates,
+        rtc: args.rtc,
+        held_out_every: args.held_out_every,
+        json: args.json.clone(),
+        resume: args.resume,
+        traces: args.trace.is_some(),
     };
-    let (planner, method): (Box<dyn Planner>, String) = match &args.checkpoint {
-        Some(path) => {
-            let policy = load_policy(path)?;
-            let pick: Pick = args.pick.parse().map_err(anyhow::Error::msg)?;
-            let critic = match pick {
-                Pick::Critic => Some(load_critic(path, &policy)?.with_context(|| {
-                    format!(
-                        "--pick critic: {} holds no critic (a training run's checkpoint does)",
-                        path.display()
-                    )
-                })?),
-                _ => None,
-            };
-            let mut planner =
-                PolicyPlanner::new(policy, args.candidates, args.seed).with_pick(pick);
-            if let Some(critic) = critic {
-                planner = planner.with_critic(critic);
-            }
-            if args.rtc {
-                planner = planner.with_rtc(RtcConfig::default());
-            }
-            let mut view = String::new();
-            for &robot in &config.robots {
-                if let Some(m) = config.embodiment(robot).camera.virtual_forward_m {
-                    view += &format!(", {} sees a virtual camera {m} m forward", robot.as_str());
-                }
-            }
-            let selection = pick.describe(args.candidates);
-            let method = format!(
-                "policy {}{} ({selection}{view})",
-                path.display(),
-                if args.rtc { " + RTC" } else { "" }
-            );
-            (Box::new(planner), method)
-        }
-        None => (Box::new(OraclePlanner::default()), "A* oracle".to_string()),
-    };
+    let config = &evaluation.config;
+    let prepared = evaluation.prepare()?;
     eprintln!(
-        "evaluating {method}: {} robots x {} episodes per scene on the {} split…",
+        "evaluating {}: {} robots x {} episodes per scene on the {} split…",
+        prepared.method,
         config.robots.len(),
         config.episodes_per_scene,
         config.split.as_str()
@@ -172,62 +136,14 @@ pub fn run(args: EvalArgs) -> Result<()> {
     for (e, path) in config.embodiments.iter().zip(&args.embodiment) {
         eprintln!("{} from {}", e.id.as_str(), path.display());
     }
+    if evaluation.resume {
+        let (done, all) = prepared.jobs();
+        eprintln!("resuming: {done} of {all} jobs done");
+    }
+    let method = prepared.method.clone();
+    let scenes = prepared.scenes.clone();
     let progress = Progress::new("scene × robot jobs");
-    let tell = |done, total| progress.tell(done, total);
-    let scenes = match args.held_out_every {
-        Some(n) => {
-            if n == 0 || config.split != Split::Train {
-                bail!("--held-out-every needs N ≥ 1 and --split train");
-            }
-            DatasetConfig {
-                hold_out_every: Some(n),
-                ..DatasetConfig::default()
-            }
-            .held_out_scenes()
-        }
-        None => first_scenes(config.split, config.scenes),
-    };
-    let (journal, done) = match &args.json {
-        Some(json) => {
-            let path = json.with_extension("jobs.jsonl");
-            let evaluation = serde_json::json!({
-                "config": config,
-                "method": method,
-                "checkpoint": match &args.checkpoint {
-                    Some(c) => Some(read_meta(c)?.content_hash),
-                    None => None,
-                },
-                "pick": args.pick,
-                "rtc": args.rtc,
-                "scenes": scenes.iter().map(|s| s.id.as_str()).collect::<Vec<_>>(),
-            });
-            let traces = args.trace.is_some();
-            if args.resume {
-                let (journal, done) = Journal::resume(&path, &evaluation, &scenes, traces)?;
-                eprintln!(
-                    "resuming: {} of {} jobs done in {}",
-                    done.len(),
-                    scenes.len() * config.robots.len(),
-                    path.display()
-                );
-                (Some(journal), done)
-            } else {
-                (
-                    Some(Journal::create(&path, &evaluation, &scenes, traces)?),
-                    Vec::new(),
-                )
-            }
-        }
-        None => (None, Vec::new()),
-    };
-    let record = |job: &_| -> Result<()> {
-        match &journal {
-            Some(j) => Ok(j.record(job)?),
-            None => Ok(()),
-        }
-    };
-    let episodes = run_remaining(planner.as_ref(), &scenes, &config, done, &record, &tell)?;
-    let report = report(&scenes, &config, &episodes);
+    let (report, episodes) = prepared.run(&|done, total| progress.tell(done, total))?;
     let table = report.markdown(&method);
     println!("{table}");
     if let Some(path) = args.json {

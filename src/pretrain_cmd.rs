@@ -7,12 +7,10 @@
 use std::path::PathBuf;
 use std::sync::Mutex;
 
-use anyhow::{Context, Result, bail};
+use anyhow::Result;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use xnavdp_policy::config::apply_override;
-use xnavdp_policy::load::read_model_config;
-use xnavdp_pretrain::{Report, RunConfig, RunFiles, RunState, Step};
+use xnavdp_pretrain::{Flags, Report, RunFiles, Step};
 
 use crate::progress::Progress;
 
@@ -81,81 +79,23 @@ pub struct PretrainArgs {
 
 pub fn run(args: PretrainArgs) -> Result<()> {
     let files = RunFiles::new(&args.out);
-    let mut state = if args.resume {
-        let state = RunState::read(&files)?;
-        if args
-            .checkpoint_every
-            .is_some_and(|n| Some(n) != state.config.checkpoint_every)
-        {
-            bail!(
-                "--checkpoint-every: a resumed run keeps its segments ({:?}), which its minibatches depend on",
-                state.config.checkpoint_every
-            );
-        }
-        state
-    } else {
-        let mut c = RunConfig::preset(&args.preset)?;
-        c.data.seed = args.seed;
-        c.train.seed = args.seed;
-        c.policy.seed = args.seed;
-        if let Some(n) = args.max_scenes {
-            c.data.max_scenes = Some(n);
-        }
-        if let Some(n) = args.episodes_per_scene {
-            c.data.episodes_per_scene = n;
-        }
-        if let Some(s) = args.steps {
-            c.train.steps = s;
-        }
-        if let Some(b) = args.beta {
-            c.dagger.beta = b;
-        }
-        c.expert_data = args.data.clone();
-        if let Some(init) = &args.init {
-            c.policy = read_model_config(init)
-                .with_context(|| format!("--init {}", init.display()))?
-                .1;
-            c.init = Some(init.clone());
-        }
-        if let Some(n) = args.checkpoint_every {
-            c.checkpoint_every = Some(n);
-        }
-        RunState::new(c)
+    let flags = Flags {
+        preset: args.preset,
+        seed: args.seed,
+        data: args.data,
+        init: args.init,
+        steps: args.steps,
+        max_scenes: args.max_scenes,
+        episodes_per_scene: args.episodes_per_scene,
+        beta: args.beta,
+        checkpoint_every: args.checkpoint_every,
+        dagger_rounds: args.dagger_rounds,
+        steps_per_round: args.steps_per_round,
+        dagger_envs: args.dagger_envs,
+        dagger_share: args.dagger_share,
+        overrides: args.overrides,
     };
-    let resumed = args.resume;
-    let config = &mut state.config;
-    // How the rounds still to come run may change on resume; what is done stays as it was.
-    if let Some(r) = args.dagger_rounds {
-        config.dagger.rounds = r;
-    }
-    if let Some(s) = args.steps_per_round {
-        config.dagger.steps_per_round = s;
-    }
-    if let Some(n) = args.dagger_envs {
-        config.dagger.envs_per_scene = n;
-    }
-    if let Some(s) = args.dagger_share {
-        config.dagger.share = s;
-    }
-    if resumed && args.init.is_some() {
-        bail!("--init starts a new run; a resumed run continues from its own checkpoint");
-    }
-    for o in &args.overrides {
-        let path = o.split_once('=').map_or(o.as_str(), |(p, _)| p).trim();
-        if config.init.is_some() && path.starts_with("policy.") {
-            bail!("--set `{o}`: with --init the model is the checkpoint's");
-        }
-        if resumed
-            && !(path.starts_with("dagger.")
-                || path == "eval_episodes_per_scene"
-                || path == "resume_every_s")
-        {
-            bail!(
-                "--set `{o}`: a resumed run keeps its data, model and schedule; only dagger.*, eval_episodes_per_scene and resume_every_s may change"
-            );
-        }
-        *config = apply_override(config, o)?;
-    }
+    let state = flags.state(&files, args.resume)?;
     let report = Terminal::default();
     let done = xnavdp_pretrain::run(&files, &state, &report)?;
     xnavdp_pretrain::curves::write_plots(&files)?;

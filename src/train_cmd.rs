@@ -6,10 +6,8 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::Args;
-use xnavdp_fleet::{RunFolder, TrainConfig};
-use xnavdp_learner::gqrm::Method;
-use xnavdp_policy::config::apply_override;
-use xnavdp_policy::perturb::PerturbConfig;
+use xnavdp_fleet::RunFolder;
+use xnavdp_fleet::config::TrainFlags;
 
 #[derive(Args)]
 pub struct TrainArgs {
@@ -163,50 +161,6 @@ pub fn learner(args: LearnerArgs) -> Result<()> {
     Ok(())
 }
 
-/// The config of a new run: the preset, then the flags, then every `--set` in order.
-fn new_config(args: &TrainArgs) -> Result<TrainConfig> {
-    let mut config = TrainConfig::preset(&args.preset)?;
-    if let Some(n) = args.actors {
-        config.actors = n;
-    }
-    if let (Some(listen), Some(k)) = (&args.listen, args.remote_actors) {
-        config.actors += k;
-        config.remote = Some(xnavdp_fleet::config::RemoteConfig {
-            listen: listen.clone(),
-            actors: k,
-        });
-    }
-    if let Some(p) = &args.checkpoint {
-        config.pretrained = p.clone();
-    }
-    if let Some(s) = args.seed {
-        config.seed = s;
-    }
-    if let Some(lag) = args.max_policy_lag {
-        config.actor.max_policy_lag = lag;
-    }
-    if let Some(m) = &args.method {
-        config.learner.actor.method = Method::parse(m)
-            .with_context(|| format!("unknown --method `{m}` (expected gqrm, dpmd or sft)"))?;
-    }
-    if let Some(e) = &args.explore {
-        config.actor.perturb = PerturbConfig::named(e).with_context(|| {
-            format!(
-                "unknown --explore `{e}` (expected one of {})",
-                PerturbConfig::NAMES.join(", ")
-            )
-        })?;
-    }
-    if args.updates.is_some() || args.minutes.is_some() {
-        config.max_updates = args.updates;
-        config.max_minutes = args.minutes;
-    }
-    for o in &args.overrides {
-        config = apply_override(&config, o)?;
-    }
-    Ok(config)
-}
-
 pub fn train(args: TrainArgs) -> Result<()> {
     let run = match (&args.out, &args.resume) {
         (_, Some(dir)) => RunFolder::resume(dir, args.updates, args.minutes)?,
@@ -215,7 +169,23 @@ pub fn train(args: TrainArgs) -> Result<()> {
                 // Before the config: a user continuing a run gets this, not a flag error.
                 return Err(xnavdp_fleet::FleetError::Exists(dir.clone()).into());
             }
-            RunFolder::create(dir, new_config(&args)?)?
+            let flags = TrainFlags {
+                preset: args.preset,
+                actors: args.actors,
+                remote: args
+                    .listen
+                    .zip(args.remote_actors)
+                    .map(|(listen, actors)| xnavdp_fleet::config::RemoteConfig { listen, actors }),
+                checkpoint: args.checkpoint,
+                seed: args.seed,
+                max_policy_lag: args.max_policy_lag,
+                method: args.method,
+                explore: args.explore,
+                updates: args.updates,
+                minutes: args.minutes,
+                overrides: args.overrides,
+            };
+            RunFolder::create(dir, flags.config()?)?
         }
         (None, None) => anyhow::bail!("give --out DIR for a new run or --resume DIR"),
     };

@@ -501,8 +501,8 @@ fn a_resumed_run_continues_its_counters_and_bad_input_is_refused() {
     ]);
     assert!(stderr(&o).contains("unknown preset"), "{}", stderr(&o));
     for (bad, says) in [
-        (["--method", "ppo"], "unknown --method"),
-        (["--explore", "wild"], "unknown --explore"),
+        (["--method", "ppo"], "--method: unknown `ppo`"),
+        (["--explore", "wild"], "--explore: unknown `wild`"),
         (["--set", "learner.actor.top_k=0"], "top_k"),
         (["--set", "learner.stale_actor_s=-1"], "stale_actor_s"),
         (["--set", "actor.env.envs=0"], "actor.env.envs"),

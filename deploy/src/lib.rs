@@ -5,6 +5,7 @@ pub mod critic_probe;
 pub mod dagger;
 pub mod depth_score;
 pub mod eval;
+pub mod evaluation;
 pub mod journal;
 pub mod plan;
 pub mod policy_planner;

@@ -53,25 +53,44 @@ pub enum Pick {
 impl std::str::FromStr for Pick {
     type Err = String;
     fn from_str(s: &str) -> Result<Pick, String> {
-        match s {
-            "filter" => Ok(Pick::Filter),
-            "progress" => Ok(Pick::Progress),
-            "reach" => Ok(Pick::Reach),
-            "first" => Ok(Pick::First),
-            "critic" => Ok(Pick::Critic),
-            "cost-to-go" => Ok(Pick::CostToGo),
-            "depth" => Ok(Pick::Depth),
-            "filter+depth" => Ok(Pick::FilterDepth),
-            "seen-map" => Ok(Pick::SeenMap),
-            other => Err(format!(
-                "unknown pick {other:?}: filter, progress, reach, first, critic, cost-to-go, \
-                 depth, filter+depth or seen-map"
-            )),
-        }
+        Pick::ALL
+            .into_iter()
+            .find(|p| p.as_str() == s)
+            .ok_or_else(|| {
+                let names: Vec<&str> = Pick::ALL.iter().map(|p| p.as_str()).collect();
+                format!("unknown pick {s:?}: one of {}", names.join(", "))
+            })
     }
 }
 
 impl Pick {
+    pub const ALL: [Pick; 9] = [
+        Pick::Filter,
+        Pick::Progress,
+        Pick::Reach,
+        Pick::First,
+        Pick::Critic,
+        Pick::CostToGo,
+        Pick::Depth,
+        Pick::FilterDepth,
+        Pick::SeenMap,
+    ];
+
+    /// The name `eval --pick` takes.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Pick::Filter => "filter",
+            Pick::Progress => "progress",
+            Pick::Reach => "reach",
+            Pick::First => "first",
+            Pick::Critic => "critic",
+            Pick::CostToGo => "cost-to-go",
+            Pick::Depth => "depth",
+            Pick::FilterDepth => "filter+depth",
+            Pick::SeenMap => "seen-map",
+        }
+    }
+
     /// What the evaluation table says about the selection among `n` samples.
     pub fn describe(self, n: usize) -> String {
         match self {
@@ -541,6 +560,11 @@ mod tests {
         ] {
             assert_eq!(name.parse::<Pick>(), Ok(pick));
         }
+        for pick in Pick::ALL {
+            assert_eq!(pick.as_str().parse::<Pick>(), Ok(pick));
+        }
+        let refused = "best".parse::<Pick>().unwrap_err();
+        assert!(refused.contains("seen-map"), "{refused}");
     }
 
     #[test]

@@ -6,9 +6,10 @@ use serde::{Deserialize, Serialize};
 use xnavdp_actor::process::ActorConfig;
 use xnavdp_env::vec_env::EnvConfig;
 use xnavdp_learner::critic_update::CriticConfig;
-use xnavdp_learner::gqrm::{ActorScore, GqrmConfig};
+use xnavdp_learner::gqrm::{ActorScore, GqrmConfig, Method};
 use xnavdp_learner::process::LearnerConfig;
-use xnavdp_policy::config::ConfigError;
+use xnavdp_policy::config::{ConfigError, apply_override};
+use xnavdp_policy::perturb::PerturbConfig;
 use xnavdp_scenes::split::{self, Split};
 
 use crate::error::FleetError;
@@ -221,6 +222,76 @@ impl TrainConfig {
         let mut actor = self.actor.clone();
         actor.env.cost_to_go_patch |= self.learner.actor.score == ActorScore::CostToGo;
         actor
+    }
+}
+
+/// What `xnavdp train`'s flags set in a new run (every `None` keeps the preset's value).
+#[derive(Clone, Debug, Default)]
+pub struct TrainFlags {
+    pub preset: String,
+    pub actors: Option<u32>,
+    /// `--listen ENDPOINT` with `--remote-actors K`: K more actors on other hosts.
+    pub remote: Option<RemoteConfig>,
+    pub checkpoint: Option<PathBuf>,
+    pub seed: Option<u64>,
+    pub max_policy_lag: Option<u64>,
+    pub method: Option<String>,
+    pub explore: Option<String>,
+    /// Either stop condition replaces both of the preset's.
+    pub updates: Option<u64>,
+    pub minutes: Option<f64>,
+    /// `--set PATH=VALUE`, applied last, in order.
+    pub overrides: Vec<String>,
+}
+
+impl TrainFlags {
+    /// The config of a new run: the preset, then the flags, then every `--set` in order.
+    pub fn config(&self) -> Result<TrainConfig, FleetError> {
+        let refuse = |key: &str, rule: String| FleetError::Invalid(ConfigError::new(key, rule));
+        let mut config = TrainConfig::preset(&self.preset)?;
+        if let Some(n) = self.actors {
+            config.actors = n;
+        }
+        if let Some(remote) = &self.remote {
+            config.actors += remote.actors;
+            config.remote = Some(remote.clone());
+        }
+        if let Some(p) = &self.checkpoint {
+            config.pretrained = p.clone();
+        }
+        if let Some(s) = self.seed {
+            config.seed = s;
+        }
+        if let Some(lag) = self.max_policy_lag {
+            config.actor.max_policy_lag = lag;
+        }
+        if let Some(m) = &self.method {
+            config.learner.actor.method = Method::parse(m).ok_or_else(|| {
+                refuse(
+                    "--method",
+                    format!("unknown `{m}` (expected gqrm, dpmd or sft)"),
+                )
+            })?;
+        }
+        if let Some(e) = &self.explore {
+            config.actor.perturb = PerturbConfig::named(e).ok_or_else(|| {
+                refuse(
+                    "--explore",
+                    format!(
+                        "unknown `{e}` (expected one of {})",
+                        PerturbConfig::NAMES.join(", ")
+                    ),
+                )
+            })?;
+        }
+        if self.updates.is_some() || self.minutes.is_some() {
+            config.max_updates = self.updates;
+            config.max_minutes = self.minutes;
+        }
+        for o in &self.overrides {
+            config = apply_override(&config, o)?;
+        }
+        Ok(config)
     }
 }
 

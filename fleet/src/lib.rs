@@ -24,3 +24,33 @@ pub use folder::RunFolder;
 pub use remote::{ActorHost, run_actor_host};
 pub use supervisor::{Finished, supervise};
 pub use xnavdp_gateway::bench as gateway_bench;
+
+use xnavdp_scenes::bench::Figure;
+
+/// `xnavdp bench gateway`: transitions through a host's gateway over Zenoh, and a weight
+/// broadcast's latency through it, each against iceoryx2 alone in the same run.
+pub fn gateway_figures(seconds: f64) -> Result<Vec<Figure>, xnavdp_gateway::GatewayError> {
+    let t = gateway_bench::throughput(seconds)?;
+    Ok(vec![
+        Figure::new(
+            &format!(
+                "transitions through the gateway (Zenoh, loopback TCP, {} B each)",
+                t.wire_bytes
+            ),
+            t.gateway,
+            "/s",
+            "iceoryx2 alone",
+            t.iceoryx2,
+        ),
+        Figure::new(
+            &format!(
+                "weight broadcast through the gateway ({} B, publish to a network copy)",
+                gateway_bench::BLOB_BYTES
+            ),
+            t.broadcast_gateway_s * 1e3,
+            "ms",
+            "iceoryx2 alone, publish to a subscriber's copy",
+            t.broadcast_iceoryx2_s * 1e3,
+        ),
+    ])
+}

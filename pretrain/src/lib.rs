@@ -1,6 +1,7 @@
 //! One pretraining run of the diffusion policy (docs/METHOD.md, "Pretraining" and
 //! "DAgger"): the config and its presets ([`config`]), the run's files ([`files`]) and the
-//! round loop ([`run`]) and its curves ([`curves`]); the refit of a base's filtering score on
+//! round loop ([`run`]) and its curves ([`curves`]); what the command's flags set
+//! ([`flags`]); the refit of a base's filtering score on
 //! its own samples ([`score_fit`]). `xnavdp pretrain` parses arguments and
 //! shows progress.
 //!
@@ -13,10 +14,12 @@ pub mod config;
 pub mod curves;
 pub mod error;
 pub mod files;
+pub mod flags;
 pub mod run;
 pub mod score_fit;
 
 pub use config::{Partial, RunConfig, RunState};
 pub use error::RunError;
 pub use files::RunFiles;
+pub use flags::Flags;
 pub use run::{Report, Step, Summary, run};
