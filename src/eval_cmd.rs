@@ -53,9 +53,16 @@ pub struct EvalArgs {
     /// step along the chunk: privileged), `first` (no selection), `critic` (a training
     /// run's critic: privileged when it reads the cost-to-go), `cost-to-go` (the score
     /// the actor update can use instead of a critic: privileged), `depth` (the label rule on
-    /// what the depth image shows: deployable) or `filter+depth` (the two scores summed).
+    /// what the depth image shows: deployable), `filter+depth` (the two scores summed),
+    /// `seen-map` (the label on a map of what the depth images showed: deployable with
+    /// odometry) or `lookahead` (how the next decisions end in a copy of the simulation:
+    /// privileged; see `--lookahead`).
     #[arg(long, default_value = "filter", conflicts_with = "oracle")]
     pick: String,
+    /// `--pick lookahead`: decisions the deployed policy drives in each candidate's copy of
+    /// the simulation after it, and samples per such decision.
+    #[arg(long, value_name = "DECISIONS,SAMPLES", default_value = "5,2", value_parser = parse_pair, conflicts_with = "oracle")]
+    lookahead: (usize, usize),
     /// Samples per decision that `--pick` chooses among (NavDP's best of N).
     #[arg(long, default_value_t = EVAL_CANDIDATES, conflicts_with = "oracle")]
     candidates: usize,
@@ -91,6 +98,20 @@ pub struct EvalArgs {
     virtual_camera: Vec<VirtualMount>,
 }
 
+fn parse_pair(s: &str) -> Result<(usize, usize), String> {
+    let err =
+        || format!("expected DECISIONS,SAMPLES (two whole numbers, samples at least 1), got `{s}`");
+    let (a, b) = s.split_once(',').ok_or_else(err)?;
+    let (a, b) = (
+        a.trim().parse().map_err(|_| err())?,
+        b.trim().parse().map_err(|_| err())?,
+    );
+    if b == 0 {
+        return Err(err());
+    }
+    Ok((a, b))
+}
+
 pub fn run(args: EvalArgs) -> Result<()> {
     // Before minutes of episodes, not after.
     if let Some(dir) = &args.trace {
@@ -119,6 +140,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         pick: args.pick.parse().map_err(anyhow::Error::msg)?,
         candidates: args.candidates,
         rtc: args.rtc,
+        lookahead: args.lookahead,
         held_out_every: args.held_out_every,
         json: args.json.clone(),
         resume: args.resume,

@@ -894,6 +894,23 @@ fn pretrain_writes_data_checkpoint_and_loss_curve_and_can_rerun_from_the_data() 
         "{}",
         stderr(&none)
     );
+    for bad in ["3", "2,0", "two,1"] {
+        let o = xnavdp(&[
+            "eval",
+            "--checkpoint",
+            out.to_str().unwrap(),
+            "--pick",
+            "lookahead",
+            "--lookahead",
+            bad,
+        ]);
+        assert_eq!(o.status.code(), Some(2), "{bad}: {}", stderr(&o));
+        assert!(
+            stderr(&o).contains("expected DECISIONS,SAMPLES"),
+            "{bad}: {}",
+            stderr(&o)
+        );
+    }
     let o = xnavdp(&[
         "pretrain",
         "--preset",

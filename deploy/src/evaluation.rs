@@ -14,7 +14,7 @@ use xnavdp_scenes::split::{SceneEntry, Split};
 use crate::eval::{EvalConfig, EvalReport, OraclePlanner, Planner, SceneEpisodes};
 use crate::eval::{first_scenes, report, run_remaining};
 use crate::journal::{Journal, JournalError};
-use crate::policy_planner::{Pick, PolicyPlanner};
+use crate::policy_planner::{Lookahead, Pick, PolicyPlanner};
 use crate::rtc::RtcConfig;
 
 #[derive(Debug, thiserror::Error)]
@@ -43,6 +43,8 @@ pub struct Evaluation {
     pub candidates: usize,
     /// RTC guidance toward the previous chunk.
     pub rtc: bool,
+    /// [`Pick::Lookahead`]'s decisions after the candidate's and samples per rollout decision.
+    pub lookahead: (usize, usize),
     /// Only the train scenes pretraining held out of its data with `hold_out_every = N`.
     pub held_out_every: Option<usize>,
     /// The report's JSON file: every finished job goes to the journal beside it
@@ -98,7 +100,7 @@ impl Evaluation {
         let (journal, done) = match &self.json {
             Some(json) => {
                 let path = json.with_extension("jobs.jsonl");
-                let evaluation = serde_json::json!({
+                let mut evaluation = serde_json::json!({
                     "config": self.config,
                     "method": method,
                     "checkpoint": match &self.checkpoint {
@@ -109,6 +111,9 @@ impl Evaluation {
                     "rtc": self.rtc,
                     "scenes": scenes.iter().map(|s| s.id.as_str()).collect::<Vec<_>>(),
                 });
+                if self.pick == Pick::Lookahead {
+                    evaluation["lookahead"] = serde_json::json!(self.lookahead);
+                }
                 if self.resume {
                     let (journal, done) =
                         Journal::resume(&path, &evaluation, &scenes, self.traces)?;
@@ -151,6 +156,13 @@ impl Evaluation {
         }
         if self.rtc {
             planner = planner.with_rtc(RtcConfig::default());
+        }
+        if self.pick == Pick::Lookahead {
+            planner = planner.with_lookahead(Lookahead {
+                decisions: self.lookahead.0,
+                rollout_candidates: self.lookahead.1,
+                latency_s: self.config.latency_s,
+            });
         }
         let mut view = String::new();
         for &robot in &self.config.robots {

@@ -48,6 +48,21 @@ pub enum Pick {
     /// images showed, placed by the robot's pose (odometry), with geodesic progress around
     /// them. Deployable with odometry.
     SeenMap,
+    /// The best by what follows in a copy of the simulation: each candidate runs, then the
+    /// deployed policy drives [`Lookahead::decisions`] more decisions, and the candidate
+    /// scores by how that ended (reached the goal sooner, did not fail, then the geodesic
+    /// distance left and the collisions). Privileged: it reads the simulator; a diagnostic
+    /// of what a teacher that looks further than one chunk would pick.
+    Lookahead,
+}
+
+/// How far [`Pick::Lookahead`] looks: decisions after the candidate's, each running the
+/// evaluation's latency, by the deployed pick among `rollout_candidates` samples.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Lookahead {
+    pub decisions: usize,
+    pub rollout_candidates: usize,
+    pub latency_s: f64,
 }
 
 impl std::str::FromStr for Pick {
@@ -64,7 +79,7 @@ impl std::str::FromStr for Pick {
 }
 
 impl Pick {
-    pub const ALL: [Pick; 9] = [
+    pub const ALL: [Pick; 10] = [
         Pick::Filter,
         Pick::Progress,
         Pick::Reach,
@@ -74,6 +89,7 @@ impl Pick {
         Pick::Depth,
         Pick::FilterDepth,
         Pick::SeenMap,
+        Pick::Lookahead,
     ];
 
     /// The name `eval --pick` takes.
@@ -88,6 +104,7 @@ impl Pick {
             Pick::Depth => "depth",
             Pick::FilterDepth => "filter+depth",
             Pick::SeenMap => "seen-map",
+            Pick::Lookahead => "lookahead",
         }
     }
 
@@ -111,6 +128,9 @@ impl Pick {
                 format!("best of {n} samples by the filtering score plus the depth score")
             }
             Pick::SeenMap => format!("best of {n} samples by the label on the seen map"),
+            Pick::Lookahead => format!(
+                "best of {n} samples by how the next decisions end in a copy of the simulation: privileged"
+            ),
         }
     }
 }
@@ -136,6 +156,8 @@ pub struct PolicyPlanner {
     memories: Vec<([f64; 2], [f64; 2], ChunkMemory)>,
     /// Per env: the episode it is in and what its depth images showed ([`Pick::SeenMap`]).
     seen: Vec<Option<(EpisodeKey, SeenMap)>>,
+    /// [`Pick::Lookahead`]'s horizon and the planner that drives its copies.
+    lookahead: Option<(Lookahead, Box<PolicyPlanner>)>,
 }
 
 impl PolicyPlanner {
@@ -151,6 +173,7 @@ impl PolicyPlanner {
             oracle: Oracle::new(),
             memories: Vec::new(),
             seen: Vec::new(),
+            lookahead: None,
         }
     }
 
@@ -167,6 +190,10 @@ impl PolicyPlanner {
             oracle: Oracle::new(),
             memories: Vec::new(),
             seen: Vec::new(),
+            lookahead: self
+                .lookahead
+                .as_ref()
+                .map(|(l, rollout)| (*l, Box::new(rollout.fork_with(Pick::Filter)))),
         }
     }
 
@@ -181,6 +208,67 @@ impl PolicyPlanner {
         self.pick = Pick::Critic;
         self.critic = Some(Arc::new(critic));
         self
+    }
+
+    /// The same planner executing the candidate whose copy of the simulation ends best
+    /// ([`Pick::Lookahead`]).
+    pub fn with_lookahead(mut self, lookahead: Lookahead) -> PolicyPlanner {
+        let mut rollout = self.fork_with(Pick::Filter);
+        rollout.candidates = lookahead.rollout_candidates.max(1);
+        rollout.seed = self.seed ^ 0x9e37_79b9_7f4a_7c15;
+        rollout.lookahead = None;
+        self.pick = Pick::Lookahead;
+        self.lookahead = Some((lookahead, Box::new(rollout)));
+        self
+    }
+
+    /// [`Pick::Lookahead`]'s value of every env's candidates (`candidates[i][j]`): candidate
+    /// `j` of every env runs in copy `j` of `env`, then the rollout planner drives them all.
+    fn lookahead_values(
+        &mut self,
+        env: &VecEnv,
+        candidates: &[Vec<Vec<[f64; 2]>>],
+    ) -> Result<Vec<Vec<f32>>, EnvError> {
+        let Some((look, rollout)) = self.lookahead.as_mut() else {
+            return Err(EnvError::Config(
+                "policy: the lookahead pick needs its horizon".into(),
+            ));
+        };
+        let n = env.len();
+        let mut values = vec![vec![0f32; self.candidates]; n];
+        for j in 0..self.candidates {
+            let mut copy = env.clone();
+            let mut chunks: Vec<Vec<[f64; 2]>> = (0..n).map(|i| candidates[i][j].clone()).collect();
+            // Per env: the decision its episode ended at and whether it reached the goal.
+            let mut ended: Vec<Option<(usize, bool)>> = vec![None; n];
+            let mut collisions = vec![0usize; n];
+            for step in 0..=look.decisions {
+                for (i, r) in copy
+                    .step_for(&chunks, look.latency_s)?
+                    .into_iter()
+                    .enumerate()
+                {
+                    if ended[i].is_none() {
+                        collisions[i] += r.collisions;
+                        if r.terminal {
+                            ended[i] = Some((step, r.success));
+                        }
+                    }
+                }
+                if step == look.decisions || ended.iter().all(Option::is_some) {
+                    break;
+                }
+                chunks = rollout.plan(&copy)?;
+            }
+            for i in 0..n {
+                values[i][j] = match ended[i] {
+                    Some((step, true)) => 1e3 - step as f32,
+                    Some((_, false)) => -1e3,
+                    None => -(copy.cost_to_goal(i) as f32) - 0.01 * collisions[i] as f32,
+                };
+            }
+        }
+        Ok(values)
     }
 
     /// The same planner with RTC guidance.
@@ -409,6 +497,24 @@ impl Planner for PolicyPlanner {
                 }
                 chosen
             }
+            Pick::Lookahead => {
+                let candidates: Vec<Vec<Vec<[f64; 2]>>> = (0..env.len())
+                    .map(|i| {
+                        (0..self.candidates)
+                            .map(|j| decision.candidate(i, j))
+                            .collect()
+                    })
+                    .collect();
+                let values = self.lookahead_values(env, &candidates)?;
+                candidates
+                    .into_iter()
+                    .zip(values)
+                    .map(|(mut c, v)| {
+                        let j = xnavdp_policy::perturb::argmax(&v).unwrap_or(0);
+                        c.swap_remove(j)
+                    })
+                    .collect()
+            }
             Pick::Critic | Pick::CostToGo => {
                 let by_patch = PatchScore { scale };
                 let scorer: &dyn ChunkScorer = match (self.pick, &self.critic) {
@@ -565,6 +671,37 @@ mod tests {
         }
         let refused = "best".parse::<Pick>().unwrap_err();
         assert!(refused.contains("seen-map"), "{refused}");
+    }
+
+    #[test]
+    fn the_lookahead_pick_runs_the_candidate_whose_copy_ends_best() {
+        let policy = Policy::new(PolicyConfig::tiny(), &candle_core::Device::Cpu).unwrap();
+        let env = dingo_env(EnvConfig {
+            render_depth: true,
+            ..EnvConfig::default()
+        });
+        let look = Lookahead {
+            decisions: 1,
+            rollout_candidates: 1,
+            latency_s: 0.4,
+        };
+        let n = 4;
+        let planner = PolicyPlanner::new(policy, n, 5).with_lookahead(look);
+        let chosen = planner.fork().plan(&env).unwrap();
+        assert_eq!(chosen, planner.fork().plan(&env).unwrap(), "deterministic");
+        let decision = first_decision(&planner, &env);
+        let candidates: Vec<Vec<Vec<[f64; 2]>>> = (0..env.len())
+            .map(|i| (0..n).map(|j| decision.candidate(i, j)).collect())
+            .collect();
+        let values = planner
+            .fork_with(Pick::Lookahead)
+            .lookahead_values(&env, &candidates)
+            .unwrap();
+        for (i, v) in values.iter().enumerate() {
+            assert!(v.iter().all(|x| x.is_finite()), "env {i}: {v:?}");
+            let best = xnavdp_policy::perturb::argmax(v).unwrap();
+            assert_eq!(chosen[i], candidates[i][best], "env {i}: {v:?}");
+        }
     }
 
     #[test]

@@ -197,6 +197,7 @@ impl RobotAssets {
     }
 }
 
+#[derive(Clone)]
 struct Robot {
     embodiment: Arc<Embodiment>,
     body: RigidBodyHandle,
@@ -205,6 +206,7 @@ struct Robot {
     mpc: Mpc,
 }
 
+#[derive(Clone)]
 struct Slot {
     robot: Robot,
     /// Takes effect at the next reset.
@@ -234,7 +236,10 @@ struct Running {
     collisions_before: usize,
 }
 
-/// M navigation envs in one scene.
+/// M navigation envs in one scene. A clone is an independent copy of the whole simulation
+/// (physics, robots, episodes, random streams) that can be stepped ahead and dropped: what
+/// a lookahead selector runs its candidates in.
+#[derive(Clone)]
 pub struct VecEnv {
     spec: SceneSpec,
     config: EnvConfig,

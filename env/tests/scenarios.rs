@@ -469,3 +469,38 @@ fn dingos_policy_sees_through_its_virtual_camera_and_a_reset_starts_it_afresh() 
         .unwrap();
     assert_eq!(seen.observations()[0].depth, fresh);
 }
+
+#[test]
+fn a_clone_runs_on_its_own_and_as_the_original_would() {
+    // Facing the wall 1.2 m ahead: the step ends in contact, so the copy carries contacts.
+    let mut env = env_with(
+        RobotId::Dingo,
+        2,
+        &[
+            episode([4.5, 3.0], 0.0, [9.0, 3.0]),
+            episode([2.0, 2.0], 0.5, [4.0, 4.0]),
+        ],
+    );
+    env.step(&[straight(3.0), straight(1.0)]).unwrap();
+    let before: Vec<_> = (0..2).map(|i| env.pose(i)).collect();
+    let mut copy = env.clone();
+    let chunks = [straight(2.0), straight(1.5)];
+    let ahead = copy.step(&chunks).unwrap();
+    assert_ne!(copy.pose(1), before[1], "the copy moved");
+    for (i, pose) in before.iter().enumerate() {
+        assert_eq!(
+            env.pose(i),
+            *pose,
+            "env {i}: stepping the copy moved the original"
+        );
+    }
+    let same = env.step(&chunks).unwrap();
+    for i in 0..2 {
+        let ((a, ya), (b, yb)) = (env.pose(i), copy.pose(i));
+        assert!(
+            (a[0] - b[0]).abs() < 1e-6 && (a[1] - b[1]).abs() < 1e-6 && (ya - yb).abs() < 1e-6,
+            "env {i}: the original went to {a:?} {ya}, its copy to {b:?} {yb}"
+        );
+        assert_eq!(same[i].collisions, ahead[i].collisions, "env {i}");
+    }
+}

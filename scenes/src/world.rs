@@ -37,6 +37,35 @@ pub struct SceneWorld {
     primitive_of: HashMap<ColliderHandle, usize>,
 }
 
+/// rapier's `PhysicsWorld` is not `Clone`: its sets and contact state are, and its pipelines
+/// are caches a fresh one rebuilds.
+impl Clone for SceneWorld {
+    fn clone(&self) -> SceneWorld {
+        let w = &self.physics;
+        SceneWorld {
+            physics: PhysicsWorld {
+                gravity: w.gravity,
+                integration_parameters: w.integration_parameters,
+                physics_pipeline: Default::default(),
+                collision_pipeline: Default::default(),
+                islands: w.islands.clone(),
+                broad_phase: w.broad_phase.clone(),
+                narrow_phase: w.narrow_phase.clone(),
+                bodies: w.bodies.clone(),
+                colliders: w.colliders.clone(),
+                impulse_joints: w.impulse_joints.clone(),
+                multibody_joints: w.multibody_joints.clone(),
+                soft_bodies: w.soft_bodies.clone(),
+                ccd_solver: Default::default(),
+            },
+            scene_body: self.scene_body,
+            floor: self.floor,
+            primitive_colliders: self.primitive_colliders.clone(),
+            primitive_of: self.primitive_of.clone(),
+        }
+    }
+}
+
 impl SceneWorld {
     /// Builds the world of a scene; fails when the spec does not validate, since rapier would
     /// accept non-positive or non-finite sizes and misbehave later.

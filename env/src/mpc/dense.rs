@@ -113,7 +113,7 @@ impl Mpc {
 }
 
 /// Dense single shooting's buffers (empty unless that solver is configured).
-#[derive(Default)]
+#[derive(Clone, Default)]
 pub(super) struct DenseScratch {
     /// S_{k,j} at (k − 1)·N + j.
     sensitivity: Vec<Mat32>,

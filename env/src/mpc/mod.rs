@@ -188,6 +188,7 @@ pub struct MpcSolution {
 }
 
 /// A reusable MPC: owns every buffer a solve needs.
+#[derive(Clone)]
 pub struct Mpc {
     config: MpcConfig,
     x0: State,

@@ -85,6 +85,7 @@ impl Mpc {
 }
 
 /// Box-DDP's per-stage results: control steps k and feedback gains K.
+#[derive(Clone)]
 pub(super) struct DdpScratch {
     pub(super) steps: Vec<Control>,
     pub(super) gains: Vec<Mat23>,
