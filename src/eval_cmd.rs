@@ -7,7 +7,7 @@ use clap::Args;
 use xnavdp_deploy::critic_probe::{self, ProbeConfig};
 use xnavdp_deploy::eval::{EVAL_CANDIDATES, EvalConfig};
 use xnavdp_deploy::evaluation::Evaluation;
-use xnavdp_deploy::policy_planner::ChunkScorer;
+use xnavdp_deploy::policy_planner::{ChunkScorer, Lookahead};
 use xnavdp_deploy::trace::write_traces;
 use xnavdp_env::embodiment::Embodiment;
 use xnavdp_policy::load::{load_critic, load_policy};
@@ -61,8 +61,13 @@ pub struct EvalArgs {
     pick: String,
     /// `--pick lookahead`: decisions the deployed policy drives in each candidate's copy of
     /// the simulation after it, and samples per such decision.
-    #[arg(long, value_name = "DECISIONS,SAMPLES", default_value = "5,2", value_parser = parse_pair, conflicts_with = "oracle")]
-    lookahead: (usize, usize),
+    #[arg(
+        long,
+        value_name = "DECISIONS,SAMPLES",
+        default_value = "5,2",
+        conflicts_with = "oracle"
+    )]
+    lookahead: Lookahead,
     /// Samples per decision that `--pick` chooses among (NavDP's best of N).
     #[arg(long, default_value_t = EVAL_CANDIDATES, conflicts_with = "oracle")]
     candidates: usize,
@@ -96,20 +101,6 @@ pub struct EvalArgs {
     /// (Dingo's is 0.0). Repeatable, one per robot.
     #[arg(long, value_name = "ROBOT=M|off", conflicts_with = "oracle")]
     virtual_camera: Vec<VirtualMount>,
-}
-
-fn parse_pair(s: &str) -> Result<(usize, usize), String> {
-    let err =
-        || format!("expected DECISIONS,SAMPLES (two whole numbers, samples at least 1), got `{s}`");
-    let (a, b) = s.split_once(',').ok_or_else(err)?;
-    let (a, b) = (
-        a.trim().parse().map_err(|_| err())?,
-        b.trim().parse().map_err(|_| err())?,
-    );
-    if b == 0 {
-        return Err(err());
-    }
-    Ok((a, b))
 }
 
 pub fn run(args: EvalArgs) -> Result<()> {

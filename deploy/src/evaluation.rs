@@ -43,8 +43,8 @@ pub struct Evaluation {
     pub candidates: usize,
     /// RTC guidance toward the previous chunk.
     pub rtc: bool,
-    /// [`Pick::Lookahead`]'s decisions after the candidate's and samples per rollout decision.
-    pub lookahead: (usize, usize),
+    /// [`Pick::Lookahead`]'s horizon (its latency is the config's).
+    pub lookahead: Lookahead,
     /// Only the train scenes pretraining held out of its data with `hold_out_every = N`.
     pub held_out_every: Option<usize>,
     /// The report's JSON file: every finished job goes to the journal beside it
@@ -112,7 +112,10 @@ impl Evaluation {
                     "scenes": scenes.iter().map(|s| s.id.as_str()).collect::<Vec<_>>(),
                 });
                 if self.pick == Pick::Lookahead {
-                    evaluation["lookahead"] = serde_json::json!(self.lookahead);
+                    evaluation["lookahead"] = serde_json::json!([
+                        self.lookahead.decisions,
+                        self.lookahead.rollout_candidates
+                    ]);
                 }
                 if self.resume {
                     let (journal, done) =
@@ -159,9 +162,8 @@ impl Evaluation {
         }
         if self.pick == Pick::Lookahead {
             planner = planner.with_lookahead(Lookahead {
-                decisions: self.lookahead.0,
-                rollout_candidates: self.lookahead.1,
                 latency_s: self.config.latency_s,
+                ..self.lookahead
             });
         }
         let mut view = String::new();

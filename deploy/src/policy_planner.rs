@@ -65,6 +65,26 @@ pub struct Lookahead {
     pub latency_s: f64,
 }
 
+/// `D,S` (`eval --lookahead`): D decisions of S samples each, at the evaluator's default
+/// latency.
+impl std::str::FromStr for Lookahead {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Lookahead, String> {
+        let err = || format!("expected DECISIONS,SAMPLES (whole numbers, SAMPLES ≥ 1), got `{s}`");
+        let (d, n) = s.split_once(',').ok_or_else(err)?;
+        let decisions = d.trim().parse().map_err(|_| err())?;
+        let rollout_candidates: usize = n.trim().parse().map_err(|_| err())?;
+        if rollout_candidates == 0 {
+            return Err(err());
+        }
+        Ok(Lookahead {
+            decisions,
+            rollout_candidates,
+            latency_s: crate::eval::EvalConfig::default().latency_s,
+        })
+    }
+}
+
 impl std::str::FromStr for Pick {
     type Err = String;
     fn from_str(s: &str) -> Result<Pick, String> {
