@@ -104,11 +104,6 @@ pub struct EvalArgs {
 }
 
 pub fn run(args: EvalArgs) -> Result<()> {
-    // Before minutes of episodes, not after.
-    if let Some(dir) = &args.trace {
-        std::fs::create_dir_all(dir)
-            .with_context(|| format!("--trace: cannot create {}", dir.display()))?;
-    }
     let embodiments = args
         .embodiment
         .iter()
@@ -139,6 +134,11 @@ pub fn run(args: EvalArgs) -> Result<()> {
     };
     let config = &evaluation.config;
     let prepared = evaluation.prepare()?;
+    // Before minutes of episodes, not after.
+    if let Some(dir) = &args.trace {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("--trace: cannot create {}", dir.display()))?;
+    }
     eprintln!(
         "evaluating {}: {} robots x {} episodes per scene on the {} split…",
         prepared.method,
