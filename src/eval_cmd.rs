@@ -133,7 +133,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         traces: args.trace.is_some(),
     };
     let config = &evaluation.config;
-    let prepared = evaluation.prepare()?;
+    let mut prepared = evaluation.prepare()?;
     // Before minutes of episodes, not after.
     if let Some(dir) = &args.trace {
         std::fs::create_dir_all(dir)
@@ -153,11 +153,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
         let (done, all) = prepared.jobs();
         eprintln!("resuming: {done} of {all} jobs done");
     }
-    let method = prepared.method.clone();
-    let scenes = prepared.scenes.clone();
     let progress = Progress::new("scene × robot jobs");
     let (report, episodes) = prepared.run(&|done, total| progress.tell(done, total))?;
-    let table = report.markdown(&method);
+    let table = report.markdown(&prepared.method);
     println!("{table}");
     if let Some(path) = args.json {
         write_file(&path, &serde_json::to_string_pretty(&report)?)?;
@@ -166,7 +164,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         write_file(&path, &table)?;
     }
     if let Some(dir) = &args.trace {
-        let n = write_traces(dir, &scenes, &episodes)?;
+        let n = write_traces(dir, &prepared.scenes, &episodes)?;
         eprintln!("wrote {n} episode pictures to {}", dir.display());
     }
     Ok(())

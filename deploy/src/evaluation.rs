@@ -192,13 +192,14 @@ impl Prepared {
     }
 
     /// Runs the jobs not yet done, each into the journal as it finishes, and sums the
-    /// table: the same report and episodes as one run that never stopped.
+    /// table: the same report and episodes as one run that never stopped. Call it once: it
+    /// hands the journal and the jobs already done to this run.
     pub fn run(
-        self,
+        &mut self,
         progress: Progress<'_>,
     ) -> Result<(EvalReport, Vec<SceneEpisodes>), EvaluationError> {
         let config = &self.config;
-        let journal = self.journal;
+        let journal = self.journal.take();
         let record = |job: &SceneEpisodes| -> Result<(), EvaluationError> {
             match &journal {
                 Some(j) => Ok(j.record(job)?),
@@ -209,7 +210,7 @@ impl Prepared {
             self.planner.as_ref(),
             &self.scenes,
             config,
-            self.done,
+            std::mem::take(&mut self.done),
             &record,
             progress,
         )?;
