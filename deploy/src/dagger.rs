@@ -5,7 +5,11 @@
 //! from the goal, in a dead end — and, with probability β per decision, the oracle's chunk
 //! executed instead of the policy's (β-mixing, Ross et al. 2011). Beside each label the
 //! policy's own samples are scored ([`xnavdp_env::dataset::chunk_score`]), so the filtering
-//! score learns to rank what it ranks at inference.
+//! score learns to rank what it ranks at inference. With [`Teacher::Lookahead`] the label is
+//! instead the policy's own sample whose copy of the simulation ends best (docs/METHOD.md,
+//! "The lookahead pick"), recorded where it ends better than the deployed pick.
+
+use std::sync::Arc;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -23,7 +27,22 @@ use xnavdp_scenes::RobotId;
 use xnavdp_scenes::split::SceneEntry;
 
 use crate::plan::plan;
-use crate::policy_planner::observation_batch;
+use crate::policy_planner::{Lookahead, PolicyPlanner, observation_batch};
+
+/// What labels a visited state.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Teacher {
+    /// The oracle's chunk from the pose the robot reached.
+    #[default]
+    Oracle,
+    /// The best of the policy's own samples by [`PolicyPlanner`]'s lookahead values
+    /// (privileged: it runs copies of the simulation), kept only where it beats the sample
+    /// the deployed pick executes by [`DaggerConfig::lookahead_margin`]: where the two end
+    /// alike the label would distil the policy onto itself, which narrows its samples
+    /// (docs/RESULTS.md, twenty-second session).
+    Lookahead,
+}
 
 /// How the DAgger rounds run.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -46,6 +65,14 @@ pub struct DaggerConfig {
     pub scored: usize,
     /// Where the labels read progress.
     pub label: LabelAt,
+    /// What labels a state: the oracle, or the lookahead among the policy's samples.
+    pub teacher: Teacher,
+    /// [`Teacher::Lookahead`]: decisions the deployed pick (one sample each) drives in a
+    /// candidate's copy after the candidate's own.
+    pub lookahead_decisions: usize,
+    /// [`Teacher::Lookahead`]: how much better than the deployed pick's the label's value
+    /// must be (geodesic metres left; reaching the goal, sooner, or not failing count more).
+    pub lookahead_margin: f64,
     /// The robots that drive, one per env in turn (pretraining: the nominal robot).
     pub robots: Vec<RobotId>,
     /// Record every n-th decision of an env (consecutive decisions 0.4 s apart are near
@@ -75,6 +102,9 @@ impl Default for DaggerConfig {
             candidates: 4,
             scored: SCORE_CANDIDATES - 1,
             label: LabelAt::ChunkEnd,
+            teacher: Teacher::Oracle,
+            lookahead_decisions: 6,
+            lookahead_margin: 0.25,
             robots: vec![RobotId::Dingo],
             record_every: 2,
             min_move_m: 0.1,
@@ -131,6 +161,7 @@ impl DaggerConfig {
         for (key, x) in [
             ("min_move_m", self.min_move_m),
             ("min_turn_rad", self.min_turn_rad),
+            ("lookahead_margin", self.lookahead_margin),
         ] {
             if x.is_nan() || x < 0.0 {
                 return bad(key, format!("must be >= 0, got {x}"));
@@ -149,7 +180,7 @@ pub struct RoundStats {
     /// First episodes of every env, and how many reached the goal (under β-mixing).
     pub episodes: usize,
     pub successes: usize,
-    /// Decisions the oracle and the policy drove.
+    /// Decisions the teacher (β-mixing) and the policy drove.
     pub expert_decisions: usize,
     pub policy_decisions: usize,
     /// Samples recorded, and how many of them the robot was touching an obstacle in.
@@ -169,10 +200,11 @@ impl RoundStats {
 }
 
 /// One round on `scenes` (index in the split, entry) with the oracle driving with
-/// probability `beta`: the labelled states and what the rollouts did. Deterministic in
-/// (`seed`, the scenes, the policy).
+/// probability `beta` (with [`Teacher::Lookahead`], on the decisions it labels): the
+/// labelled states and what the rollouts did. Deterministic in (`seed`, the scenes, the
+/// policy).
 pub fn collect(
-    policy: &Policy,
+    policy: &Arc<Policy>,
     scenes: &[(usize, SceneEntry)],
     beta: f64,
     config: &DaggerConfig,
@@ -207,7 +239,7 @@ pub fn collect(
 }
 
 fn scene_round(
-    policy: &Policy,
+    policy: &Arc<Policy>,
     entry: &SceneEntry,
     beta: f64,
     config: &DaggerConfig,
@@ -228,6 +260,15 @@ fn scene_round(
     let mut env = VecEnv::new(entry.generate(), env_config, &robots)?;
     let mut oracle = Oracle::new();
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xda66e7);
+    let mut lookahead = (config.teacher == Teacher::Lookahead).then(|| {
+        PolicyPlanner::shared(policy.clone(), config.candidates, seed ^ 0x100c).with_lookahead(
+            Lookahead {
+                decisions: config.lookahead_decisions,
+                rollout_candidates: 1,
+                latency_s: config.latency_s,
+            },
+        )
+    });
     let c = policy.config();
     let mut data = Dataset::with_scored(
         c.depth_width as u32,
@@ -249,13 +290,43 @@ fn scene_round(
             call_seed,
             None,
         )?;
-        let chosen = decided.chosen();
         let due = decision.is_multiple_of(config.record_every);
         decision += 1;
+        // Per env: the teacher's chunk at this decision, if it has one.
+        let teacher: Vec<Option<Vec<[f64; 2]>>> = match lookahead.as_mut() {
+            None => (0..env.len()).map(|i| Some(oracle.chunk(env, i))).collect(),
+            Some(_) if !due => vec![None; env.len()],
+            Some(planner) => {
+                let candidates: Vec<Vec<Vec<[f64; 2]>>> = (0..env.len())
+                    .map(|i| {
+                        (0..config.candidates)
+                            .map(|j| decided.candidate(i, j))
+                            .collect()
+                    })
+                    .collect();
+                let values = planner.lookahead_values(env, &candidates)?;
+                candidates
+                    .into_iter()
+                    .zip(values)
+                    .zip(&decided.best)
+                    .map(|((mut c, v), &deployed)| {
+                        let j = xnavdp_policy::perturb::argmax(&v).unwrap_or(deployed);
+                        let better = v[j] as f64 >= v[deployed] as f64 + config.lookahead_margin;
+                        better.then(|| c.swap_remove(j))
+                    })
+                    .collect()
+            }
+        };
         let observations = env.observations();
         let mut chunks = Vec::with_capacity(env.len());
-        for (i, policy_chunk) in chosen.into_iter().enumerate() {
-            let expert = oracle.chunk(env, i);
+        for (i, (policy_chunk, label)) in decided.chosen().into_iter().zip(teacher).enumerate() {
+            // Drawn on every decision, so the teachers see the same draws.
+            let teacher_drives = rng.random_bool(beta);
+            let Some(label) = label else {
+                stats.policy_decisions += 1;
+                chunks.push(policy_chunk);
+                continue;
+            };
             let (p, yaw) = env.pose(i);
             let moved = last_record[i].is_none_or(|(q, psi)| {
                 (p[0] - q[0]).hypot(p[1] - q[1]) >= config.min_move_m
@@ -265,12 +336,12 @@ fn scene_round(
                 last_record[i] = Some((p, yaw));
                 let own = (0..config.scored).map(|j| decided.candidate(i, j));
                 let scored: Vec<Vec<[f64; 2]>> =
-                    std::iter::once(expert.clone()).chain(own).collect();
+                    std::iter::once(label.clone()).chain(own).collect();
                 if let Some(scores) = oracle.score_chunks(env, i, &scored, reach) {
                     let o = observations[i];
                     data.push_depth_m(&o.depth);
                     data.goals.push(o.goal);
-                    data.waypoints.push(to_f32(&expert));
+                    data.waypoints.push(to_f32(&label));
                     for (chunk, score) in scored.iter().zip(scores) {
                         data.candidates.push(to_f32(chunk));
                         data.scores.push(score);
@@ -280,9 +351,9 @@ fn scene_round(
                     stats.in_contact += usize::from(f[0].hypot(f[1]) > 1e-6);
                 }
             }
-            if rng.random_bool(beta) {
+            if teacher_drives {
                 stats.expert_decisions += 1;
-                chunks.push(expert);
+                chunks.push(label);
             } else {
                 stats.policy_decisions += 1;
                 chunks.push(policy_chunk);
@@ -347,6 +418,10 @@ mod tests {
                 latency_s: f64::NAN,
                 ..c.clone()
             },
+            DaggerConfig {
+                lookahead_margin: -1.0,
+                ..c.clone()
+            },
         ];
         for b in bad {
             assert!(b.validate().is_err(), "{b:?}");
@@ -355,7 +430,7 @@ mod tests {
 
     #[test]
     fn a_score_fit_round_scores_many_samples_per_state_with_every_robot() {
-        let policy = Policy::new(PolicyConfig::tiny(), &Device::Cpu).unwrap();
+        let policy = Arc::new(Policy::new(PolicyConfig::tiny(), &Device::Cpu).unwrap());
         let scenes = [(0, split::entries(Split::Train).remove(0))];
         let config = DaggerConfig {
             envs_per_scene: 2,
@@ -407,7 +482,7 @@ mod tests {
 
     #[test]
     fn a_round_on_one_scene_is_seeded_and_adds_states_the_expert_data_lacks() {
-        let policy = Policy::new(PolicyConfig::tiny(), &Device::Cpu).unwrap();
+        let policy = Arc::new(Policy::new(PolicyConfig::tiny(), &Device::Cpu).unwrap());
         let scene = split::entries(Split::Train).remove(0);
         let config = DaggerConfig {
             envs_per_scene: 2,
@@ -486,5 +561,57 @@ mod tests {
             "expert best on {best} of {}",
             data.len()
         );
+    }
+
+    #[test]
+    fn the_lookahead_teacher_labels_with_the_policys_best_sample_where_it_beats_the_deployed_one() {
+        let policy = Arc::new(Policy::new(PolicyConfig::tiny(), &Device::Cpu).unwrap());
+        let scenes = [(0, split::entries(Split::Train).remove(0))];
+        let oracle = DaggerConfig {
+            envs_per_scene: 2,
+            candidates: 3,
+            scored: 3,
+            record_every: 4,
+            min_move_m: 0.0,
+            min_turn_rad: 0.0,
+            lookahead_decisions: 1,
+            ..DaggerConfig::default()
+        };
+        let teacher = |margin: f64| DaggerConfig {
+            teacher: Teacher::Lookahead,
+            lookahead_margin: margin,
+            ..oracle.clone()
+        };
+        // With the policy driving (β = 0) both teachers see the same rollouts, so at margin
+        // 0 they label the same states: the lookahead with one of the policy's own samples.
+        let (by_oracle, _) = collect(&policy, &scenes, 0.0, &oracle, 5, &|_, _| ()).unwrap();
+        let (every, stats) = collect(&policy, &scenes, 0.0, &teacher(0.0), 5, &|_, _| ()).unwrap();
+        assert_eq!(stats.expert_decisions, 0);
+        assert!(!every.is_empty());
+        assert_eq!(every.depth_mm, by_oracle.depth_mm);
+        assert_eq!(every.goals, by_oracle.goals);
+        assert_ne!(every.waypoints, by_oracle.waypoints);
+        for i in 0..every.len() {
+            let (chunks, _) = every.scored(i);
+            assert_eq!(chunks[0], every.waypoints[i]);
+            assert!(chunks[1..].contains(&chunks[0]), "state {i}");
+        }
+        // A margin keeps the states where the best sample ends better than the deployed
+        // one: a subset, none at an unreachable margin; and a round is seeded.
+        let (kept, _) = collect(&policy, &scenes, 0.0, &teacher(0.25), 5, &|_, _| ()).unwrap();
+        assert!(!kept.is_empty() && kept.len() < every.len());
+        assert!(kept.goals.iter().all(|g| every.goals.contains(g)));
+        let (again, _) = collect(&policy, &scenes, 0.0, &teacher(0.25), 5, &|_, _| ()).unwrap();
+        assert_eq!(kept, again);
+        let (none, _) = collect(
+            &policy,
+            &scenes,
+            0.0,
+            &teacher(f64::INFINITY),
+            5,
+            &|_, _| (),
+        )
+        .unwrap();
+        assert!(none.is_empty());
     }
 }

@@ -182,8 +182,13 @@ pub struct PolicyPlanner {
 
 impl PolicyPlanner {
     pub fn new(policy: Policy, candidates: usize, seed: u64) -> PolicyPlanner {
+        PolicyPlanner::shared(Arc::new(policy), candidates, seed)
+    }
+
+    /// [`PolicyPlanner::new`] on a policy other planners (or a DAgger round) also hold.
+    pub fn shared(policy: Arc<Policy>, candidates: usize, seed: u64) -> PolicyPlanner {
         PolicyPlanner {
-            policy: Arc::new(policy),
+            policy,
             candidates: candidates.max(1),
             seed,
             calls: 0,
@@ -244,7 +249,7 @@ impl PolicyPlanner {
 
     /// [`Pick::Lookahead`]'s value of every env's candidates (`candidates[i][j]`): candidate
     /// `j` of every env runs in copy `j` of `env`, then the rollout planner drives them all.
-    fn lookahead_values(
+    pub(crate) fn lookahead_values(
         &mut self,
         env: &VecEnv,
         candidates: &[Vec<Vec<[f64; 2]>>],

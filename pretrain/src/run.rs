@@ -4,6 +4,7 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use rand::SeedableRng;
@@ -169,7 +170,7 @@ pub fn run(files: &RunFiles, state: &RunState, report: &dyn Report) -> Result<Su
                 }
                 None => {
                     let t = Instant::now();
-                    let current = load_policy(&files.checkpoint(round - 1))?;
+                    let current = Arc::new(load_policy(&files.checkpoint(round - 1))?);
                     let progress = report.jobs("scenes");
                     let (shard, s) = dagger::collect(
                         &current,

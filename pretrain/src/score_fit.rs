@@ -10,6 +10,7 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
@@ -138,7 +139,7 @@ pub fn fit(
         );
         let t = Instant::now();
         let (data, stats) = dagger::collect(
-            &policy,
+            &Arc::new(load_policy(run.checkpoint)?),
             &scenes,
             config.beta,
             &config.collect,
