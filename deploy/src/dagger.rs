@@ -297,13 +297,7 @@ fn scene_round(
             None => (0..env.len()).map(|i| Some(oracle.chunk(env, i))).collect(),
             Some(_) if !due => vec![None; env.len()],
             Some(planner) => {
-                let candidates: Vec<Vec<Vec<[f64; 2]>>> = (0..env.len())
-                    .map(|i| {
-                        (0..config.candidates)
-                            .map(|j| decided.candidate(i, j))
-                            .collect()
-                    })
-                    .collect();
+                let candidates = decided.all_candidates();
                 let values = planner.lookahead_values(env, &candidates)?;
                 candidates
                     .into_iter()

@@ -33,6 +33,17 @@ impl Plan {
             .collect()
     }
 
+    /// Every state's candidates as the env takes them, B × N × H.
+    pub fn all_candidates(&self) -> Vec<Vec<Vec<[f64; 2]>>> {
+        (0..self.candidates.len())
+            .map(|b| {
+                (0..self.candidates[b].len())
+                    .map(|j| self.candidate(b, j))
+                    .collect()
+            })
+            .collect()
+    }
+
     /// Each state's best candidate.
     pub fn chosen(&self) -> Vec<Vec<[f64; 2]>> {
         (0..self.best.len())

@@ -523,13 +523,7 @@ impl Planner for PolicyPlanner {
                 chosen
             }
             Pick::Lookahead => {
-                let candidates: Vec<Vec<Vec<[f64; 2]>>> = (0..env.len())
-                    .map(|i| {
-                        (0..self.candidates)
-                            .map(|j| decision.candidate(i, j))
-                            .collect()
-                    })
-                    .collect();
+                let candidates = decision.all_candidates();
                 let values = self.lookahead_values(env, &candidates)?;
                 candidates
                     .into_iter()
